@@ -335,13 +335,16 @@ def terminated(angle_deg: np.ndarray, pos_err: np.ndarray, max_angle_deg: float,
 # N m). The gains, per group (kp N m/rad, kv N m s/rad): hip, knee, torso 3000/30; ankle 750/8;
 # arm 1000/8. Physics: timestep 0.005 s (4 substeps per 0.02 s control step) with MuJoCo's
 # implicitfast integrator, which treats the servo and joint damping implicitly, so stiff
-# gains stay stable. Why these: with the pelvis held fixed in the air and a 1 Hz, 0.5 rad sine
-# target on every joint (amplitude reduced to fit the hip yaw/roll ranges), the joints follow
-# with RMS error 1.8-2.5 degrees per joint (`python instruction_learning.py drives` measures
-# it; the test suite checks it stays under 3). About 1.5 degrees of that is the unavoidable
-# lag of holding each target for one 0.02 s control step. Halving the gains (1500/25, 400/6,
-# 600/6) gives 2.5-3.3 degrees; the reference system's single stiffness for every joint
-# cannot suit both the 0.4 kg foot and the 18 kg torso.
+# gains stay stable. Why these, measured by `python instruction_learning.py drives`: with the
+# pelvis held fixed in the air and a 1 Hz, 0.5 rad sine target on every joint (amplitude
+# reduced to fit the hip yaw/roll ranges), the RMS error is 0.1-0.6 degrees per joint when
+# each control step aims at the target at the step's end (as this environment does with the
+# feedforward), and 1.8-2.5 degrees when it aims one step behind (most of that is the lag of
+# holding a target for 0.02 s). The test suite checks both stay under 3 degrees. Halving the
+# gains gives 2.5-3.3 degrees one step behind. One stiffness for every joint, as in the
+# reference system, cannot suit both the 0.45 kg foot and the 18 kg torso. A 0.01 s timestep
+# would halve the physics cost; 0.005 s keeps the foot contacts (solref time constant 0.02 s)
+# and the stiffest servo (knee, natural frequency ~120 rad/s) well resolved.
 
 def load_model(physics_dt: float | None = None) -> mujoco.MjModel:
     model = mujoco.MjModel.from_xml_path(str(SCENE_XML))
@@ -502,13 +505,15 @@ class InstructionEnv:
 # =============================================================================================
 
 def measure_joint_tracking(cfg: Config, frequency: float = 1.0, amplitude: float = 0.5,
-                           seconds: float = 3.0) -> dict[str, float]:
+                           seconds: float = 3.0, aim_ahead: bool = True) -> dict[str, float]:
     """RMS joint-tracking error (degrees) of the position servos, per joint, with the pelvis
     held fixed in the air (2 m up, so the feet cannot touch the floor) and a sine target of
     `frequency` Hz on every joint, updated once per control step as the policy's would be.
-    The amplitude is reduced where a joint's range is smaller (hip yaw and roll: +-0.43 rad),
-    and the sine is centred where it fits the range. The first second is left out (transient);
-    the error is measured against the continuous sine at every physics step."""
+    aim_ahead: each control step aims at the target's value at the END of the step, as the
+    environment does with the feedforward; False aims at its value at the start (one step of
+    lag). The amplitude is reduced where a joint's range is smaller (hip yaw and roll:
+    +-0.43 rad), and the sine is centred where it fits the range. The first second is left out
+    (transient); the error is measured against the continuous sine at every physics step."""
     spec = mujoco.MjSpec.from_file(str(SCENE_XML))
     spec.delete(spec.joint("pelvis"))      # no free joint: the pelvis is fixed to the world
     spec.delete(spec.key("stand"))
@@ -523,7 +528,7 @@ def measure_joint_tracking(cfg: Config, frequency: float = 1.0, amplitude: float
     data.qpos[:] = target(0.0)
     errors = []
     for k in range(int(round(seconds / cfg.control_dt))):
-        data.ctrl[:] = target((k + 1) * cfg.control_dt)   # as the env: aim at the step's end
+        data.ctrl[:] = target((k + aim_ahead) * cfg.control_dt)
         for s in range(cfg.substeps):
             mujoco.mj_step(model, data)
             if data.time >= 1.0:
@@ -674,12 +679,16 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"--steps must be at least 10, got {args.steps}")
         bench(cfg, steps=args.steps, json_path=args.json)
     elif args.command == "drives":
-        rms = measure_joint_tracking(cfg, args.frequency, args.amplitude)
-        print(f"Joint tracking, pelvis fixed in the air, {args.frequency} Hz sine target "
-              f"(amplitude {args.amplitude} rad or less), RMS error:")
-        for name, value in rms.items():
-            print(f"  {name:22s} {value:5.2f} deg")
-        print(f"  worst joint            {max(rms.values()):5.2f} deg")
+        ahead = measure_joint_tracking(cfg, args.frequency, args.amplitude, aim_ahead=True)
+        behind = measure_joint_tracking(cfg, args.frequency, args.amplitude, aim_ahead=False)
+        print(f"Joint tracking with the pelvis fixed in the air: {args.frequency} Hz sine target "
+              f"(amplitude {args.amplitude} rad or less) on every joint, updated every "
+              f"{cfg.control_dt} s; RMS error in degrees")
+        print(f"  {'joint':22s} {'aim at step end':>16s} {'aim at step start':>18s}")
+        for name in JOINT_NAMES:
+            print(f"  {name:22s} {ahead[name]:16.2f} {behind[name]:18.2f}")
+        print(f"  {'worst joint':22s} {max(ahead.values()):16.2f} {max(behind.values()):18.2f}")
+        print("  (the environment aims each step at the feedforward's value at the step's end)")
     return 0
 
 
