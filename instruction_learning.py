@@ -145,6 +145,107 @@ def _parse_bool(text: str) -> bool:
 # =============================================================================================
 # 2. Motion clips and the feedforward (Sec. 2.1)
 # =============================================================================================
+# --- rotations (used throughout). Quaternions are (w, x, y, z), matrices act on column vectors.
+
+def _rotation_entries(q: np.ndarray) -> np.ndarray:
+    """The 9 entries of R(q), row by row, for quaternions (n,4), (w, x, y, z), written as
+    homogeneous quadratics (w^2 + x^2 + y^2 + z^2 = 1 replaces each '1')."""
+    w, x, y, z = q.T
+    return np.stack([w * w + x * x - y * y - z * z, 2 * (x * y - w * z), 2 * (x * z + w * y),
+                     2 * (x * y + w * z), w * w - x * x + y * y - z * z, 2 * (y * z - w * x),
+                     2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z],
+                    axis=-1)
+
+
+# Every entry of R(q) is a quadratic form in q, R_ij = q^T M_ij q, so for a batch
+# R = (q q^T) M with one constant (16, 9) matrix M: one matrix product instead of ~30 small
+# numpy operations (6x faster for 24 copies; this runs every control step). M is read off
+# _rotation_entries by polarisation: q^T M q for basis vectors e_a and e_a + e_b.
+_E = np.eye(4)
+_QUAT_TO_MATRIX = np.array([[
+    _rotation_entries(_E[[a]])[0] if a == b else
+    (_rotation_entries(_E[[a]] + _E[[b]])[0] - _rotation_entries(_E[[a]])[0]
+     - _rotation_entries(_E[[b]])[0]) / 2 for b in range(4)] for a in range(4)]).reshape(16, 9)
+
+
+def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """Rotation matrices (n,3,3) of unit quaternions (n,4), (w, x, y, z)."""
+    return ((q[:, :, None] * q[:, None, :]).reshape(-1, 16) @ _QUAT_TO_MATRIX).reshape(-1, 3, 3)
+
+
+def quat_from_matrix(R: np.ndarray) -> np.ndarray:
+    """Unit quaternions (n,4), w >= 0, of rotation matrices (n,3,3): the largest of the four
+    candidate pivots is used for accuracy (Shepperd's method)."""
+    R = np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)
+    t = np.stack([1 + R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2], 1 + R[:, 0, 0] - R[:, 1, 1] - R[:, 2, 2],
+                  1 - R[:, 0, 0] + R[:, 1, 1] - R[:, 2, 2], 1 - R[:, 0, 0] - R[:, 1, 1] + R[:, 2, 2]], 1)
+    pivot = np.argmax(t, axis=1)
+    q = np.empty((len(R), 4))
+    for k in range(4):
+        sel = pivot == k
+        r, s = R[sel], 0.5 / np.sqrt(t[sel, k])
+        if k == 0:
+            q[sel] = np.stack([0.25 / s, (r[:, 2, 1] - r[:, 1, 2]) * s, (r[:, 0, 2] - r[:, 2, 0]) * s,
+                               (r[:, 1, 0] - r[:, 0, 1]) * s], 1)
+        elif k == 1:
+            q[sel] = np.stack([(r[:, 2, 1] - r[:, 1, 2]) * s, 0.25 / s, (r[:, 0, 1] + r[:, 1, 0]) * s,
+                               (r[:, 0, 2] + r[:, 2, 0]) * s], 1)
+        elif k == 2:
+            q[sel] = np.stack([(r[:, 0, 2] - r[:, 2, 0]) * s, (r[:, 0, 1] + r[:, 1, 0]) * s, 0.25 / s,
+                               (r[:, 1, 2] + r[:, 2, 1]) * s], 1)
+        else:
+            q[sel] = np.stack([(r[:, 1, 0] - r[:, 0, 1]) * s, (r[:, 0, 2] + r[:, 2, 0]) * s,
+                               (r[:, 1, 2] + r[:, 2, 1]) * s, 0.25 / s], 1)
+    q *= np.where(q[:, :1] < 0, -1.0, 1.0)
+    return q / np.linalg.norm(q, axis=1, keepdims=True)
+
+
+def axis_angle_to_matrix(v: np.ndarray) -> np.ndarray:
+    """Rodrigues' formula: rotation matrices (..., 3, 3) of axis-angle vectors (..., 3), the
+    rotation of |v| radians about v / |v| (the representation of AMASS poses)."""
+    v = np.asarray(v, dtype=np.float64)
+    angle = np.linalg.norm(v, axis=-1)[..., None, None]
+    axis = v / np.maximum(angle[..., 0], 1e-12)
+    x, y, z = axis[..., 0], axis[..., 1], axis[..., 2]
+    zero = np.zeros_like(x)
+    K = np.stack([np.stack([zero, -z, y], -1), np.stack([z, zero, -x], -1),
+                  np.stack([-y, x, zero], -1)], -2)  # cross-product matrix of the axis
+    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * (K @ K)
+
+
+def matrix_to_axis_angle(R: np.ndarray) -> np.ndarray:
+    """Axis-angle vectors (n,3) of rotation matrices (n,3,3), via the quaternion."""
+    q = quat_from_matrix(R)
+    half = np.arctan2(np.linalg.norm(q[:, 1:], axis=1), q[:, 0])
+    scale = np.where(half > 1e-12, 2 * half / np.maximum(np.sin(half), 1e-12), 2.0)
+    return q[:, 1:] * scale[:, None]
+
+
+def rot(axis: str, angle) -> np.ndarray:
+    """Elementary rotation matrices (..., 3, 3) about 'x', 'y' or 'z' by angle (rad)."""
+    angle = np.asarray(angle, dtype=np.float64)
+    c, s = np.cos(angle), np.sin(angle)
+    one, zero = np.ones_like(c), np.zeros_like(c)
+    i = "xyz".index(axis)
+    rows = {0: [[one, zero, zero], [zero, c, -s], [zero, s, c]],
+            1: [[c, zero, s], [zero, one, zero], [-s, zero, c]],
+            2: [[c, -s, zero], [s, c, zero], [zero, zero, one]]}[i]
+    return np.stack([np.stack(r, -1) for r in rows], -2)
+
+
+def euler_from_matrix(R: np.ndarray, axes: str) -> np.ndarray:
+    """Angles (..., 3) of R = R_a(t0) R_b(t1) R_c(t2) for axes = 'abc', three different axes
+    (intrinsic: a chain of joints a, then b, then c, as in a robot's joint chain). The middle
+    angle is in [-pi/2, pi/2]."""
+    i, j, k = ("xyz".index(a) for a in axes)
+    sign = 1.0 if (i, j, k) in ((0, 1, 2), (1, 2, 0), (2, 0, 1)) else -1.0
+    t1 = np.arcsin(np.clip(sign * R[..., i, k], -1.0, 1.0))
+    t0 = np.arctan2(-sign * R[..., j, k], R[..., k, k])
+    t2 = np.arctan2(-sign * R[..., i, j], R[..., i, i])
+    return np.stack([t0, t1, t2], axis=-1)
+
+
+# --- motion clips
 # A clip is what the robot should do: per frame, the 19 joint angles (this is the feedforward
 # u_ff of Eq. 4) and the pelvis pose (the reference p_ref, q_ref of Eqs. 5-6).
 
@@ -228,35 +329,408 @@ def resample_clip(clip: Clip, dt: float) -> Clip:
     return Clip(clip.name, t, joints, pos, quat)
 
 
+# --- AMASS human motion files
+# AMASS stores each capture as an .npz: per frame, axis-angle rotations of the body joints in
+# the SMPL skeleton (root first), a root translation, all in a Z-up world, and the frame rate.
+# SMPL+H files (*_poses.npz, e.g. the KIT captures the paper used): poses (T, 156) = 52 joints
+# x 3; SMPL-X files (*_stageii.npz): poses (T, 165) = 55 x 3, and root_orient / pose_body.
+
+class MotionFileError(ValueError):
+    """A motion file or folder that cannot be read; the message names it and the problem."""
+
+
+@dataclass
+class HumanMotion:
+    name: str
+    fps: float
+    root_orient: np.ndarray  # (T, 3) axis-angle of the SMPL pelvis, in the Z-up world
+    body_pose: np.ndarray    # (T, 21, 3) axis-angle of SMPL joints 1..21, each in its parent
+    trans: np.ndarray        # (T, 3) m, root translation, Z-up world
+    source: str = ""         # where it came from (file name, synthetic stand-in, ...)
+
+    @property
+    def num_frames(self) -> int:
+        return len(self.trans)
+
+
+def load_amass(path: str | os.PathLike) -> HumanMotion:
+    """Read an AMASS SMPL+H (*_poses.npz) or SMPL-X (*_stageii.npz) file exactly as it is
+    distributed. Only the body joints are used (hands, jaw, eyes are dropped)."""
+    path = Path(path)
+    fail = lambda problem: MotionFileError(f"{path}: {problem}")  # noqa: E731
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            data = {key: npz[key] for key in npz.files}
+    except FileNotFoundError:
+        raise fail("no such file") from None
+    except (OSError, ValueError, EOFError) as error:
+        raise fail(f"not a readable .npz file ({error})") from None
+    if "poses" not in data or "trans" not in data:
+        missing = [k for k in ("poses", "trans") if k not in data]
+        raise fail(f"missing key(s) {missing}; an AMASS file has 'poses', 'trans' and "
+                   f"'mocap_framerate' (SMPL+H) or 'mocap_frame_rate' (SMPL-X)")
+    rate_key = next((k for k in ("mocap_framerate", "mocap_frame_rate") if k in data), None)
+    if rate_key is None:
+        raise fail("missing frame rate: expected key 'mocap_framerate' or 'mocap_frame_rate'")
+    fps = data[rate_key]
+    if fps.size != 1 or not np.issubdtype(fps.dtype, np.number) or not np.isfinite(fps) \
+            or float(fps) <= 0:
+        raise fail(f"frame rate {rate_key} must be a positive number, got {fps!r}")
+    poses, trans = data["poses"], data["trans"]
+    for key, value in (("poses", poses), ("trans", trans)):
+        if not np.issubdtype(value.dtype, np.number):
+            raise fail(f"'{key}' must be numeric, got dtype {value.dtype}")
+    if poses.ndim != 2 or poses.shape[1] < 66 or poses.shape[1] % 3:
+        raise fail(f"'poses' has shape {poses.shape}, expected (T, 156) for SMPL+H or "
+                   f"(T, 165) for SMPL-X")
+    if len(poses) == 0:
+        raise fail("has zero frames")
+    if trans.shape != (len(poses), 3):
+        raise fail(f"'trans' has shape {trans.shape}, expected ({len(poses)}, 3) to match "
+                   f"'poses'")
+    body = poses[:, :66].astype(np.float64)
+    if "root_orient" in data and "pose_body" in data:  # SMPL-X: use the explicit fields
+        body = np.hstack([data["root_orient"], data["pose_body"]]).astype(np.float64)
+        if body.shape != (len(poses), 66):
+            raise fail(f"'root_orient' + 'pose_body' have shape {body.shape}, expected "
+                       f"({len(poses)}, 66)")
+    if not (np.isfinite(body).all() and np.isfinite(trans).all()):
+        raise fail("contains NaN or infinite values in 'poses' or 'trans'")
+    source = str(data["stand_in_note"]) if "stand_in_note" in data else path.name
+    name = path.name.removesuffix(".npz")
+    return HumanMotion(name=name, fps=float(fps), root_orient=body[:, :3],
+                       body_pose=body[:, 3:].reshape(-1, 21, 3),
+                       trans=trans.astype(np.float64), source=source)
+
+
+# --- the SMPL skeleton: 22 body joints, parents and neutral rest offsets (betas = 0)
+# In the SMPL rest pose the body stands in a T-pose, Y up, facing +Z, +X to its left.
+SMPL_JOINTS = ("pelvis", "left_hip", "right_hip", "spine1", "left_knee", "right_knee",
+               "spine2", "left_ankle", "right_ankle", "spine3", "left_foot", "right_foot",
+               "neck", "left_collar", "right_collar", "head", "left_shoulder", "right_shoulder",
+               "left_elbow", "right_elbow", "left_wrist", "right_wrist")
+SMPL_PARENTS = (-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19)
+SMPL_REST_OFFSETS = np.array([  # m, each joint relative to its parent; pelvis: J0
+    (-0.0018, -0.2233, 0.0282), (0.0695, -0.0914, -0.0068), (-0.0677, -0.0905, -0.0043),
+    (-0.0025, 0.1090, -0.0267), (0.0343, -0.3752, -0.0045), (-0.0383, -0.3826, -0.0089),
+    (0.0055, 0.1352, 0.0011), (-0.0136, -0.3980, -0.0437), (0.0158, -0.3984, -0.0423),
+    (0.0015, 0.0529, 0.0254), (0.0264, -0.0558, 0.1193), (-0.0254, -0.0481, 0.1233),
+    (-0.0028, 0.2139, -0.0429), (0.0788, 0.1217, -0.0341), (-0.0818, 0.1188, -0.0386),
+    (0.0052, 0.0650, 0.0513), (0.0910, 0.0305, -0.0089), (-0.0960, 0.0326, -0.0091),
+    (0.2596, -0.0128, -0.0275), (-0.2537, -0.0133, -0.0214), (0.2492, 0.0090, -0.0012),
+    (-0.2553, 0.0078, -0.0056)])
+
+
+def smpl_forward_kinematics(motion: HumanMotion) -> tuple[np.ndarray, np.ndarray]:
+    """World positions (T, 22, 3) and world rotations (T, 22, 3, 3) of the SMPL body joints.
+    G_j = G_parent R_j and p_j = p_parent + G_parent offset_j; the pelvis is at trans + J0
+    (J0 is not rotated by the root orientation, as in SMPL)."""
+    local = axis_angle_to_matrix(np.concatenate([motion.root_orient[:, None],
+                                                 motion.body_pose], axis=1))
+    T = motion.num_frames
+    G = np.empty((T, 22, 3, 3))
+    p = np.empty((T, 22, 3))
+    G[:, 0], p[:, 0] = local[:, 0], motion.trans + SMPL_REST_OFFSETS[0]
+    for j in range(1, 22):
+        parent = SMPL_PARENTS[j]
+        G[:, j] = G[:, parent] @ local[:, j]
+        p[:, j] = p[:, parent] + G[:, parent] @ SMPL_REST_OFFSETS[j]
+    return p, G
+
+
+# --- retargeting a human motion to H1: direct joint-angle mapping
+# SMPL's body frame (x left, y up, z forward) and H1's (x forward, y left, z up) differ by a
+# fixed rotation C: v_H1 = C v_SMPL. A SMPL rotation R, expressed in H1's axes, is C R C^T,
+# and a SMPL joint's world frame G seen as an H1-convention frame is G C^T.
+SMPL_TO_H1 = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+SHOULDER_ROLL_OFFSET = np.radians(25.0)  # H1's shoulder-pitch frames are rolled +-25 deg
+
+
+def _in_h1_axes(R: np.ndarray) -> np.ndarray:
+    return SMPL_TO_H1 @ R @ SMPL_TO_H1.T
+
+
+def retarget_angles(motion: HumanMotion) -> tuple[np.ndarray, np.ndarray]:
+    """The 19 H1 joint angles (T, 19), before clamping, and the pelvis world rotation
+    (T, 3, 3) of a human motion, by direct joint-angle mapping:
+    - hips: the SMPL hip rotation decomposed in H1's yaw (z) -> roll (x) -> pitch (y) order;
+    - knees and ankles: the flexion angle that bends the shank (foot) in H1's pitch plane;
+    - torso: the yaw (about z) of the spine chain (H1 cannot bend or tilt its waist);
+    - shoulders: the upper arm's orientation relative to H1's torso (which has only the
+      spine's yaw; taking the world orientation keeps the arm pointing where the human's
+      does), turned from SMPL's T-pose to H1's arms-down zero by +-90 deg about the forward
+      axis, less the 25 deg built-in roll, decomposed in H1's pitch (y) -> roll (x) -> yaw (z)
+      order;
+    - elbows: the angle that points H1's forearm (along +x at zero: a bent elbow) along the
+      human's forearm in H1's elbow plane; wrists, hands and head are dropped."""
+    _, G = smpl_forward_kinematics(motion)
+    local = axis_angle_to_matrix(motion.body_pose)        # (T, 21, 3, 3), joint j at j - 1
+    J = {name: i for i, name in enumerate(SMPL_JOINTS)}
+    loc = lambda name: _in_h1_axes(local[:, J[name] - 1])  # noqa: E731
+    pelvis = G[:, 0] @ SMPL_TO_H1.T                        # pelvis world rotation, H1 axes
+    q = np.zeros((motion.num_frames, NUM_JOINTS))
+    col = {name: i for i, name in enumerate(JOINT_NAMES)}
+    down, forward = np.array([0.0, 0.0, -1.0]), np.array([1.0, 0.0, 0.0])
+
+    for side in ("left", "right"):
+        yaw, roll, pitch = np.moveaxis(euler_from_matrix(loc(f"{side}_hip"), "zxy"), -1, 0)
+        q[:, col[f"{side}_hip_yaw"]], q[:, col[f"{side}_hip_roll"]] = yaw, roll
+        q[:, col[f"{side}_hip_pitch"]] = pitch
+        d = loc(f"{side}_knee") @ down                     # shank direction in the thigh frame
+        q[:, col[f"{side}_knee"]] = np.arctan2(-d[:, 0], -d[:, 2])
+        f = loc(f"{side}_ankle") @ forward                 # foot direction in the shank frame
+        q[:, col[f"{side}_ankle"]] = np.arctan2(-f[:, 2], f[:, 0])
+
+    spine = loc("spine1") @ loc("spine2") @ loc("spine3")
+    q[:, col["torso"]] = euler_from_matrix(spine, "zyx")[:, 0]
+    torso = pelvis @ rot("z", q[:, col["torso"]])          # H1 torso world rotation
+
+    for side, sign in (("left", 1.0), ("right", -1.0)):
+        t_pose = rot("x", sign * np.pi / 2)                # H1 zero arm (down) -> T-pose arm
+        upper = np.swapaxes(torso, -1, -2) @ G[:, J[f"{side}_shoulder"]] @ SMPL_TO_H1.T @ t_pose
+        pitch, roll, yaw = np.moveaxis(euler_from_matrix(
+            rot("x", -sign * SHOULDER_ROLL_OFFSET) @ upper, "yxz"), -1, 0)
+        q[:, col[f"{side}_shoulder_pitch"]] = pitch
+        q[:, col[f"{side}_shoulder_roll"]] = roll + sign * SHOULDER_ROLL_OFFSET
+        q[:, col[f"{side}_shoulder_yaw"]] = yaw
+        elbow = t_pose.T @ loc(f"{side}_elbow") @ t_pose    # in the zero-arm frame
+        d = elbow @ down                                   # forearm in the upper-arm frame
+        q[:, col[f"{side}_elbow"]] = np.arctan2(-d[:, 2], d[:, 0])
+    return q, pelvis
+
+
+def clamp_to_joint_limits(joints: np.ndarray, model: mujoco.MjModel | None = None) -> np.ndarray:
+    model = model or load_model()
+    return np.clip(joints, model.jnt_range[1:, 0], model.jnt_range[1:, 1])
+
+
+# H1 keypoints (sites in h1/h1.xml) and the SMPL joints they are compared with.
+KEYPOINTS = {"left_knee": "left_knee", "right_knee": "right_knee", "left_ankle": "left_ankle",
+             "right_ankle": "right_ankle", "left_elbow": "left_elbow",
+             "right_elbow": "right_elbow", "left_hand": "left_wrist", "right_hand": "right_wrist"}
+SOLE_GEOMS = tuple(f"{side}_{part}" for side in ("left", "right")
+                   for part in ("heel", "sole", "toe"))
+
+
+def h1_kinematics(joints: np.ndarray, pelvis_pos: np.ndarray, pelvis_quat: np.ndarray,
+                  model: mujoco.MjModel | None = None):
+    """H1's forward kinematics in MuJoCo, frame by frame: the keypoint sites (T, 8, 3) and the
+    lowest point of each foot's soles (T, 2), world frame."""
+    model = model or load_model()
+    data = mujoco.MjData(model)
+    sites = [model.site(name).id for name in KEYPOINTS]
+    geoms = np.array([model.geom(name).id for name in SOLE_GEOMS]).reshape(2, 3)
+    keypoints, lowest = np.empty((len(joints), len(sites), 3)), np.empty((len(joints), 2))
+    for t in range(len(joints)):
+        data.qpos[:3], data.qpos[3:7], data.qpos[7:] = pelvis_pos[t], pelvis_quat[t], joints[t]
+        mujoco.mj_kinematics(model, data)
+        keypoints[t] = data.site_xpos[sites]
+        for foot in range(2):  # capsule: centre +- half-length along its axis, minus radius
+            g = geoms[foot]
+            axis_z = data.geom_xmat[g, 8] * model.geom_size[g, 1]   # z of the capsule axis
+            lowest[t, foot] = np.min(data.geom_xpos[g, 2] - np.abs(axis_z) - model.geom_size[g, 0])
+    return keypoints, lowest
+
+
+@dataclass
+class RetargetReport:
+    keypoint_error: dict    # mean distance (m) per keypoint, human scaled to H1 vs H1
+    mean_keypoint_error: float
+    scale: float            # H1 leg length / human leg length
+    clamped_fraction: float  # share of joint values that hit a joint limit
+    foot_slide: float       # m, horizontal travel of the lower (stance) foot's ankle, summed
+
+
+def retarget(motion: HumanMotion, model: mujoco.MjModel | None = None,
+             dt: float | None = 0.02) -> tuple[Clip, RetargetReport]:
+    """A human motion as an H1 clip: the joint angles by direct mapping, clamped to H1's joint
+    limits; the pelvis orientation the human's; the pelvis position the human's, scaled to
+    H1's leg length, with its height chosen frame by frame so that the lower foot's soles rest
+    on the floor (by H1's own kinematics). Resampled to dt (None: keep the file's rate).
+    Also measures the retargeting's quality (RetargetReport)."""
+    model = model or load_model()
+    human_pos, _ = smpl_forward_kinematics(motion)
+    raw, pelvis_rot = retarget_angles(motion)
+    joints = clamp_to_joint_limits(raw, model)
+    quat = quat_from_matrix(pelvis_rot)
+
+    # Scale: H1's hip-to-ankle length over the human's (thigh + shank).
+    J = {name: i for i, name in enumerate(SMPL_JOINTS)}
+    human_leg = np.linalg.norm(SMPL_REST_OFFSETS[J["left_knee"]]) + \
+        np.linalg.norm(SMPL_REST_OFFSETS[J["left_ankle"]])
+    h1_leg = 0.8
+    scale = h1_leg / human_leg
+    pos = human_pos[:, 0] * scale
+    pos[:, :2] -= pos[0, :2]          # start at the origin
+    pos[:, 2] = 0.0
+    _, lowest = h1_kinematics(joints, pos, quat, model)
+    pos[:, 2] = -lowest.min(axis=1)   # the lower foot on the floor
+
+    clip = Clip(motion.name, np.arange(motion.num_frames) / motion.fps, joints, pos, quat)
+    keypoints, lowest = h1_kinematics(joints, pos, quat, model)
+    human_kp = human_pos[:, [J[n] for n in KEYPOINTS.values()]]
+    # compare relative to the pelvis, the human scaled to H1's size
+    h1_rel = keypoints - pos[:, None]
+    human_rel = (human_kp - human_pos[:, :1]) * scale
+    dist = np.linalg.norm(h1_rel - human_rel, axis=-1)
+    # stance foot slide: horizontal motion of the lower foot's lowest sole point
+    soles_xy = keypoints[:, [KEYPOINTS_INDEX["left_ankle"], KEYPOINTS_INDEX["right_ankle"]], :2]
+    stance = np.argmin(lowest, axis=1)
+    step = np.linalg.norm(np.diff(soles_xy, axis=0), axis=-1)    # (T-1, 2)
+    slide = step[np.arange(len(step)), stance[1:]] if len(step) else np.zeros(1)
+    report = RetargetReport(
+        keypoint_error=dict(zip(KEYPOINTS, dist.mean(axis=0).round(4).tolist())),
+        mean_keypoint_error=float(dist.mean()), scale=float(scale),
+        clamped_fraction=float(np.mean(np.abs(joints - raw) > 1e-9)),
+        foot_slide=float(slide.sum()))
+    if dt is not None:
+        clip = resample_clip(clip, dt)
+    return clip, report
+
+
+KEYPOINTS_INDEX = {name: i for i, name in enumerate(KEYPOINTS)}
+
+
+# --- Eq. (1): the paper's conversion from the Z-up motion-capture world to Unity's Y-up world
+# p_Unity = R_c p_MoCap, theta_Unity = theta_MoCap * 180 / pi, and a map Q of the quaternion.
+# R_c has determinant -1 (it changes handedness), and the paper's Q, (x, y, z, w) ->
+# (q_y, -q_z, q_x, q_w), is not consistent with it for any rotation with an x component: the
+# consistent map, R_c R(q) v = R(Q(q)) R_c v for every v, is (q_y, -q_z, -q_x, q_w). Our
+# environment stays in MuJoCo's Z-up radians; this is for exporting to (and understanding)
+# the Unity system.
+R_C = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
+
+
+def quat_map_paper(q_xyzw: np.ndarray) -> np.ndarray:
+    """Eq. (1) as printed: (x, y, z, w) -> (q_y, -q_z, q_x, q_w). Wrong about x."""
+    x, y, z, w = np.moveaxis(np.asarray(q_xyzw, dtype=np.float64), -1, 0)
+    return np.stack([y, -z, x, w], axis=-1)
+
+
+def quat_map_consistent(q_xyzw: np.ndarray) -> np.ndarray:
+    """The map that agrees with R_c: (x, y, z, w) -> (q_y, -q_z, -q_x, q_w)."""
+    x, y, z, w = np.moveaxis(np.asarray(q_xyzw, dtype=np.float64), -1, 0)
+    return np.stack([y, -z, -x, w], axis=-1)
+
+
+def clip_to_unity(clip: Clip, quaternion_map: str = "consistent") -> dict[str, np.ndarray]:
+    """Eq. (1): a clip in Unity's convention: pelvis positions R_c p (m), pelvis quaternions
+    (x, y, z, w) by the chosen map ('consistent' by default, or 'paper' as printed), and joint
+    angles in degrees."""
+    maps = {"consistent": quat_map_consistent, "paper": quat_map_paper}
+    if quaternion_map not in maps:
+        raise ValueError(f"quaternion_map must be one of {sorted(maps)}, got {quaternion_map!r}")
+    q_xyzw = clip.pelvis_quat[:, [1, 2, 3, 0]]
+    return {"time": clip.time, "pelvis_pos": clip.pelvis_pos @ R_C.T,
+            "pelvis_quat_xyzw": maps[quaternion_map](q_xyzw),
+            "joints_deg": np.degrees(clip.joints)}
+
+
+# --- already-retargeted H1 clips: the Human2Humanoid (H2O) / Unity RL Playground layout
+# A folder with dof.csv (19 angles per row, rad), root_rot.csv (x y z w),
+# root_trans_offset.csv (m, Z-up), each with a header row, and fps.txt (default 30).
+
+def load_h2o_folder(path: str | os.PathLike, default_fps: float = 30.0) -> Clip:
+    path = Path(path)
+    if not path.is_dir():
+        raise MotionFileError(f"{path}: not a folder (an H2O clip is a folder with dof.csv, "
+                              f"root_rot.csv, root_trans_offset.csv)")
+    arrays = {}
+    for name, columns in (("dof.csv", NUM_JOINTS), ("root_rot.csv", 4),
+                          ("root_trans_offset.csv", 3)):
+        file = path / name
+        if not file.is_file():
+            raise MotionFileError(f"{file}: missing (an H2O clip folder needs dof.csv, "
+                                  f"root_rot.csv and root_trans_offset.csv)")
+        try:
+            values = np.loadtxt(file, delimiter=",", skiprows=1, ndmin=2)  # skip the header
+        except ValueError as error:
+            raise MotionFileError(f"{file}: not a table of numbers ({error})") from None
+        if values.size == 0:
+            raise MotionFileError(f"{file}: has no data rows after the header")
+        if values.shape[1] != columns:
+            raise MotionFileError(f"{file}: has {values.shape[1]} columns, expected {columns}")
+        if not np.isfinite(values).all():
+            raise MotionFileError(f"{file}: contains NaN or infinite values")
+        arrays[name] = values
+    lengths = {name: len(v) for name, v in arrays.items()}
+    if len(set(lengths.values())) != 1:
+        raise MotionFileError(f"{path}: the files have different numbers of frames {lengths}")
+    fps = default_fps
+    if (path / "fps.txt").is_file():
+        text = (path / "fps.txt").read_text().strip()
+        try:
+            fps = float(text)
+        except ValueError:
+            raise MotionFileError(f"{path / 'fps.txt'}: expected a number, got {text!r}") from None
+        if not np.isfinite(fps) or fps <= 0:
+            raise MotionFileError(f"{path / 'fps.txt'}: frame rate must be positive, got {fps}")
+    T = lengths["dof.csv"]
+    try:
+        return Clip(path.name, np.arange(T) / fps, arrays["dof.csv"],
+                    arrays["root_trans_offset.csv"], arrays["root_rot.csv"][:, [3, 0, 1, 2]])
+    except ValueError as error:
+        raise MotionFileError(f"{path}: {error}") from None
+
+
+# --- the project's clip files (.clip.npz): a Clip as arrays, written atomically
+
+def save_clip(clip: Clip, path: str | os.PathLike, source: str = "") -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp.npz")
+    os.close(fd)
+    try:
+        np.savez_compressed(tmp, name=np.array(clip.name), time=clip.time, joints=clip.joints,
+                            pelvis_pos=clip.pelvis_pos, pelvis_quat=clip.pelvis_quat,
+                            joint_names=np.array(JOINT_NAMES), source=np.array(source))
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def load_clip_file(path: str | os.PathLike) -> Clip:
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            data = {key: npz[key] for key in npz.files}
+    except (OSError, ValueError, EOFError) as error:
+        raise MotionFileError(f"{path}: not a readable clip file ({error})") from None
+    missing = [k for k in ("time", "joints", "pelvis_pos", "pelvis_quat") if k not in data]
+    if missing:
+        raise MotionFileError(f"{path}: missing key(s) {missing} of a clip file")
+    if "joint_names" in data and tuple(data["joint_names"]) != JOINT_NAMES:
+        raise MotionFileError(f"{path}: joints are not in H1's order {JOINT_NAMES}")
+    try:
+        return Clip(str(data.get("name", path.name)), data["time"], data["joints"],
+                    data["pelvis_pos"], data["pelvis_quat"])
+    except ValueError as error:
+        raise MotionFileError(f"{path}: {error}") from None
+
+
+def load_motion(path: str | os.PathLike, model: mujoco.MjModel | None = None,
+                dt: float | None = None) -> tuple[Clip, RetargetReport | None]:
+    """Any motion the project reads, as an H1 clip: an AMASS file (retargeted), an H2O clip
+    folder, or a .clip.npz. Returns the clip and, for AMASS files, the retargeting report."""
+    path = Path(path)
+    if path.is_dir():
+        clip, report = load_h2o_folder(path), None
+    elif path.name.endswith(".clip.npz"):
+        clip, report = load_clip_file(path), None
+    elif path.suffix == ".npz":
+        clip, report = retarget(load_amass(path), model, dt=None)
+    elif not path.exists():
+        raise MotionFileError(f"{path}: no such file or folder")
+    else:
+        raise MotionFileError(f"{path}: unknown motion format; expected an AMASS .npz, an H2O "
+                              f"clip folder or a .clip.npz")
+    return (resample_clip(clip, dt) if dt else clip), report
+
+
 # =============================================================================================
 # 3. Observation, Eq. (2), and action, Eqs. (3)-(4)
 # =============================================================================================
-
-def _rotation_entries(q: np.ndarray) -> np.ndarray:
-    """The 9 entries of R(q), row by row, for quaternions (n,4), (w, x, y, z), written as
-    homogeneous quadratics (w^2 + x^2 + y^2 + z^2 = 1 replaces each '1')."""
-    w, x, y, z = q.T
-    return np.stack([w * w + x * x - y * y - z * z, 2 * (x * y - w * z), 2 * (x * z + w * y),
-                     2 * (x * y + w * z), w * w - x * x + y * y - z * z, 2 * (y * z - w * x),
-                     2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z],
-                    axis=-1)
-
-
-# Every entry of R(q) is a quadratic form in q, R_ij = q^T M_ij q, so for a batch
-# R = (q q^T) M with one constant (16, 9) matrix M: one matrix product instead of ~30 small
-# numpy operations (6x faster for 24 copies; this runs every control step). M is read off
-# _rotation_entries by polarisation: q^T M q for basis vectors e_a and e_a + e_b.
-_E = np.eye(4)
-_QUAT_TO_MATRIX = np.array([[
-    _rotation_entries(_E[[a]])[0] if a == b else
-    (_rotation_entries(_E[[a]] + _E[[b]])[0] - _rotation_entries(_E[[a]])[0]
-     - _rotation_entries(_E[[b]])[0]) / 2 for b in range(4)] for a in range(4)]).reshape(16, 9)
-
-
-def quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    """Rotation matrices (n,3,3) of unit quaternions (n,4), (w, x, y, z)."""
-    return ((q[:, :, None] * q[:, None, :]).reshape(-1, 16) @ _QUAT_TO_MATRIX).reshape(-1, 3, 3)
-
 
 def roll_pitch(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Roll (about x) and pitch (about y) of the z-y-x (yaw-pitch-roll) Euler decomposition

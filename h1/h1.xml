@@ -97,6 +97,7 @@
                 <inertial pos="0.06722 0.00015 -0.04497" mass="0.446" diaginertia="0.00220848 0.00218961 0.000214202"
                           quat="0.489101 0.503197 0.565782 0.432972"/>
                 <joint name="left_ankle" axis="0 1 0" range="-0.87 0.52"/>
+                <site name="left_ankle" pos="0 0 0"/>
                 <geom class="visual" type="box" pos="0.0525 0 -0.037" size="0.1015 0.042 0.033"/>
                 <geom name="left_heel" class="sole" fromto="-0.035 0 -0.056 0.02 0 -0.045"/>
                 <geom name="left_sole" class="sole" fromto="0.02 0 -0.045 0.115 0 -0.056"/>
@@ -134,6 +135,7 @@
                 <inertial pos="0.06722 -0.00015 -0.04497" mass="0.446" diaginertia="0.00220848 0.00218961 0.000214202"
                           quat="0.432972 0.565782 0.503197 0.489101"/>
                 <joint name="right_ankle" axis="0 1 0" range="-0.87 0.52"/>
+                <site name="right_ankle" pos="0 0 0"/>
                 <geom class="visual" type="box" pos="0.0525 0 -0.037" size="0.1015 0.042 0.033"/>
                 <geom name="right_heel" class="sole" fromto="-0.035 0 -0.056 0.02 0 -0.045"/>
                 <geom name="right_sole" class="sole" fromto="0.02 0 -0.045 0.115 0 -0.056"/>
