@@ -504,6 +504,27 @@ def clamp_to_joint_limits(joints: np.ndarray, model: mujoco.MjModel | None = Non
     return np.clip(joints, model.jnt_range[1:, 0], model.jnt_range[1:, 1])
 
 
+def shift_yaw_to_torso(joints: np.ndarray, pelvis_rot: np.ndarray,
+                       model: mujoco.MjModel | None = None):
+    """H1's hips turn only +-0.43 rad (25 deg) about their yaw axes, a person's about twice
+    that: when a person turns the pelvis over planted feet (golf, tennis), the mapped hip yaw
+    angles leave H1's range and clamping them would swing H1's feet round. Instead, turn H1's
+    pelvis back about its own z axis by the excess e, add e to both hip yaws (the legs keep
+    their pose) and to the torso yaw (the chest keeps its orientation): the turn moves from
+    the hips into H1's waist, which has +-2.35 rad."""
+    model = model or load_model()
+    col = {name: i for i, name in enumerate(JOINT_NAMES)}
+    lo, hi = model.jnt_range[1 + col["left_hip_yaw"]]
+    yaws = joints[:, [col["left_hip_yaw"], col["right_hip_yaw"]]]
+    need_up, room_down = lo - yaws.min(axis=1), hi - yaws.max(axis=1)   # e must be in between
+    e = np.where(need_up > 0, need_up, np.where(room_down < 0, room_down, 0.0))
+    e = np.where(need_up > room_down, (need_up + room_down) / 2, e)     # cannot fit both
+    joints = joints.copy()
+    for name in ("left_hip_yaw", "right_hip_yaw", "torso"):
+        joints[:, col[name]] += e
+    return joints, pelvis_rot @ rot("z", -e)
+
+
 # H1 keypoints (sites in h1/h1.xml) and the SMPL joints they are compared with.
 KEYPOINTS = {"left_knee": "left_knee", "right_knee": "right_knee", "left_ankle": "left_ankle",
              "right_ankle": "right_ankle", "left_elbow": "left_elbow",
@@ -513,23 +534,27 @@ SOLE_GEOMS = tuple(f"{side}_{part}" for side in ("left", "right")
 
 
 def h1_kinematics(joints: np.ndarray, pelvis_pos: np.ndarray, pelvis_quat: np.ndarray,
-                  model: mujoco.MjModel | None = None):
-    """H1's forward kinematics in MuJoCo, frame by frame: the keypoint sites (T, 8, 3) and the
-    lowest point of each foot's soles (T, 2), world frame."""
+                  model: mujoco.MjModel | None = None, with_hips: bool = False):
+    """H1's forward kinematics in MuJoCo, frame by frame: the keypoint sites (T, 8, 3), the
+    lowest point of each foot's soles (T, 2) and, with_hips, the middle of the two hip-pitch
+    joints (T, 3); world frame."""
     model = model or load_model()
     data = mujoco.MjData(model)
     sites = [model.site(name).id for name in KEYPOINTS]
     geoms = np.array([model.geom(name).id for name in SOLE_GEOMS]).reshape(2, 3)
-    keypoints, lowest = np.empty((len(joints), len(sites), 3)), np.empty((len(joints), 2))
-    for t in range(len(joints)):
+    hip_bodies = [model.body(f"{side}_hip_pitch_link").id for side in ("left", "right")]
+    T = len(joints)
+    keypoints, lowest, hips = np.empty((T, len(sites), 3)), np.empty((T, 2)), np.empty((T, 3))
+    for t in range(T):
         data.qpos[:3], data.qpos[3:7], data.qpos[7:] = pelvis_pos[t], pelvis_quat[t], joints[t]
         mujoco.mj_kinematics(model, data)
         keypoints[t] = data.site_xpos[sites]
+        hips[t] = data.xpos[hip_bodies].mean(axis=0)
         for foot in range(2):  # capsule: centre +- half-length along its axis, minus radius
             g = geoms[foot]
             axis_z = data.geom_xmat[g, 8] * model.geom_size[g, 1]   # z of the capsule axis
             lowest[t, foot] = np.min(data.geom_xpos[g, 2] - np.abs(axis_z) - model.geom_size[g, 0])
-    return keypoints, lowest
+    return (keypoints, lowest, hips) if with_hips else (keypoints, lowest)
 
 
 @dataclass
@@ -551,6 +576,7 @@ def retarget(motion: HumanMotion, model: mujoco.MjModel | None = None,
     model = model or load_model()
     human_pos, _ = smpl_forward_kinematics(motion)
     raw, pelvis_rot = retarget_angles(motion)
+    raw, pelvis_rot = shift_yaw_to_torso(raw, pelvis_rot, model)
     joints = clamp_to_joint_limits(raw, model)
     quat = quat_from_matrix(pelvis_rot)
 
@@ -567,12 +593,13 @@ def retarget(motion: HumanMotion, model: mujoco.MjModel | None = None,
     pos[:, 2] = -lowest.min(axis=1)   # the lower foot on the floor
 
     clip = Clip(motion.name, np.arange(motion.num_frames) / motion.fps, joints, pos, quat)
-    keypoints, lowest = h1_kinematics(joints, pos, quat, model)
+    keypoints, lowest, hips = h1_kinematics(joints, pos, quat, model, with_hips=True)
     human_kp = human_pos[:, [J[n] for n in KEYPOINTS.values()]]
-    # compare relative to the pelvis, the human scaled to H1's size
-    h1_rel = keypoints - pos[:, None]
-    human_rel = (human_kp - human_pos[:, :1]) * scale
-    dist = np.linalg.norm(h1_rel - human_rel, axis=-1)
+    # Compare relative to the middle of the two hip joints (the pelvis bodies' own origins
+    # sit at different heights in SMPL and H1), the human scaled to H1's size.
+    human_hips = human_pos[:, [J["left_hip"], J["right_hip"]]].mean(axis=1)
+    dist = np.linalg.norm((keypoints - hips[:, None]) - (human_kp - human_hips[:, None]) * scale,
+                          axis=-1)
     # stance foot slide: horizontal motion of the lower foot's lowest sole point
     soles_xy = keypoints[:, [KEYPOINTS_INDEX["left_ankle"], KEYPOINTS_INDEX["right_ankle"]], :2]
     stance = np.argmin(lowest, axis=1)
@@ -726,6 +753,40 @@ def load_motion(path: str | os.PathLike, model: mujoco.MjModel | None = None,
         raise MotionFileError(f"{path}: unknown motion format; expected an AMASS .npz, an H2O "
                               f"clip folder or a .clip.npz")
     return (resample_clip(clip, dt) if dt else clip), report
+
+
+# --- the paper's seven motions, found by name in a folder of clips
+CLIPS_DIR = HERE / "clips"
+MOTIONS = {  # short name -> file or folder name prefix (the KIT / reference names)
+    "golf": "golf_drive", "tennis": "tennis_forehand_left", "guitar": "guitar_right",
+    "violin": "violin_left", "wave_both": "wave_both", "wave_left": "wave_left",
+    "wave_right": "wave_right",
+}
+
+
+def parse_motions(text: str) -> list[str]:
+    """'all' or a comma-separated subset of MOTIONS, in the order given."""
+    names = list(MOTIONS) if text.strip() == "all" else [n.strip() for n in text.split(",")]
+    unknown = [n for n in names if n not in MOTIONS]
+    if unknown or not names:
+        raise ValueError(f"unknown motion(s) {unknown}: expected 'all' or a comma-separated "
+                         f"list of {', '.join(MOTIONS)}")
+    return list(dict.fromkeys(names))
+
+
+def find_motion(name: str, folder: str | os.PathLike = CLIPS_DIR) -> Path:
+    """The clip for motion `name` in folder: the first file or folder (sorted) whose name
+    starts with the motion's prefix (an AMASS .npz, an H2O folder or a .clip.npz)."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise MotionFileError(f"{folder}: not a folder of clips")
+    prefix = MOTIONS[name]
+    found = sorted(p for p in folder.iterdir() if p.name.startswith(prefix)
+                   and (p.is_dir() or p.suffix == ".npz"))
+    if not found:
+        raise MotionFileError(f"{folder}: no clip for motion '{name}' (expected an AMASS .npz, "
+                              f"an H2O folder or a .clip.npz whose name starts with '{prefix}')")
+    return found[0]
 
 
 # =============================================================================================
@@ -1103,6 +1164,80 @@ def _seconds(fn, *args) -> float:
     start = time.perf_counter()
     fn(*args)
     return time.perf_counter() - start
+
+
+def render_clip(clip: Clip, path: str | os.PathLike | None = None, fps: float = 25.0,
+                width: int = 320, height: int = 240, seconds: float | None = None,
+                azimuth: float = 150.0) -> list[np.ndarray]:
+    """Play a clip kinematically on H1 (no physics: each frame is posed from the clip) and
+    return the rendered frames; with a path ending .gif, also write them as an animated GIF.
+    Headless rendering needs MUJOCO_GL=egl (or osmesa)."""
+    model = load_model()
+    data = mujoco.MjData(model)
+    duration = clip.duration if seconds is None else min(seconds, clip.duration)
+    times = np.arange(0.0, duration + 1e-9, 1.0 / fps)
+    joints, pos, quat = sample_clip(clip, times)
+    camera = mujoco.MjvCamera()
+    camera.distance, camera.azimuth, camera.elevation = 3.2, azimuth, -12.0
+    frames = []
+    with mujoco.Renderer(model, height, width) as renderer:
+        for k in range(len(times)):
+            data.qpos[:3], data.qpos[3:7], data.qpos[7:] = pos[k], quat[k], joints[k]
+            mujoco.mj_kinematics(model, data)
+            camera.lookat[:] = [pos[k, 0], pos[k, 1], 0.85]
+            renderer.update_scene(data, camera)
+            frames.append(renderer.render().copy())
+    if path is not None:
+        write_gif(frames, path, fps)
+    return frames
+
+
+def write_gif(frames: list[np.ndarray], path: str | os.PathLike, fps: float) -> None:
+    import imageio.v3 as iio
+    path = Path(path)
+    if path.suffix.lower() != ".gif":
+        raise ValueError(f"{path}: videos are written as GIF; give a path ending in .gif")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp.gif")
+    iio.imwrite(tmp, np.stack(frames), duration=1000.0 / fps, loop=0)
+    os.replace(tmp, path)
+
+
+def contact_sheet(frames: list[np.ndarray], count: int = 6, columns: int = 3) -> np.ndarray:
+    """`count` evenly spaced frames in a grid of `columns`, as one image."""
+    picks = np.linspace(0, len(frames) - 1, count).round().astype(int)
+    tiles = [frames[i] for i in picks] + [np.zeros_like(frames[0])] * (-count % columns)
+    rows = [np.concatenate(tiles[r:r + columns], axis=1) for r in range(0, len(tiles), columns)]
+    return np.concatenate(rows, axis=0)
+
+
+def plot_joints(clip: Clip, path: str | os.PathLike) -> None:
+    """The 19 joint trajectories of a clip (degrees), one panel per body part, with H1's
+    joint limits dashed."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    model = load_model()
+    groups = {"left leg": range(0, 5), "right leg": range(5, 10), "torso": range(10, 11),
+              "left arm": range(11, 15), "right arm": range(15, 19)}
+    fig, axes = plt.subplots(len(groups), 1, figsize=(9, 11), sharex=True)
+    for ax, (title, idx) in zip(axes, groups.items()):
+        for i in idx:
+            line, = ax.plot(clip.time, np.degrees(clip.joints[:, i]), label=JOINT_NAMES[i])
+            for limit in model.jnt_range[i + 1]:
+                ax.axhline(np.degrees(limit), color=line.get_color(), ls=":", lw=0.8)
+        ax.set_title(title, fontsize=9)
+        ax.set_ylabel("deg")
+        ax.legend(fontsize=7, loc="upper right", ncol=2)
+    axes[-1].set_xlabel("time (s)")
+    fig.suptitle(f"{clip.name}: H1 joint angles (dotted: joint limits)")
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp" + path.suffix)
+    fig.savefig(tmp, dpi=80)
+    plt.close(fig)
+    os.replace(tmp, path)
 
 
 def write_json_atomic(path: str | os.PathLike, obj) -> None:
