@@ -30,6 +30,7 @@ import os
 import sys
 import tempfile
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -670,7 +671,9 @@ def load_h2o_folder(path: str | os.PathLike, default_fps: float = 30.0) -> Clip:
             raise MotionFileError(f"{file}: missing (an H2O clip folder needs dof.csv, "
                                   f"root_rot.csv and root_trans_offset.csv)")
         try:
-            values = np.loadtxt(file, delimiter=",", skiprows=1, ndmin=2)  # skip the header
+            with warnings.catch_warnings():   # an empty file is reported below, not warned
+                warnings.simplefilter("ignore", UserWarning)
+                values = np.loadtxt(file, delimiter=",", skiprows=1, ndmin=2)  # skip header
         except ValueError as error:
             raise MotionFileError(f"{file}: not a table of numbers ({error})") from None
         if values.size == 0:
@@ -1178,7 +1181,7 @@ def render_clip(clip: Clip, path: str | os.PathLike | None = None, fps: float = 
     times = np.arange(0.0, duration + 1e-9, 1.0 / fps)
     joints, pos, quat = sample_clip(clip, times)
     camera = mujoco.MjvCamera()
-    camera.distance, camera.azimuth, camera.elevation = 3.2, azimuth, -12.0
+    camera.distance, camera.azimuth, camera.elevation = 2.8, azimuth, -10.0
     frames = []
     with mujoco.Renderer(model, height, width) as renderer:
         for k in range(len(times)):
@@ -1259,6 +1262,71 @@ def write_json_atomic(path: str | os.PathLike, obj) -> None:
 # 8. Command line
 # =============================================================================================
 
+def _motion_command(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    model = load_model()
+    if args.command == "clips":
+        try:
+            names = parse_motions(args.motions)
+        except ValueError as error:
+            parser.error(str(error))
+        report = {}
+        print(f"{'motion':11s} {'clip':34s} {'frames':>6s} {'s':>5s} {'keypoint err (m)':>16s} "
+              f"{'clamped':>8s} {'foot slide (m)':>14s}")
+        for name in names:
+            path = find_motion(name, args.clips)
+            clip, rep = load_motion(path, model)
+            row = {"path": str(path), "frames": len(clip.time), "seconds": clip.duration}
+            if rep is not None:
+                row.update(dataclasses.asdict(rep))
+            report[name] = row
+            err = f"{rep.mean_keypoint_error:16.3f}" if rep else f"{'(H1 clip)':>16s}"
+            extra = f"{rep.clamped_fraction:8.1%} {rep.foot_slide:14.3f}" if rep else ""
+            print(f"{name:11s} {path.name:34s} {len(clip.time):6d} {clip.duration:5.1f} {err} "
+                  f"{extra}")
+        print("keypoint err: mean distance between H1's and the (scaled) human's knees, ankles, "
+              "elbows and hands, relative to the middle of the hips")
+        if args.json:
+            write_json_atomic(args.json, report)
+        return 0
+    if args.command == "show":
+        path = find_motion(args.motion, args.clips) if args.motion in MOTIONS else Path(args.motion)
+        clip, rep = load_motion(path, model)
+        print(f"{path}: {len(clip.time)} frames, {clip.duration:.2f} s")
+        if not (args.video or args.frames or args.plot):
+            parser.error("nothing to do: give --video PATH.gif, --frames PATH.png or --plot PATH.png")
+        for option in ("video", "frames", "plot"):
+            target = getattr(args, option)
+            wanted = ".gif" if option == "video" else ".png"
+            if target and not target.lower().endswith(wanted):
+                parser.error(f"--{option} must end in {wanted}, got {target}")
+        if args.plot:
+            plot_joints(clip, args.plot)
+            print(f"wrote {args.plot}")
+        if args.video or args.frames:
+            start = time.perf_counter()
+            frames = render_clip(clip, args.video, args.fps, args.width, args.height,
+                                 args.seconds, args.azimuth)
+            print(f"rendered {len(frames)} frames in {time.perf_counter() - start:.1f} s")
+            if args.video:
+                print(f"wrote {args.video}")
+            if args.frames:
+                import imageio.v3 as iio
+                iio.imwrite(args.frames, contact_sheet(frames, 8, 4))
+                print(f"wrote {args.frames}")
+        return 0
+    # convert
+    if not args.output.endswith(".clip.npz"):
+        parser.error(f"the output must end in .clip.npz, got {args.output}")
+    clip, rep = load_motion(args.input, model)
+    save_clip(clip, args.output, source=str(args.input))
+    print(f"wrote {args.output}: {len(clip.time)} frames, {clip.duration:.2f} s")
+    if rep is not None:
+        print(f"retargeting: mean keypoint error {rep.mean_keypoint_error:.3f} m, "
+              f"{rep.clamped_fraction:.1%} of joint values clamped, stance-foot slide "
+              f"{rep.foot_slide:.3f} m")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="instruction_learning.py",
@@ -1275,10 +1343,45 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--amplitude", type=float, default=0.5, help="sine amplitude, rad")
     add_config_flags(p)
 
+    p = sub.add_parser("clips", help="find the motion clips, retarget them to H1 and report "
+                       "the retargeting's quality")
+    p.add_argument("--clips", default=str(CLIPS_DIR), metavar="DIR",
+                   help="folder of clips: AMASS .npz files, H2O folders or .clip.npz "
+                        "(default: the project's clips/)")
+    p.add_argument("--motions", default="all", help="'all' or a comma-separated list of "
+                   + ", ".join(MOTIONS))
+    p.add_argument("--json", metavar="PATH", help="also write the report as JSON to PATH")
+
+    p = sub.add_parser("show", help="play a clip kinematically on H1 (no physics): GIF video, "
+                       "frames and a plot of the 19 joint angles")
+    p.add_argument("motion", help="a motion name (" + ", ".join(MOTIONS) + ") or the path of "
+                   "an AMASS .npz, an H2O folder or a .clip.npz")
+    p.add_argument("--clips", default=str(CLIPS_DIR), metavar="DIR",
+                   help="where motion names are looked up (default: clips/)")
+    p.add_argument("--video", metavar="PATH.gif", help="write an animated GIF")
+    p.add_argument("--frames", metavar="PATH.png", help="write 8 evenly spaced frames as one image")
+    p.add_argument("--plot", metavar="PATH.png", help="plot the 19 joint trajectories")
+    p.add_argument("--seconds", type=float, default=None, help="only the first SECONDS")
+    p.add_argument("--fps", type=float, default=20.0, help="video frame rate")
+    p.add_argument("--width", type=int, default=320, help="video width in pixels")
+    p.add_argument("--height", type=int, default=240, help="video height in pixels")
+    p.add_argument("--azimuth", type=float, default=150.0, help="camera azimuth, degrees")
+
+    p = sub.add_parser("convert", help="convert an AMASS file or an H2O folder into the "
+                       "project's clip format (.clip.npz, H1 joint angles and pelvis pose)")
+    p.add_argument("input", help="AMASS *_poses.npz / *_stageii.npz, or an H2O clip folder")
+    p.add_argument("output", help="output path, ending in .clip.npz")
+
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()
         return 0
+    try:
+        if args.command in ("clips", "show", "convert"):
+            return _motion_command(args, parser)
+    except MotionFileError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
     try:
         cfg = config_from_args(args)
     except ValueError as error:

@@ -430,3 +430,498 @@ def test_bench_writes_its_figures_as_json(tmp_path):
         figures["env_steps_per_s"] / figures["physics_steps_per_s"], rel=0.5)
     assert "ratio env / physics" in result.stdout
     assert not list(tmp_path.glob("*.tmp"))   # written atomically
+
+
+# ============================================================================== motion pipeline
+
+import os
+from pathlib import Path
+
+REAL_CLIPS = Path(__file__).resolve().parent.parent / "shared" / "real_clips"
+ORIGINAL_SECONDS = {"golf": 6.9, "tennis": 6.1, "guitar": 9.7, "violin": 11.6,
+                    "wave_both": 11.2, "wave_left": 9.9, "wave_right": 11.4}
+
+
+def write_amass(path, T=5, **overrides):
+    fields = dict(poses=np.zeros((T, 156)), trans=np.tile([0, 0, 0.9], (T, 1)),
+                  betas=np.zeros(16), gender=np.array("neutral"),
+                  mocap_framerate=np.array(100.0))
+    fields.update(overrides)
+    fields = {k: v for k, v in fields.items() if v is not None}
+    np.savez(path, **fields)
+    return path
+
+
+FACING_X = il.matrix_to_axis_angle(il.SMPL_TO_H1[None])[0]   # SMPL root facing +x, upright
+
+
+def human(pose: dict, T=2) -> il.HumanMotion:
+    body = np.zeros((T, 21, 3))
+    for name, aa in pose.items():
+        body[:, il.SMPL_JOINTS.index(name) - 1] = aa
+    return il.HumanMotion("test", 30.0, np.tile(FACING_X, (T, 1)), body,
+                          np.tile([0.0, 0.0, 0.95], (T, 1)))
+
+
+def angles(motion) -> dict:
+    q, _ = il.retarget_angles(motion)
+    return dict(zip(il.JOINT_NAMES, q[0]))
+
+
+ARMS_DOWN = {"left_shoulder": [0, 0, -np.pi / 2], "right_shoulder": [0, 0, np.pi / 2]}
+
+
+# ------------------------------------------------------------------------------ AMASS reader
+
+def test_amass_reader_reads_smpl_h_and_smpl_x(tmp_path):
+    poses = np.random.default_rng(0).normal(0, 0.1, (4, 156))
+    m = il.load_amass(write_amass(tmp_path / "a_poses.npz", T=4, poses=poses))
+    assert m.num_frames == 4 and m.fps == 100.0
+    np.testing.assert_array_equal(m.root_orient, poses[:, :3])
+    np.testing.assert_array_equal(m.body_pose.reshape(4, 63), poses[:, 3:66])
+    x = np.random.default_rng(1).normal(0, 0.1, (4, 165))
+    path = write_amass(tmp_path / "b_stageii.npz", T=4, poses=x, mocap_framerate=None,
+                       mocap_frame_rate=np.array(120.0), root_orient=x[:, :3],
+                       pose_body=x[:, 3:66])
+    m = il.load_amass(path)
+    assert m.fps == 120.0
+    np.testing.assert_array_equal(m.body_pose.reshape(4, 63), x[:, 3:66])
+
+
+@pytest.mark.parametrize("overrides, message", [
+    (dict(poses=None), r"missing key\(s\) \['poses'\]"),
+    (dict(mocap_framerate=None), "missing frame rate"),
+    (dict(mocap_framerate=np.array(0.0)), "must be a positive number"),
+    (dict(poses=np.zeros((5, 10))), r"'poses' has shape \(5, 10\)"),
+    (dict(poses=np.zeros((0, 156)), trans=np.zeros((0, 3))), "zero frames"),
+    (dict(trans=np.zeros((4, 3))), r"'trans' has shape \(4, 3\), expected \(5, 3\)"),
+    (dict(poses=np.full((5, 156), np.nan)), "NaN or infinite"),
+])
+def test_amass_reader_errors_name_the_file_and_the_problem(tmp_path, overrides, message):
+    path = write_amass(tmp_path / "bad_poses.npz", **overrides)
+    with pytest.raises(il.MotionFileError, match=message) as error:
+        il.load_amass(path)
+    assert str(path) in str(error.value)
+
+
+def test_amass_reader_rejects_a_file_that_is_not_npz(tmp_path):
+    path = tmp_path / "text_poses.npz"
+    path.write_text("hello")
+    with pytest.raises(il.MotionFileError, match="not a readable .npz"):
+        il.load_amass(path)
+    with pytest.raises(il.MotionFileError, match="no such file"):
+        il.load_amass(tmp_path / "missing_poses.npz")
+
+
+# ------------------------------------------------------------------------------ SMPL skeleton
+
+def test_rest_pose_forward_kinematics_gives_the_bone_lengths():
+    m = il.HumanMotion("rest", 30.0, np.zeros((1, 3)), np.zeros((1, 21, 3)), np.zeros((1, 3)))
+    p, G = il.smpl_forward_kinematics(m)
+    for j in range(1, 22):
+        bone = np.linalg.norm(p[0, j] - p[0, il.SMPL_PARENTS[j]])
+        assert bone == pytest.approx(np.linalg.norm(il.SMPL_REST_OFFSETS[j]))
+    J = il.SMPL_JOINTS.index
+    assert np.linalg.norm(p[0, J("left_knee")] - p[0, J("left_hip")]) == pytest.approx(0.3768, abs=1e-3)
+    np.testing.assert_allclose(p[0, 0], il.SMPL_REST_OFFSETS[0])   # pelvis = trans + J0
+    np.testing.assert_allclose(G[0], np.tile(np.eye(3), (22, 1, 1)))
+
+
+def test_forward_kinematics_rotates_children_about_the_parent():
+    m = human({"left_elbow": [0, -np.pi / 2, 0]})     # T-pose, left forearm bent forward
+    p, _ = il.smpl_forward_kinematics(m)
+    J = il.SMPL_JOINTS.index
+    forearm = p[0, J("left_wrist")] - p[0, J("left_elbow")]
+    assert forearm[0] > 0.2 and abs(forearm[2]) < 0.05   # points forward (+x world)
+
+
+# ------------------------------------------------------------------------------ retargeting
+
+def test_arms_down_map_to_h1_zero_shoulders_and_straight_elbows():
+    a = angles(human(ARMS_DOWN))
+    for side in ("left", "right"):
+        for joint in ("shoulder_pitch", "shoulder_roll", "shoulder_yaw"):
+            assert abs(a[f"{side}_{joint}"]) < 1e-6
+        # H1's zero pose has the forearm pointing forward (a 90 degree bend): a straight
+        # human arm is H1 elbow = +90 degrees.
+        assert a[f"{side}_elbow"] == pytest.approx(np.pi / 2, abs=1e-6)
+    for name in il.JOINT_NAMES[:11]:       # legs and torso at zero
+        assert abs(a[name]) < 1e-6
+
+
+def test_elbow_flexed_90_degrees_is_h1_elbow_zero():
+    a = angles(human({**ARMS_DOWN, "left_elbow": [0, -np.pi / 2, 0]}))
+    assert abs(np.degrees(a["left_elbow"])) < 2.0        # forearm forward: H1's zero pose
+    assert np.degrees(a["right_elbow"]) == pytest.approx(90.0, abs=1e-4)
+    a = angles(human({**ARMS_DOWN, "left_elbow": [0, -np.radians(45), 0]}))
+    assert np.degrees(a["left_elbow"]) == pytest.approx(45.0, abs=2.0)
+
+
+def test_hip_abduction_maps_to_hip_roll_and_flexion_to_hip_pitch():
+    a = angles(human({"left_hip": [0, 0, 0.3], "right_hip": [0, 0, -0.2]}))
+    assert a["left_hip_roll"] == pytest.approx(0.3) and a["right_hip_roll"] == pytest.approx(-0.2)
+    assert abs(a["left_hip_pitch"]) < 1e-9 and abs(a["left_hip_yaw"]) < 1e-9
+    a = angles(human({"left_hip": [-0.5, 0, 0], "left_knee": [0.8, 0, 0],
+                      "left_ankle": [-0.3, 0, 0]}))
+    assert a["left_hip_pitch"] == pytest.approx(-0.5)    # thigh forward: negative, as H1's
+    assert a["left_knee"] == pytest.approx(0.8)
+    assert a["left_ankle"] == pytest.approx(-0.3)
+    a = angles(human({"spine1": [0, 0.1, 0], "spine2": [0, 0.1, 0], "spine3": [0, 0.1, 0]}))
+    assert a["torso"] == pytest.approx(0.3, abs=1e-6)
+
+
+def test_retargeted_limbs_point_where_the_humans_do():
+    """Random arm and leg poses: H1's upper arms, forearms, thighs and shanks, by MuJoCo's
+    forward kinematics, point along the human's (up to the few degrees by which SMPL's rest
+    bones are not straight)."""
+    rng = np.random.default_rng(1)
+    T = 40
+    pose = {"left_shoulder": [0, 0, -1.2] + rng.uniform(-0.3, 0.3, (T, 3)),
+            "right_shoulder": [0, 0, 1.2] + rng.uniform(-0.3, 0.3, (T, 3)),
+            "left_elbow": np.stack([0 * np.ones(T), -rng.uniform(0.2, 1.4, T), 0 * np.ones(T)], 1),
+            "left_hip": rng.uniform(-0.25, 0.25, (T, 3)),
+            "left_knee": np.stack([rng.uniform(0.2, 1.0, T), np.zeros(T), np.zeros(T)], 1)}
+    m = human(pose, T=T)
+    p, _ = il.smpl_forward_kinematics(m)
+    q, pelvis = il.retarget_angles(m)
+    assert np.all((q >= il.load_model().jnt_range[1:, 0]) & (q <= il.load_model().jnt_range[1:, 1]))
+    model = il.load_model()
+    data = mujoco.MjData(model)
+    J = il.SMPL_JOINTS.index
+    site = lambda n: data.site_xpos[model.site(n).id]  # noqa: E731
+
+    def angle(a, b):
+        return np.degrees(np.arccos(np.clip(a @ b / np.linalg.norm(a) / np.linalg.norm(b), -1, 1)))
+    for t in range(T):
+        data.qpos[3:7], data.qpos[7:] = il.quat_from_matrix(pelvis[t:t + 1])[0], q[t]
+        mujoco.mj_kinematics(model, data)
+        hip = data.xpos[model.body("left_hip_pitch_link").id]
+        pairs = [(site("left_elbow") - site("left_shoulder"), p[t, J("left_elbow")] - p[t, J("left_shoulder")]),
+                 (site("left_hand") - site("left_elbow"), p[t, J("left_wrist")] - p[t, J("left_elbow")]),
+                 (site("right_elbow") - site("right_shoulder"), p[t, J("right_elbow")] - p[t, J("right_shoulder")]),
+                 (site("left_knee") - hip, p[t, J("left_knee")] - p[t, J("left_hip")]),
+                 (site("left_ankle") - site("left_knee"), p[t, J("left_ankle")] - p[t, J("left_knee")])]
+        for h1_bone, human_bone in pairs:
+            assert angle(h1_bone, human_bone) < 11.0
+
+
+def test_clamping_to_joint_limits():
+    model = il.load_model()
+    wild = np.full((1, 19), 10.0)
+    np.testing.assert_allclose(il.clamp_to_joint_limits(wild, model)[0], model.jnt_range[1:, 1])
+    np.testing.assert_allclose(il.clamp_to_joint_limits(-wild, model)[0], model.jnt_range[1:, 0])
+
+
+def test_pelvis_turn_beyond_the_hip_range_moves_into_the_torso():
+    model = il.load_model()
+    joints = np.zeros((1, 19))
+    col = il.JOINT_NAMES.index
+    joints[0, col("left_hip_yaw")] = joints[0, col("right_hip_yaw")] = -0.7   # pelvis turned 0.7 left
+    pelvis = il.rot("z", np.array([0.7]))
+    new, new_pelvis = il.shift_yaw_to_torso(joints, pelvis, model)
+    assert new[0, col("left_hip_yaw")] == pytest.approx(-0.43)               # now within range
+    assert new[0, col("torso")] == pytest.approx(0.27)
+    torso_before = pelvis[0] @ il.rot("z", joints[0, col("torso")])
+    torso_after = new_pelvis[0] @ il.rot("z", new[0, col("torso")])
+    np.testing.assert_allclose(torso_after, torso_before, atol=1e-12)         # chest unchanged
+    thigh_before = pelvis[0] @ il.rot("z", joints[0, col("left_hip_yaw")])
+    thigh_after = new_pelvis[0] @ il.rot("z", new[0, col("left_hip_yaw")])
+    np.testing.assert_allclose(thigh_after, thigh_before, atol=1e-12)         # legs unchanged
+
+
+# ------------------------------------------------------------------------------ Eq. (1)
+
+def test_eq1_printed_quaternion_map_disagrees_with_R_c_about_x_and_the_consistent_one_agrees():
+    v = np.random.default_rng(0).normal(size=(3, 5))
+    for axis, paper_ok in (([1, 0, 0], False), ([0, 1, 0], True), ([0, 0, 1], True)):
+        q_wxyz = quat_about(axis, 1.0)
+        q_xyzw = q_wxyz[[1, 2, 3, 0]]
+        lhs = il.R_C @ il.quat_to_matrix(q_wxyz[None])[0] @ v          # R_c R(q) v
+        for qmap, should_agree in ((il.quat_map_consistent, True), (il.quat_map_paper, paper_ok)):
+            mapped = qmap(q_xyzw)
+            rhs = il.quat_to_matrix(mapped[[3, 0, 1, 2]][None])[0] @ il.R_C @ v   # R(q') R_c v
+            assert np.allclose(lhs, rhs) == should_agree, (axis, qmap.__name__)
+    # the printed map's error grows with the angle about x: 1 rad of roll is badly wrong
+    q = quat_about([1, 0, 0], 1.0)[[1, 2, 3, 0]]
+    paper, good = il.quat_map_paper(q), il.quat_map_consistent(q)
+    err = il.quat_angle_deg(paper[[3, 0, 1, 2]][None], good[[3, 0, 1, 2]][None])[0]
+    assert err == pytest.approx(np.degrees(2.0), abs=1e-6)     # twice the roll angle
+
+
+def test_clip_to_unity_converts_positions_and_degrees():
+    clip = il.standing_clip(1.0)
+    unity = il.clip_to_unity(clip)
+    np.testing.assert_allclose(unity["pelvis_pos"][0], [-clip.pelvis_pos[0, 1], clip.pelvis_pos[0, 2],
+                                                        clip.pelvis_pos[0, 0]])
+    np.testing.assert_allclose(unity["joints_deg"], np.degrees(clip.joints))
+    with pytest.raises(ValueError, match="quaternion_map must be one of"):
+        il.clip_to_unity(clip, "nonsense")
+
+
+# ------------------------------------------------------------------------------ H2O importer
+
+def write_h2o(folder, T=6, fps="30", dof_columns=19):
+    folder.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(0)
+    dof = rng.uniform(-0.2, 0.2, (T, dof_columns))
+    q = np.tile([0.0, 0.0, 0.7071068, 0.7071068], (T, 1))     # x y z w: 90 deg yaw
+    pos = np.tile([0.0, 0.0, 1.05], (T, 1))
+    for name, arr in (("dof.csv", dof), ("root_rot.csv", q), ("root_trans_offset.csv", pos)):
+        header = ",".join(str(i) for i in range(arr.shape[1]))
+        np.savetxt(folder / name, arr, delimiter=",", header=header, comments="")
+    if fps is not None:
+        (folder / "fps.txt").write_text(fps)
+    return dof
+
+
+def test_h2o_importer_reads_a_folder(tmp_path):
+    dof = write_h2o(tmp_path / "wave_left99_poses", T=6, fps="30")
+    clip = il.load_h2o_folder(tmp_path / "wave_left99_poses")
+    np.testing.assert_allclose(clip.joints, dof)
+    assert len(clip.time) == 6 and clip.duration == pytest.approx(5 / 30)
+    np.testing.assert_allclose(clip.pelvis_quat[0], quat_about([0, 0, 1], np.pi / 2), atol=1e-6)
+    write_h2o(tmp_path / "no_fps", fps=None)
+    assert il.load_h2o_folder(tmp_path / "no_fps").duration == pytest.approx(5 / 30)  # 30 fps
+
+
+@pytest.mark.parametrize("make, message", [
+    (lambda f: write_h2o(f, dof_columns=18), "has 18 columns, expected 19"),
+    (lambda f: (write_h2o(f), (f / "root_rot.csv").unlink()), "root_rot.csv: missing"),
+    (lambda f: (write_h2o(f), (f / "fps.txt").write_text("fast")), "expected a number"),
+    (lambda f: (write_h2o(f), (f / "dof.csv").write_text("0,1\n")), "no data rows"),
+])
+def test_h2o_importer_errors(tmp_path, make, message):
+    folder = tmp_path / "clip"
+    make(folder)
+    with pytest.raises(il.MotionFileError, match=message):
+        il.load_h2o_folder(folder)
+
+
+def test_h2o_importer_mismatched_lengths(tmp_path):
+    write_h2o(tmp_path / "clip", T=6)
+    rows = (tmp_path / "clip" / "dof.csv").read_text().splitlines()
+    (tmp_path / "clip" / "dof.csv").write_text("\n".join(rows[:-1]) + "\n")
+    with pytest.raises(il.MotionFileError, match="different numbers of frames"):
+        il.load_h2o_folder(tmp_path / "clip")
+
+
+@pytest.mark.skipif(not REAL_CLIPS.is_dir(), reason="../shared/real_clips is not here")
+def test_real_h2o_clips_import_and_play():
+    for name in il.MOTIONS:
+        path = il.find_motion(name, REAL_CLIPS)
+        clip, report = il.load_motion(path, dt=0.02)
+        assert report is None and clip.duration > 5.0
+        assert np.abs(clip.pelvis_pos[:, 2] - 1.05).max() < 0.05     # H1 pelvis height
+    env = il.InstructionEnv(il.Config(num_envs=2, threads=1, k_b=0.0),
+                            il.load_motion(il.find_motion("guitar", REAL_CLIPS))[0])
+    for _ in range(20):
+        obs, *_ = env.step(np.zeros((2, 19)))
+    assert np.all(np.isfinite(obs)) and env.faults == 0
+
+
+# ------------------------------------------------------------------------------ clip files
+
+def test_clip_file_roundtrip_and_errors(tmp_path):
+    clip = _waving_clip()
+    il.save_clip(clip, tmp_path / "wave.clip.npz", source="test")
+    back = il.load_clip_file(tmp_path / "wave.clip.npz")
+    np.testing.assert_array_equal(back.joints, clip.joints)
+    np.testing.assert_allclose(back.pelvis_quat, clip.pelvis_quat)
+    (tmp_path / "broken.clip.npz").write_bytes(b"not a zip")
+    with pytest.raises(il.MotionFileError, match="not a readable clip file"):
+        il.load_motion(tmp_path / "broken.clip.npz")
+    with pytest.raises(il.MotionFileError, match="no such file or folder"):
+        il.load_motion(tmp_path / "nothing.bvh")
+    assert not list(tmp_path.glob("*.tmp*"))
+
+
+def test_the_seven_motions_are_found_by_name():
+    paths = {name: il.find_motion(name) for name in il.MOTIONS}
+    assert paths["golf"].name == "golf_drive01_poses.npz"
+    assert paths["wave_left"].name == "wave_left16_poses.npz"
+    assert il.parse_motions("all") == list(il.MOTIONS)
+    assert il.parse_motions("guitar, golf") == ["guitar", "golf"]
+    with pytest.raises(ValueError, match="unknown motion"):
+        il.parse_motions("golf,dance")
+
+
+# ------------------------------------------------------------------------------ the seven clips
+
+@pytest.fixture(scope="module")
+def shipped():
+    """Each shipped clip: the human motion, its forward kinematics, and the H1 clip."""
+    out = {}
+    for name in il.MOTIONS:
+        m = il.load_amass(il.find_motion(name))
+        p, _ = il.smpl_forward_kinematics(m)
+        clip, report = il.retarget(m, dt=None)
+        out[name] = (m, p, clip, report)
+    return out
+
+
+def test_shipped_clips_regenerate_identically_from_their_keyframes():
+    sys.path.insert(0, str(Path(il.__file__).parent / "clips"))
+    import make_clips
+    specs = make_clips.load_specs()
+    assert set(specs) == {il.find_motion(n).name.removesuffix(".npz") for n in il.MOTIONS}
+    for name, spec in specs.items():
+        arrays = make_clips.author(name, spec)
+        with np.load(make_clips.HERE / f"{name}.npz", allow_pickle=False) as npz:
+            for key, value in arrays.items():
+                np.testing.assert_array_equal(npz[key], value, err_msg=f"{name}: {key}")
+
+
+def test_shipped_clips_are_marked_as_synthetic_and_have_the_right_durations(shipped):
+    for name, (m, p, clip, report) in shipped.items():
+        assert "SYNTHETIC STAND-IN" in m.source
+        assert m.fps == 100.0
+        assert abs(clip.duration - ORIGINAL_SECONDS[name]) / ORIGINAL_SECONDS[name] < 0.15
+
+
+def test_shipped_human_motions_keep_the_feet_planted_and_move_smoothly(shipped):
+    J = il.SMPL_JOINTS.index
+    for name, (m, p, clip, report) in shipped.items():
+        for side in ("left", "right"):
+            ankle = p[:, J(f"{side}_ankle")]
+            assert np.linalg.norm(ankle[:, :2] - ankle[0, :2], axis=1).max() < 0.01, name
+            assert np.ptp(ankle[:, 2]) < 0.01, name
+        R = il.axis_angle_to_matrix(np.concatenate([m.root_orient[:, None], m.body_pose], 1))
+        turn = np.arccos(np.clip((np.trace(np.swapaxes(R[:-1], -1, -2) @ R[1:], axis1=-2,
+                                           axis2=-1) - 1) / 2, -1, 1))  # frame-to-frame angle
+        assert turn.max() < 0.3, (name, turn.max())   # rad per 10 ms: no jumps
+        assert np.abs(np.diff(m.body_pose, axis=0)).max() < 0.3   # axis-angle kept continuous
+        # within a human range: each joint's rotation from the rest pose, degrees
+        rest_angle = np.degrees(np.arccos(np.clip((np.trace(R, axis1=-2, axis2=-1) - 1) / 2,
+                                                  -1, 1)))
+        limits = {"knee": 140, "elbow": 150, "spine": 30, "neck": 30, "head": 30, "hip": 90,
+                  "ankle": 45, "collar": 1, "wrist": 1, "foot": 1, "shoulder": 180}
+        for j, joint in enumerate(il.SMPL_JOINTS[1:], start=1):
+            limit = next(v for k, v in limits.items() if k in joint)
+            assert rest_angle[:, j].max() <= limit, (name, joint, rest_angle[:, j].max())
+
+
+def test_feet_rest_on_the_floor_after_retargeting(shipped):
+    for name, (m, p, clip, report) in shipped.items():
+        _, lowest = il.h1_kinematics(clip.joints, clip.pelvis_pos, clip.pelvis_quat)
+        np.testing.assert_allclose(lowest.min(axis=1), 0.0, atol=1e-9)   # lower foot on it
+        assert report.mean_keypoint_error < 0.2, name
+
+
+def _chest_yaw(m):
+    _, G = il.smpl_forward_kinematics(m)
+    chest = G[:, il.SMPL_JOINTS.index("spine3")] @ il.SMPL_TO_H1.T
+    return np.degrees(np.unwrap(np.arctan2(chest[:, 1, 0], chest[:, 0, 0])))
+
+
+def test_golf_drive_is_a_golf_drive(shipped):
+    m, p, clip, _ = shipped["golf"]
+    J = il.SMPL_JOINTS.index
+    yaw = _chest_yaw(m)
+    assert yaw.min() < -60 and yaw.max() > 60        # backswing and follow-through turns
+    hands = (p[:, J("left_wrist")] + p[:, J("right_wrist")]) / 2
+    assert np.linalg.norm(p[:, J("left_wrist")] - p[:, J("right_wrist")], axis=1).max() < 0.08
+    top = np.argmin(yaw)
+    assert hands[top, 2] > p[top, J("right_shoulder")].max() - 0.01 or \
+        hands[top, 2] > p[top, J("right_shoulder"), 2]        # hands above the right shoulder
+    assert hands[top, 1] < p[top, 0, 1]                       # ... on the right
+    finish = np.argmax(yaw)
+    assert hands[finish, 2] > p[finish, J("left_shoulder"), 2] and hands[finish, 1] > p[finish, 0, 1]
+    down = np.argmin(np.abs(yaw[top:finish])) + top           # impact: yaw crosses 0
+    assert (down - top) / m.fps < 0.5                          # a fast downswing
+    pelvis = p[:, 0]
+    assert np.ptp(pelvis[:, 1]) > 0.08                         # the weight shifts
+
+
+def test_tennis_forehand_rotates_the_trunk_and_shifts_the_weight(shipped):
+    m, p, _, _ = shipped["tennis"]
+    J = il.SMPL_JOINTS.index
+    assert np.ptp(_chest_yaw(m)) > 45
+    assert np.ptp(p[:, 0, 1]) > 0.1                           # weight transfer, side to side
+    hand = p[:, J("left_wrist")]
+    assert np.ptp(hand[:, 1]) > 0.6 and hand[:, 2].max() > p[:, J("right_shoulder"), 2].max() - 0.1
+
+
+def _dominant_frequency(signal, fps):
+    signal = signal - signal.mean()
+    spectrum = np.abs(np.fft.rfft(signal))
+    freqs = np.fft.rfftfreq(len(signal), 1 / fps)
+    return freqs[np.argmax(spectrum[1:]) + 1]
+
+
+def test_guitar_strums_at_two_to_four_hertz(shipped):
+    m, p, _, _ = shipped["guitar"]
+    J = il.SMPL_JOINTS.index
+    playing = slice(int(2 * m.fps), int(8 * m.fps))
+    strum = p[playing, J("right_wrist"), 2]
+    assert np.ptp(strum) >= 0.10
+    assert 2.0 <= _dominant_frequency(strum, m.fps) <= 4.0
+    neck = p[playing, J("left_wrist")] - p[playing, 0]
+    assert neck[:, 1].min() > 0.3                              # out to the left
+    chest = p[playing, J("spine3"), 2]
+    assert np.all(np.abs(p[playing, J("left_wrist"), 2] - chest) < 0.25)   # at chest height
+
+
+def test_violin_bows_at_least_30_cm_with_the_left_arm_raised(shipped):
+    m, p, _, _ = shipped["violin"]
+    J = il.SMPL_JOINTS.index
+    playing = slice(int(2 * m.fps), int(10 * m.fps))
+    bow = p[playing, J("right_wrist")]
+    assert np.linalg.norm(bow.max(axis=0) - bow.min(axis=0)) >= 0.30
+    left = p[playing, J("left_wrist")]
+    assert np.all(left[:, 2] > p[playing, J("left_shoulder"), 2] - 0.1)   # raised
+    assert np.all(left[:, 0] - p[playing, 0, 0] > 0.25)                   # forward
+    assert np.ptp(_chest_yaw(m)[playing]) > 5                             # trunk sway
+
+
+@pytest.mark.parametrize("name, sides", [("wave_both", ("left", "right")),
+                                         ("wave_left", ("left",)), ("wave_right", ("right",))])
+def test_waves_raise_the_named_arms_and_wave_at_one_to_three_hertz(shipped, name, sides):
+    m, p, _, _ = shipped[name]
+    J = il.SMPL_JOINTS.index
+    waving = slice(int(2 * m.fps), int(8 * m.fps))
+    for side in ("left", "right"):
+        hand, shoulder = p[waving, J(f"{side}_wrist")], p[waving, J(f"{side}_shoulder")]
+        if side in sides:
+            assert np.all(hand[:, 2] > shoulder[:, 2])
+            assert 1.0 <= _dominant_frequency(hand[:, 1], m.fps) <= 3.0
+            assert np.ptp(hand[:, 1]) > 0.1
+        else:
+            assert np.all(hand[:, 2] < shoulder[:, 2] - 0.2)   # the other arm hangs
+
+
+# ------------------------------------------------------------------------------ commands
+
+def test_clips_command_reports_every_motion(tmp_path):
+    result = run_cli("clips", "--json", str(tmp_path / "clips.json"))
+    assert result.returncode == 0, result.stderr
+    report = json.loads((tmp_path / "clips.json").read_text())
+    assert list(report) == list(il.MOTIONS)
+    assert all(0 < r["mean_keypoint_error"] < 0.2 for r in report.values())
+
+
+def test_show_command_writes_a_gif_and_a_plot(tmp_path):
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+    result = subprocess.run([sys.executable, "instruction_learning.py", "show", "wave_left",
+                             "--video", str(tmp_path / "w.gif"), "--plot", str(tmp_path / "w.png"),
+                             "--seconds", "0.3", "--fps", "10", "--width", "96", "--height", "72"],
+                            capture_output=True, text=True, timeout=300, env=env)
+    assert result.returncode == 0, result.stderr
+    import imageio.v3 as iio
+    frames = iio.imread(tmp_path / "w.gif", index=None)
+    assert frames.shape[0] == 4 and frames.shape[1:3] == (72, 96)
+    assert (tmp_path / "w.png").stat().st_size > 10000
+    assert frames.std() > 5        # not a blank image
+
+
+def test_convert_command_and_its_errors(tmp_path):
+    out = tmp_path / "golf.clip.npz"
+    result = run_cli("convert", "clips/golf_drive01_poses.npz", str(out))
+    assert result.returncode == 0, result.stderr
+    assert "mean keypoint error" in result.stdout
+    clip = il.load_clip_file(out)
+    assert clip.duration == pytest.approx(6.9)
+    result = run_cli("convert", str(tmp_path / "missing_poses.npz"), str(tmp_path / "x.clip.npz"))
+    assert result.returncode == 2 and "no such file" in result.stderr
+    assert "Traceback" not in result.stderr
+    result = run_cli("convert", "clips/golf_drive01_poses.npz", str(tmp_path / "x.npz"))
+    assert result.returncode == 2 and "must end in .clip.npz" in result.stderr

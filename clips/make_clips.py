@@ -230,13 +230,27 @@ def solve_pose(tr: dict[str, np.ndarray], T: int):
     return local, p[:, 0]
 
 
+def continuous(aa: np.ndarray) -> np.ndarray:
+    """Axis-angle vectors (T, J, 3) made continuous in time: a rotation by angle a about u is
+    also one by a - 2 pi about u; near a = pi the shortest form flips its axis from one frame
+    to the next, so keep whichever form is closer to the previous frame."""
+    out = aa.copy()
+    for t in range(1, len(out)):
+        angle = np.linalg.norm(out[t], axis=-1, keepdims=True)
+        other = out[t] - 2 * np.pi * out[t] / np.maximum(angle, 1e-12)
+        closer = np.linalg.norm(other - out[t - 1], axis=-1) < np.linalg.norm(out[t] - out[t - 1], axis=-1)
+        out[t][closer] = other[closer]
+    return out
+
+
 def author(name: str, spec: dict) -> dict[str, np.ndarray]:
     """The AMASS SMPL+H arrays of one motion."""
     T = int(round(spec["duration"] * FPS)) + 1
     t = np.arange(T) / FPS
     local, pelvis = solve_pose(build_tracks(spec, t), T)
     poses = np.zeros((T, 156))
-    poses[:, :66] = il.matrix_to_axis_angle(local.reshape(-1, 3, 3)).reshape(T, 66)
+    aa = il.matrix_to_axis_angle(local.reshape(-1, 3, 3)).reshape(T, 22, 3)
+    poses[:, :66] = continuous(aa).reshape(T, 66)
     trans = pelvis - il.SMPL_REST_OFFSETS[0]      # pelvis = trans + J0 (J0 not rotated)
     return {"poses": poses, "trans": trans, "betas": np.zeros(16), "dmpls": np.zeros((T, 8)),
             "gender": np.array("neutral"), "mocap_framerate": np.array(FPS),
