@@ -9,13 +9,20 @@ episode ends when the pelvis drifts too far (Eq. 6).
 
 The file follows the paper's order:
   1. configuration (every constant a student may change, settable from the command line)
-  2. motion clips and the feedforward (Sec. 2.1)
+  2. motion clips and the feedforward (Sec. 2.1): AMASS reader, SMPL skeleton, retargeting
+     to H1, Eq. (1), already-retargeted H1 clips
   3. observation (Eq. 2) and action (Eqs. 3-4)
   4. reward (Eq. 5) and the feedforward-switching window (Sec. 2.3)
   5. termination (Eq. 6)
   6. the environment: N copies of H1 stepped together
-  7. joint-drive check and benchmark
-  8. command line
+  7. the curriculum (Sec. 2.5)
+  8. PPO (Sec. 2.2)
+  9. training
+ 10. evaluation (Sec. 3.2), watching the policy, the paper's figures
+ 11. joint-drive check, benchmark, kinematic playback of a clip
+ 12. command line
+
+Run `python instruction_learning.py --help` for the commands; README.md has the details.
 
 Conventions: MuJoCo world, Z up, x forward, metres and radians; quaternions are (w, x, y, z)
 as in MuJoCo. The paper's k_b and the reward's angles are in degrees, as in the paper.
@@ -101,6 +108,39 @@ class Config:
                               "control_dt must be a whole multiple of it"})
     threads: int = field(default=0, metadata={"help": "physics threads (0 = all cores)"})
     seed: int = field(default=1, metadata={"help": "random seed"})
+    # --- motions and curriculum, Sec. 2.5 ---
+    motions: str = field(default="all", metadata={"help": "'all' or a comma-separated subset of "
+                         "golf, tennis, guitar, violin, wave_both, wave_left, wave_right"})
+    clips: str = field(default="clips", metadata={"help": "folder of clips (AMASS .npz, H2O "
+                       "folders or .clip.npz), motions matched by name prefix"})
+    slot_seconds: float = field(default=300.0, metadata={"help": "phase 1: simulated seconds "
+                                "per curriculum slot (per copy)"})
+    fast_slot_seconds: float = field(default=30.0, metadata={"help": "phase 2: simulated seconds "
+                                     "per curriculum slot"})
+    fast_phase_fraction: float = field(default=2 / 12, metadata={"help": "share of the run in "
+                                       "phase 2 (paper: the last 2 M of 12 M steps)"})
+    # --- PPO, Sec. 2.2 ---
+    steps: int = field(default=12_000_000, metadata={"help": "total environment steps (summed "
+                       "over the copies; paper: 12 M)"})
+    buffer_size: int = field(default=20480, metadata={"help": "samples collected per PPO update"})
+    minibatch_size: int = field(default=2048, metadata={"help": "PPO minibatch ('batch size')"})
+    epochs: int = field(default=3, metadata={"help": "passes over the buffer per update"})
+    learning_rate: float = field(default=3e-4, metadata={"help": "Adam step size, decays "
+                                 "linearly to 0 over the run"})
+    clip_epsilon: float = field(default=0.2, metadata={"help": "PPO clip range epsilon, decays "
+                                "linearly to 0.1"})
+    entropy_beta: float = field(default=0.005, metadata={"help": "entropy bonus beta, decays "
+                                "linearly to 1e-5"})
+    gamma: float = field(default=0.995, metadata={"help": "discount factor"})
+    gae_lambda: float = field(default=0.95, metadata={"help": "GAE lambda"})
+    value_coef: float = field(default=0.5, metadata={"help": "weight of the value loss"})
+    max_grad_norm: float = field(default=0.5, metadata={"help": "gradient norm clip"})
+    init_log_std: float = field(default=0.0, metadata={"help": "initial log std of the Gaussian "
+                                "policy (0: std 1 on u_nn, which is clipped to [-1, 1])"})
+    checkpoint_every: int = field(default=400_000, metadata={"help": "save a checkpoint every "
+                                  "this many steps (the reference: 400 000)"})
+    torch_threads: int = field(default=0, metadata={"help": "threads for the networks (0 = all "
+                               "cores)"})
 
     def __post_init__(self):
         substeps = self.control_dt / self.physics_dt
@@ -113,6 +153,20 @@ class Config:
             raise ValueError(f"num_envs must be at least 1, got {self.num_envs}")
         if self.switch_window < 0:
             raise ValueError(f"switch_window must be >= 0, got {self.switch_window}")
+        if self.minibatch_size > self.buffer_size or self.minibatch_size < 1:
+            raise ValueError(f"minibatch_size ({self.minibatch_size}) must be between 1 and "
+                             f"buffer_size ({self.buffer_size})")
+        if self.buffer_size < self.num_envs:
+            raise ValueError(f"buffer_size ({self.buffer_size}) must be at least num_envs "
+                             f"({self.num_envs})")
+        if self.steps < 1 or self.epochs < 1:
+            raise ValueError(f"steps and epochs must be positive, got {self.steps}, {self.epochs}")
+        if not 0.0 <= self.fast_phase_fraction < 1.0:
+            raise ValueError(f"fast_phase_fraction must be in [0, 1), got "
+                             f"{self.fast_phase_fraction}")
+        if self.slot_seconds <= 0 or self.fast_slot_seconds <= 0:
+            raise ValueError("slot_seconds and fast_slot_seconds must be positive")
+        parse_motions(self.motions)   # raises a clear error for an unknown name
 
     @property
     def substeps(self) -> int:
@@ -526,6 +580,74 @@ def shift_yaw_to_torso(joints: np.ndarray, pelvis_rot: np.ndarray,
     return joints, pelvis_rot @ rot("z", -e)
 
 
+def balance_over_feet(joints: np.ndarray, pelvis_pos: np.ndarray, pelvis_quat: np.ndarray,
+                      planted: np.ndarray, model: mujoco.MjModel | None = None,
+                      iterations: int = 3):
+    """Make each frame statically balanced fore and aft, with the planted feet flat on the
+    floor. A person's mass is spread differently from H1's (H1 carries 18 kg of torso over a
+    short foot), so a human pose copied joint by joint can put H1's centre of mass behind its
+    heels, where H1 falls backwards whatever its controller does; and H1's wider hips can
+    leave one foot in the air where the person stands on both. Per frame: each foot the person
+    has planted (planted, (T, 2)) gets its ankle target on the floor, the pelvis moves along
+    its heading until the centre of mass is over the middle of the planted feet, and the legs
+    follow by inverse kinematics (hip roll, hip pitch, knee: damped least squares on MuJoCo's
+    Jacobian of each ankle), and the ankles level the planted feet. The upper body's pose and
+    orientation do not change. Returns joints, pelvis positions and the shift per frame (m)."""
+    model = model or load_model()
+    data = mujoco.MjData(model)
+    joints, pelvis_pos = joints.copy(), pelvis_pos.copy()
+    col = {name: i for i, name in enumerate(JOINT_NAMES)}
+    geoms = np.array([model.geom(name).id for name in SOLE_GEOMS]).reshape(2, 3)
+    legs = [(model.site(f"{side}_ankle").id, model.site(f"{side}_foot").id,
+             model.body(f"{side}_ankle_link").id,
+             [col[f"{side}_hip_roll"], col[f"{side}_hip_pitch"], col[f"{side}_knee"]],
+             col[f"{side}_ankle"]) for side in ("left", "right")]
+    lo, hi = model.jnt_range[1:, 0], model.jnt_range[1:, 1]
+    jac = np.zeros((3, model.nv))
+    shift = np.zeros(len(joints))
+
+    def pose(t):
+        data.qpos[:3], data.qpos[3:7], data.qpos[7:] = pelvis_pos[t], pelvis_quat[t], joints[t]
+        mujoco.mj_kinematics(model, data)
+        mujoco.mj_comPos(model, data)
+
+    for t in range(len(joints)):
+        if not planted[t].any():
+            continue
+        pose(t)
+        floor = sole_heights(model, data, geoms).min()
+        heights = sole_heights(model, data, geoms) - floor
+        targets = [data.site_xpos[leg[0]] - [0, 0, heights[i] if planted[t, i] else 0.0]
+                   for i, leg in enumerate(legs)]
+        # a planted foot ends level (the z of its x axis 0), a lifted one keeps its pitch
+        flat = [0.0 if planted[t, i] else data.xmat[leg[2]][6] for i, leg in enumerate(legs)]
+        R = quat_to_matrix(pelvis_quat[t:t + 1])[0]
+        heading = np.array([R[0, 0], R[1, 0], 0.0]) / max(np.hypot(R[0, 0], R[1, 0]), 1e-9)
+        for _ in range(iterations):
+            centre = np.mean([data.site_xpos[legs[i][1]] for i in range(2) if planted[t, i]],
+                             axis=0)
+            error = float((data.subtree_com[1] - centre) @ heading)
+            pelvis_pos[t] -= error * heading
+            shift[t] -= error
+            for i, (ankle_site, _, foot_body, dofs, ankle_joint) in enumerate(legs):
+                for _ in range(8):        # move this leg's ankle onto its target
+                    pose(t)
+                    residual = targets[i] - data.site_xpos[ankle_site]
+                    if residual @ residual < 1e-10:
+                        break
+                    mujoco.mj_jacSite(model, data, jac, None, ankle_site)
+                    A = jac[:, [6 + d for d in dofs]]
+                    step = A.T @ np.linalg.solve(A @ A.T + 1e-4 * np.eye(3), residual)
+                    step *= min(1.0, 0.2 / max(np.abs(step).max(), 1e-12))   # small steps
+                    joints[t, dofs] = np.clip(joints[t, dofs] + step, lo[dofs], hi[dofs])
+                pose(t)                   # level the foot again with the ankle
+                joints[t, ankle_joint] = np.clip(
+                    joints[t, ankle_joint] + np.arcsin(np.clip(data.xmat[foot_body][6], -1, 1))
+                    - np.arcsin(np.clip(flat[i], -1, 1)), lo[ankle_joint], hi[ankle_joint])
+            pose(t)
+    return joints, pelvis_pos, shift
+
+
 # H1 keypoints (sites in h1/h1.xml) and the SMPL joints they are compared with.
 KEYPOINTS = {"left_knee": "left_knee", "right_knee": "right_knee", "left_ankle": "left_ankle",
              "right_ankle": "right_ankle", "left_elbow": "left_elbow",
@@ -551,11 +673,15 @@ def h1_kinematics(joints: np.ndarray, pelvis_pos: np.ndarray, pelvis_quat: np.nd
         mujoco.mj_kinematics(model, data)
         keypoints[t] = data.site_xpos[sites]
         hips[t] = data.xpos[hip_bodies].mean(axis=0)
-        for foot in range(2):  # capsule: centre +- half-length along its axis, minus radius
-            g = geoms[foot]
-            axis_z = data.geom_xmat[g, 8] * model.geom_size[g, 1]   # z of the capsule axis
-            lowest[t, foot] = np.min(data.geom_xpos[g, 2] - np.abs(axis_z) - model.geom_size[g, 0])
+        lowest[t] = sole_heights(model, data, geoms)
     return (keypoints, lowest, hips) if with_hips else (keypoints, lowest)
+
+
+def sole_heights(model: mujoco.MjModel, data: mujoco.MjData, geoms: np.ndarray) -> np.ndarray:
+    """The lowest point of each foot's sole capsules (2,), after mj_kinematics: a capsule's
+    lowest point is its centre, less half its length along the axis's z, less its radius."""
+    axis_z = data.geom_xmat[geoms, 8] * model.geom_size[geoms, 1]
+    return np.min(data.geom_xpos[geoms, 2] - np.abs(axis_z) - model.geom_size[geoms, 0], axis=1)
 
 
 @dataclass
@@ -565,20 +691,24 @@ class RetargetReport:
     scale: float            # H1 leg length / human leg length
     clamped_fraction: float  # share of joint values that hit a joint limit
     foot_slide: float       # m, horizontal travel of the lower (stance) foot's ankle, summed
+    balance_shift_max: float = 0.0  # m, the largest fore-aft pelvis shift of balance_over_feet
 
 
 def retarget(motion: HumanMotion, model: mujoco.MjModel | None = None,
-             dt: float | None = 0.02) -> tuple[Clip, RetargetReport]:
+             dt: float | None = 0.02, balance: bool = True) -> tuple[Clip, RetargetReport]:
     """A human motion as an H1 clip: the joint angles by direct mapping, clamped to H1's joint
     limits; the pelvis orientation the human's; the pelvis position the human's, scaled to
     H1's leg length, with its height chosen frame by frame so that the lower foot's soles rest
-    on the floor (by H1's own kinematics). Resampled to dt (None: keep the file's rate).
-    Also measures the retargeting's quality (RetargetReport)."""
+    on the floor (by H1's own kinematics). balance: then move the pelvis fore or aft over the
+    planted feet until H1's centre of mass is over the middle of its feet
+    (balance_over_feet). Resampled to dt (None: keep the file's rate). Also measures the
+    retargeting's quality (RetargetReport)."""
     model = model or load_model()
     human_pos, _ = smpl_forward_kinematics(motion)
     raw, pelvis_rot = retarget_angles(motion)
     raw, pelvis_rot = shift_yaw_to_torso(raw, pelvis_rot, model)
     joints = clamp_to_joint_limits(raw, model)
+    clamped = float(np.mean(np.abs(joints - raw) > 1e-9))
     quat = quat_from_matrix(pelvis_rot)
 
     # Scale: H1's hip-to-ankle length over the human's (thigh + shank).
@@ -592,6 +722,14 @@ def retarget(motion: HumanMotion, model: mujoco.MjModel | None = None,
     pos[:, 2] = 0.0
     _, lowest = h1_kinematics(joints, pos, quat, model)
     pos[:, 2] = -lowest.min(axis=1)   # the lower foot on the floor
+    balance_shift = np.zeros(len(joints))
+    if balance:
+        # the person's planted feet: ankles within 3 cm of the lower one
+        ankle_z = human_pos[:, [J["left_ankle"], J["right_ankle"]], 2]
+        planted = ankle_z < ankle_z.min(axis=1, keepdims=True) + 0.03
+        joints, pos, balance_shift = balance_over_feet(joints, pos, quat, planted, model)
+        _, lowest = h1_kinematics(joints, pos, quat, model)
+        pos[:, 2] -= lowest.min(axis=1)
 
     clip = Clip(motion.name, np.arange(motion.num_frames) / motion.fps, joints, pos, quat)
     keypoints, lowest, hips = h1_kinematics(joints, pos, quat, model, with_hips=True)
@@ -609,8 +747,8 @@ def retarget(motion: HumanMotion, model: mujoco.MjModel | None = None,
     report = RetargetReport(
         keypoint_error=dict(zip(KEYPOINTS, dist.mean(axis=0).round(4).tolist())),
         mean_keypoint_error=float(dist.mean()), scale=float(scale),
-        clamped_fraction=float(np.mean(np.abs(joints - raw) > 1e-9)),
-        foot_slide=float(slide.sum()))
+        clamped_fraction=clamped,
+        foot_slide=float(slide.sum()), balance_shift_max=float(np.abs(balance_shift).max()))
     if dt is not None:
         clip = resample_clip(clip, dt)
     return clip, report
@@ -1039,7 +1177,662 @@ class InstructionEnv:
 
 
 # =============================================================================================
-# 7. Joint-drive check and benchmark
+# 7. Curriculum (Sec. 2.5)
+# =============================================================================================
+# All copies play the same motion; the motion changes slot by slot in this 13-slot order
+# (the paper's table in Sec. 3.2, harder motions repeated). Phase 1: 300 s of simulated time
+# per slot (per copy); phase 2, the last 2 M of 12 M steps: 30 s per slot, switching 10x more
+# often to reduce forgetting. The phase changes by itself (the reference needed a code edit).
+CURRICULUM = ("golf", "golf", "tennis", "tennis", "guitar", "violin", "wave_both",
+              "golf", "golf", "tennis", "tennis", "wave_left", "wave_right")
+
+
+@dataclass
+class Curriculum:
+    slots: tuple            # the slot pattern, restricted to the motions being trained
+    phase2_start: int       # step (summed over copies) where phase 2 begins
+    slot_steps: tuple       # steps per slot in phase 1 and phase 2 (summed over copies)
+    scaled: bool            # slots shortened so each phase visits every motion
+
+
+def make_curriculum(cfg: Config) -> Curriculum:
+    """The slot schedule for cfg.motions and cfg.steps. A subset keeps the pattern's order
+    and repeats (golf, guitar -> golf, golf, guitar, golf, golf). When a phase is too short
+    for one full cycle at the paper's slot length, its slots are shortened so that the phase
+    visits every motion once (and `scaled` says so)."""
+    motions = parse_motions(cfg.motions)
+    slots = tuple(m for m in CURRICULUM if m in motions)
+    phase2_start = int(round(cfg.steps * (1.0 - cfg.fast_phase_fraction)))
+    slot_steps = [int(round(seconds / cfg.control_dt)) * cfg.num_envs
+                  for seconds in (cfg.slot_seconds, cfg.fast_slot_seconds)]
+    scaled = False
+    for phase, length in enumerate((phase2_start, cfg.steps - phase2_start)):
+        if 0 < length < slot_steps[phase] * len(slots):
+            slot_steps[phase] = max(cfg.num_envs, length // len(slots))
+            scaled = True
+    return Curriculum(slots, phase2_start, tuple(slot_steps), scaled)
+
+
+def curriculum_slot(cur: Curriculum, step: int) -> tuple[int, str, int]:
+    """(slot index, motion, phase) at a step count. As in the reference,
+    slot = floor((t mod 13 T_slot) / T_slot), t the simulated time per copy."""
+    if step < cur.phase2_start:
+        phase, k = 1, step // cur.slot_steps[0]
+    else:
+        phase, k = 2, (step - cur.phase2_start) // cur.slot_steps[1]
+    index = int(k % len(cur.slots))
+    return index, cur.slots[index], phase
+
+
+# =============================================================================================
+# 8. PPO (Sec. 2.2), written out
+# =============================================================================================
+# Actor: MLP 46 -> 512 -> 512 -> 512 -> 19, the mean of a Gaussian over u_nn, with a learned
+# state-independent log std; critic: a separate MLP 46 -> 128 -> 128 -> 1 (paper Sec. 2.2 B).
+# SiLU (swish) activations, as ML-Agents, which the paper used.
+
+class RunningNorm:
+    """Running mean and variance of the observations (ML-Agents' `normalize: true`):
+    x -> clip((x - mean) / std, -5, 5). Updated with every batch collected."""
+
+    def __init__(self, size: int, clip: float = 5.0):
+        self.mean, self.var, self.count, self.clip = np.zeros(size), np.ones(size), 1e-4, clip
+
+    def update(self, x: np.ndarray) -> None:
+        # Chan et al.'s parallel update of mean and variance with a batch
+        b_mean, b_var, b_count = x.mean(axis=0), x.var(axis=0), len(x)
+        delta, total = b_mean - self.mean, self.count + b_count
+        self.mean = self.mean + delta * b_count / total
+        self.var = (self.var * self.count + b_var * b_count
+                    + delta ** 2 * self.count * b_count / total) / total
+        self.count = total
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        return np.clip((x - self.mean) / np.sqrt(self.var + 1e-8), -self.clip, self.clip)
+
+
+def mlp(sizes: list[int]):
+    import torch.nn as nn
+    layers = []
+    for i in range(len(sizes) - 1):
+        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
+        if i < len(sizes) - 2:
+            layers.append(nn.SiLU())
+    return nn.Sequential(*layers)
+
+
+def make_agent(cfg: Config):
+    """The actor-critic as a torch ModuleDict: actor (mean), log_std, critic."""
+    import torch
+    import torch.nn as nn
+    actor = mlp([OBS_SIZE, 512, 512, 512, NUM_JOINTS])
+    with torch.no_grad():       # small initial actions: start from the feedforward's replay
+        actor[-1].weight.mul_(0.01)
+        actor[-1].bias.zero_()
+    agent = nn.ModuleDict({"actor": actor, "critic": mlp([OBS_SIZE, 128, 128, 1])})
+    agent.log_std = nn.Parameter(torch.full((NUM_JOINTS,), cfg.init_log_std))
+    return agent
+
+
+def policy(agent, obs):
+    """The Gaussian policy pi(u_nn | o) and the value V(o), for normalised observations."""
+    import torch
+    mean = agent["actor"](obs)
+    return torch.distributions.Normal(mean, agent.log_std.exp().expand_as(mean)), \
+        agent["critic"](obs).squeeze(-1)
+
+
+def gae(rewards, values, next_values, dones, gamma: float, lam: float):
+    """Generalised advantage estimation (Schulman et al. 2016), arrays (T, N):
+    delta_t = r_t + gamma V(s_t+1) - V(s_t);  A_t = delta_t + gamma lam (1 - done_t) A_t+1.
+    next_values holds V(s_t+1): 0 where the episode terminated (no future), V(final
+    observation) where it was truncated (the future still counts), else V of the next obs."""
+    advantages = np.zeros_like(rewards)
+    last = np.zeros(rewards.shape[1:], dtype=rewards.dtype)
+    for t in reversed(range(len(rewards))):
+        delta = rewards[t] + gamma * next_values[t] - values[t]
+        last = delta + gamma * lam * (1.0 - dones[t]) * last
+        advantages[t] = last
+    return advantages, advantages + values
+
+
+def clipped_surrogate(ratio, advantages, epsilon: float):
+    """L^CLIP per sample (Schulman et al. 2017, Eq. 7):
+    min(r_t A_t, clip(r_t, 1 - epsilon, 1 + epsilon) A_t), r_t = pi(a|s) / pi_old(a|s).
+    Once the ratio has moved more than epsilon in the direction the advantage favours, the
+    objective is flat: no incentive to move the policy further from the one that collected
+    the data."""
+    import torch
+    return torch.min(ratio * advantages, torch.clamp(ratio, 1 - epsilon, 1 + epsilon) * advantages)
+
+
+def ppo_loss(agent, obs, actions, old_logp, advantages, returns, epsilon: float, beta: float,
+             value_coef: float):
+    """The PPO objective on one minibatch (Schulman et al. 2017), to be minimised."""
+    import torch
+    dist, value = policy(agent, obs)
+    logp = dist.log_prob(actions).sum(-1)
+    ratio = torch.exp(logp - old_logp)                                 # r_t = pi / pi_old
+    adv = (advantages - advantages.mean()) / (advantages.std() + 1e-8)  # normalised A_t
+    policy_loss = -clipped_surrogate(ratio, adv, epsilon).mean()       # -L^CLIP
+    value_loss = 0.5 * (value - returns).pow(2).mean()                 # (V - R)^2 / 2
+    entropy = dist.entropy().sum(-1).mean()                            # H[pi], exploration
+    loss = policy_loss + value_coef * value_loss - beta * entropy
+    return loss, {"policy_loss": policy_loss.item(), "value_loss": value_loss.item(),
+                  "entropy": entropy.item(),
+                  "clip_fraction": ((ratio - 1).abs() > epsilon).float().mean().item()}
+
+
+def schedule(start: float, end: float, progress: float) -> float:
+    """Linear decay from start (progress 0) to end (progress 1), as ML-Agents' 'linear'."""
+    return start + (end - start) * min(max(progress, 0.0), 1.0)
+
+
+# =============================================================================================
+# 9. Training: `python instruction_learning.py --motions all`
+# =============================================================================================
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used; the message names the file and the problem."""
+
+
+POLICY_KEYS = ("format", "config", "agent", "obs_mean", "obs_var", "obs_count", "step",
+               "wall_seconds")
+TRAINING_KEYS = POLICY_KEYS + ("optimizer", "iteration", "numpy_rng", "torch_rng")
+
+
+def save_checkpoint(path: Path, state: dict) -> None:
+    """torch.save to a temporary file in the same folder, then rename: an interrupted write
+    never destroys the last good checkpoint."""
+    import torch
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
+    os.close(fd)
+    try:
+        torch.save(state, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def load_checkpoint(path: str | os.PathLike, for_training: bool = False) -> dict:
+    """A checkpoint (a .pt file, or a run folder's checkpoint.pt). for_training: it must also
+    hold what resuming needs (an exported policy holds only what acting needs)."""
+    import torch
+    path = Path(path)
+    if path.is_dir():
+        path = path / "checkpoint.pt"
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:  # torch raises many kinds for a damaged or foreign file
+        raise CheckpointError(f"{path}: not a readable checkpoint ({type(error).__name__}: "
+                              f"{str(error).splitlines()[0][:200]})") from None
+    if not isinstance(state, dict) or state.get("format") != "instruction-learning-1":
+        raise CheckpointError(f"{path}: not a checkpoint of this project (expected a dict "
+                              f"with format 'instruction-learning-1')")
+    missing = [k for k in (TRAINING_KEYS if for_training else POLICY_KEYS) if k not in state]
+    if missing:
+        raise CheckpointError(f"{path}: checkpoint is missing {missing}")
+    return state
+
+
+def export_policy(checkpoint: str | os.PathLike, path: str | os.PathLike) -> None:
+    """A checkpoint without the optimiser and random states: what evaluating and playing
+    need, a third of the size (the project ships its policy this way)."""
+    state = load_checkpoint(checkpoint)
+    save_checkpoint(Path(path), {k: state[k] for k in POLICY_KEYS})
+
+
+def _restore(agent, optimizer, norm: RunningNorm, state: dict) -> None:
+    agent.load_state_dict(state["agent"])
+    if optimizer is not None:
+        optimizer.load_state_dict(state["optimizer"])
+    norm.mean, norm.var = state["obs_mean"].numpy(), state["obs_var"].numpy()
+    norm.count = float(state["obs_count"])
+
+
+def config_from_checkpoint(state: dict, **overrides) -> Config:
+    known = {f.name for f in dataclasses.fields(Config)}
+    values = {k: v for k, v in state["config"].items() if k in known}
+    values.update(overrides)
+    return Config(**values)
+
+
+def train(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
+          log=print) -> dict:
+    """PPO with the curriculum. Writes run_dir/config.json, metrics.jsonl (one line per
+    update) and checkpoint.pt (periodically, at the end, and on Ctrl-C / SIGTERM).
+    resume=True continues from run_dir/checkpoint.pt (its config wins). Returns the last
+    metrics line."""
+    import signal
+    import torch
+    run_dir = Path(run_dir)
+    state = None
+    if resume:
+        state = load_checkpoint(run_dir / "checkpoint.pt", for_training=True)
+        cfg = config_from_checkpoint(state)
+    torch.set_num_threads(cfg.torch_threads or os.cpu_count())
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+
+    motions = parse_motions(cfg.motions)
+    clips = []
+    for name in motions:
+        clip, _ = load_motion(find_motion(name, _resolve(cfg.clips)))
+        clips.append(clip)
+    env = InstructionEnv(cfg, clips)
+    cur = make_curriculum(cfg)
+    agent = make_agent(cfg)
+    optimizer = torch.optim.Adam(agent.parameters(), lr=cfg.learning_rate, eps=1e-5)
+    norm = RunningNorm(OBS_SIZE)
+    step, iteration, wall_before = 0, 0, 0.0
+    if state is not None:
+        _restore(agent, optimizer, norm, state)
+        step, iteration = int(state["step"]), int(state["iteration"])
+        wall_before = float(state["wall_seconds"])
+        rng.bit_generator.state = state["numpy_rng"]
+        torch.set_rng_state(state["torch_rng"])
+        log(f"resuming {run_dir} at step {step:,} of {cfg.steps:,}")
+    else:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(run_dir / "config.json", dataclasses.asdict(cfg))
+    if cur.scaled:
+        log(f"note: {cfg.steps:,} steps are too few for the paper's slot lengths; slots "
+            f"shortened to {cur.slot_steps[0] // cfg.num_envs * cfg.control_dt:.0f} s "
+            f"(phase 1) and {cur.slot_steps[1] // cfg.num_envs * cfg.control_dt:.0f} s "
+            f"(phase 2) of simulated time so every motion is visited")
+
+    T, N = cfg.buffer_size // cfg.num_envs, cfg.num_envs
+    buf = {k: np.zeros((T, N) + shape, dtype=np.float32) for k, shape in (
+        ("obs", (OBS_SIZE,)), ("actions", (NUM_JOINTS,)), ("logp", ()), ("values", ()),
+        ("rewards", ()), ("dones", ()), ("next_values", ()))}
+    ep_return, ep_length = np.zeros(N), np.zeros(N, dtype=np.int64)
+    finished = []                       # (return, length, completed) of recent episodes
+    episodes_total = 0
+    stop = {"signal": None}
+
+    def on_signal(signum, frame):       # finish the current step, then save and leave
+        stop["signal"] = signal.Signals(signum).name
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def checkpoint(tag: str = "") -> None:
+        save_checkpoint(run_dir / "checkpoint.pt", {
+            "format": "instruction-learning-1", "config": dataclasses.asdict(cfg),
+            "agent": agent.state_dict(), "optimizer": optimizer.state_dict(),
+            "obs_mean": torch.tensor(norm.mean), "obs_var": torch.tensor(norm.var),
+            "obs_count": float(norm.count), "step": step, "iteration": iteration,
+            "wall_seconds": wall_before + time.perf_counter() - start,
+            "numpy_rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state()})
+        if tag:
+            log(f"checkpoint saved ({tag}) at step {step:,}: {run_dir / 'checkpoint.pt'}")
+
+    start = last_print = time.perf_counter()
+    last_checkpoint = step
+    slot, motion, phase = curriculum_slot(cur, step)
+    env.set_clip(motions.index(motion))
+    obs = env.reset()
+    line = {}
+    try:
+        while step < cfg.steps and stop["signal"] is None:
+            # ---- collect T steps from each of the N copies
+            t_env = t_policy = 0.0
+            for t in range(T):
+                slot, motion, phase = curriculum_slot(cur, step)
+                env.set_clip(motions.index(motion))    # takes effect at each next episode
+                norm.update(obs)
+                o = norm(obs).astype(np.float32)
+                tic = time.perf_counter()
+                with torch.no_grad():
+                    dist, value = policy(agent, torch.from_numpy(o))
+                    action = dist.sample()
+                    logp = dist.log_prob(action).sum(-1)
+                toc = time.perf_counter()
+                obs, reward, term, trunc, info = env.step(action.numpy().astype(np.float64))
+                t_policy += toc - tic
+                t_env += time.perf_counter() - toc
+                buf["obs"][t], buf["actions"][t], buf["logp"][t] = o, action.numpy(), logp.numpy()
+                buf["values"][t], buf["rewards"][t] = value.numpy(), reward
+                done = term | trunc
+                buf["dones"][t] = done
+                # V(s_t+1): filled from the next step's value below; truncated copies need the
+                # value of their final observation (the reset obs is another episode's)
+                buf["next_values"][t] = 0.0
+                if trunc.any():
+                    with torch.no_grad():
+                        fo = torch.from_numpy(norm(info["final_obs"][trunc]).astype(np.float32))
+                        buf["next_values"][t][trunc] = agent["critic"](fo).squeeze(-1).numpy()
+                ep_return += reward
+                ep_length += 1
+                for i in np.flatnonzero(done):    # (return, length, reached the end)
+                    finished.append((ep_return[i], ep_length[i], bool(trunc[i])))
+                    ep_return[i], ep_length[i] = 0.0, 0
+                step += N
+            with torch.no_grad():
+                last_value = agent["critic"](torch.from_numpy(norm(obs).astype(np.float32)))
+            following = np.concatenate([buf["values"][1:], last_value.numpy().T], axis=0)
+            not_done = 1.0 - buf["dones"]
+            buf["next_values"] += not_done * following   # continuing: V of the next obs
+
+            # ---- PPO update: `epochs` passes over the buffer in minibatches
+            tic = time.perf_counter()
+            progress = step / cfg.steps
+            lr = schedule(cfg.learning_rate, 0.0, progress)
+            epsilon = schedule(cfg.clip_epsilon, 0.1, progress)
+            beta = schedule(cfg.entropy_beta, 1e-5, progress)
+            for group in optimizer.param_groups:
+                group["lr"] = lr
+            advantages, returns = gae(buf["rewards"], buf["values"], buf["next_values"],
+                                      buf["dones"], cfg.gamma, cfg.gae_lambda)
+            flat = {k: torch.from_numpy(v.reshape(T * N, *v.shape[2:])) for k, v in (
+                ("obs", buf["obs"]), ("actions", buf["actions"]), ("logp", buf["logp"]),
+                ("advantages", advantages), ("returns", returns))}
+            stats = []
+            for _ in range(cfg.epochs):
+                order = torch.from_numpy(rng.permutation(T * N))
+                for lo in range(0, T * N - cfg.minibatch_size + 1, cfg.minibatch_size):
+                    idx = order[lo:lo + cfg.minibatch_size]
+                    loss, info_ = ppo_loss(agent, flat["obs"][idx], flat["actions"][idx],
+                                           flat["logp"][idx], flat["advantages"][idx],
+                                           flat["returns"][idx], epsilon, beta, cfg.value_coef)
+                    optimizer.zero_grad()
+                    loss.backward()
+                    # clip the actor's and the critic's gradients separately: the value loss
+                    # is on the scale of returns (~100) and would swamp the policy's
+                    for part in ("actor", "critic"):
+                        torch.nn.utils.clip_grad_norm_(agent[part].parameters(), cfg.max_grad_norm)
+                    optimizer.step()
+                    stats.append(info_)
+            t_update = time.perf_counter() - tic
+            iteration += 1
+
+            # ---- log
+            recent = finished[-100:]
+            wall = wall_before + time.perf_counter() - start
+            line = {"step": step, "iteration": iteration, "wall_seconds": round(wall, 1),
+                    "motion": motion, "slot": slot, "phase": phase,
+                    "episode_reward": float(np.mean([r for r, _, _ in recent])) if recent else None,
+                    "episode_length": float(np.mean([n for _, n, _ in recent])) if recent else None,
+                    "completed": float(np.mean([c for _, _, c in recent])) if recent else None,
+                    "episodes": episodes_total + len(finished), "faults": env.faults,
+                    "lr": lr, "epsilon": epsilon, "beta": beta,
+                    "seconds_env": round(t_env, 2), "seconds_policy": round(t_policy, 2),
+                    "seconds_update": round(t_update, 2),
+                    **{k: float(np.mean([s[k] for s in stats])) for k in stats[0]}}
+            episodes_total += max(0, len(finished) - 100)
+            finished = finished[-100:]
+            with open(run_dir / "metrics.jsonl", "a") as f:
+                f.write(json.dumps(line) + "\n")
+            now = time.perf_counter()
+            if now - last_print >= 30 or step >= cfg.steps or iteration == 1:
+                last_print = now
+                rate = (step - (state["step"] if state else 0)) / (now - start)
+                eta = (cfg.steps - step) / max(rate, 1e-9)
+                log(f"step {step:>11,}/{cfg.steps:,}  {rate:6.0f} steps/s  ETA {eta / 60:6.1f} min  "
+                    f"reward {line['episode_reward'] or 0:7.2f}  length "
+                    f"{line['episode_length'] or 0:6.1f}  motion {motion} (slot {slot + 1}/"
+                    f"{len(cur.slots)}, phase {phase})")
+            if step - last_checkpoint >= cfg.checkpoint_every:
+                checkpoint()
+                last_checkpoint = step
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        checkpoint("interrupted by " + stop["signal"] if stop["signal"] else "end")
+    return line
+
+
+def _resolve(folder: str) -> Path:
+    """A clips folder relative to the working directory, or else to this file."""
+    path = Path(folder)
+    return path if path.is_dir() or path.is_absolute() else HERE / path
+
+
+# =============================================================================================
+# 10. Evaluation (Sec. 3.2) and watching the policy
+# =============================================================================================
+
+def load_policy(checkpoint: str | os.PathLike):
+    """(agent, normaliser, config) of a checkpoint, ready to act."""
+    state = load_checkpoint(checkpoint)
+    cfg = config_from_checkpoint(state)
+    agent, norm = make_agent(cfg), RunningNorm(OBS_SIZE)
+    _restore(agent, None, norm, state)
+    agent.eval()
+    return agent, norm, cfg
+
+
+def mean_action(agent, norm: RunningNorm, obs: np.ndarray) -> np.ndarray:
+    import torch
+    with torch.no_grad():
+        return agent["actor"](torch.from_numpy(norm(obs).astype(np.float32))).numpy() \
+            .astype(np.float64)
+
+
+def evaluate_clip(cfg: Config, clip: Clip, agent=None, norm=None, episodes: int = 10,
+                  start_noise_deg: float = 1.0, seed: int = 0) -> dict:
+    """Play a clip from its start `episodes` times at once (one copy each) with the policy's
+    mean action (agent None: u_nn = 0, which with k_b = 0 is pure replay), until each
+    episode ends. Physics and policy are deterministic, so copies after the first start with
+    the joints perturbed by a small random offset (start_noise_deg, uniform) to make the
+    episodes differ. Per step: pelvis position error (m), orientation error (deg) and the
+    mean |joint angle - feedforward| (deg) over the 19 joints."""
+    cfg = dataclasses.replace(cfg, num_envs=episodes, threads=min(cfg.threads or 0, episodes))
+    env = InstructionEnv(cfg, clip)
+    rng = np.random.default_rng(seed)
+    obs = env.reset()
+    noise = rng.uniform(-1, 1, (episodes, NUM_JOINTS)) * np.radians(start_noise_deg)
+    noise[0] = 0.0
+    env.qpos[:, 7:] += noise
+    obs = observe(env.qpos, env.qvel)
+    alive = np.ones(episodes, dtype=bool)
+    completed = np.zeros(episodes, dtype=bool)
+    pos_err, rot_err, joint_dev, length = [], [], [], np.zeros(episodes, dtype=np.int64)
+    while alive.any():
+        u_nn = np.zeros((episodes, NUM_JOINTS)) if agent is None else mean_action(agent, norm, obs)
+        u_ff, _, _ = env.reference(env.step_count + 1)
+        obs, _, term, trunc, info = env.step(u_nn)
+        q = info["final_obs"][:, 8:27]
+        for i in np.flatnonzero(alive):
+            pos_err.append((i, info["pos_err"][i]))
+            rot_err.append((i, info["angle_deg"][i]))
+            joint_dev.append((i, np.degrees(np.abs(q[i] - u_ff[i]).mean())))
+        length[alive] += 1
+        completed |= alive & trunc
+        alive &= ~(term | trunc)
+    values = lambda rows: np.array([v for _, v in rows])  # noqa: E731
+    return {"episodes": episodes, "completed": int(completed.sum()),
+            "terminated": int(episodes - completed.sum()),
+            "clip_steps": int(len(env.refs[0]) - 1), "mean_length": float(length.mean()),
+            "pos_err_mean": float(values(pos_err).mean()), "pos_err_max": float(values(pos_err).max()),
+            "rot_err_mean_deg": float(values(rot_err).mean()),
+            "rot_err_max_deg": float(values(rot_err).max()),
+            "joint_dev_mean_deg": float(values(joint_dev).mean())}
+
+
+def tracking_trace(cfg: Config, clip: Clip, agent=None, norm=None) -> dict[str, np.ndarray]:
+    """One episode from the clip's start with the mean action: time, pelvis position error
+    and orientation error per step (for Fig. 6)."""
+    env = InstructionEnv(dataclasses.replace(cfg, num_envs=1, threads=1), clip)
+    obs = env.reset()
+    t, pos, rot = [], [], []
+    while True:
+        u_nn = np.zeros((1, NUM_JOINTS)) if agent is None else mean_action(agent, norm, obs)
+        obs, _, term, trunc, info = env.step(u_nn)
+        t.append(len(t) * cfg.control_dt + cfg.control_dt)
+        pos.append(info["pos_err"][0])
+        rot.append(info["angle_deg"][0])
+        if term[0] or trunc[0]:
+            return {"time": np.array(t), "pos_err": np.array(pos), "rot_err_deg": np.array(rot),
+                    "completed": bool(trunc[0])}
+
+
+def evaluate(checkpoint: str | None, targets: list[str], clips_dir: str, episodes: int,
+             overrides: dict, json_path: str | None = None, log=print) -> dict:
+    """Evaluate a checkpoint (None: no policy, u_nn = 0) on motions by name or clips by path.
+    overrides: config values to change for the evaluation (e.g. k_b = 0 for pure replay)."""
+    if checkpoint is None:
+        agent = norm = None
+        cfg = Config(**overrides)
+    else:
+        agent, norm, cfg = load_policy(checkpoint)
+        cfg = dataclasses.replace(cfg, **overrides)
+    results = {}
+    log(f"{'motion':30s} {'done':>7s} {'pos err mean/max (m)':>21s} "
+        f"{'rot err mean/max (deg)':>23s} {'joint dev (deg)':>15s}")
+    for target in targets:
+        path = find_motion(target, _resolve(clips_dir)) if target in MOTIONS else Path(target)
+        clip, _ = load_motion(path)
+        name = target if target in MOTIONS else path.name
+        r = evaluate_clip(cfg, clip, agent, norm, episodes)
+        r["clip"] = str(path)
+        results[name] = r
+        log(f"{name:30s} {r['completed']:>3d}/{r['episodes']:<3d} {r['pos_err_mean']:10.3f} / "
+            f"{r['pos_err_max']:.3f} {r['rot_err_mean_deg']:11.2f} / {r['rot_err_max_deg']:6.2f} "
+            f"{r['joint_dev_mean_deg']:15.2f}")
+    report = {"checkpoint": checkpoint, "k_b": cfg.k_b, "motions": results}
+    if json_path:
+        write_json_atomic(json_path, report)
+    return report
+
+
+def play(checkpoint: str, target: str, clips_dir: str, video: str | None, overrides: dict,
+         fps: float = 25.0, width: int = 320, height: int = 240, log=print) -> None:
+    """Run the policy on one clip with physics: the MuJoCo viewer where a display exists, or
+    a GIF with --video (headless, MUJOCO_GL=egl)."""
+    agent, norm, cfg = load_policy(checkpoint)
+    cfg = dataclasses.replace(cfg, num_envs=1, threads=1, **overrides)
+    path = find_motion(target, _resolve(clips_dir)) if target in MOTIONS else Path(target)
+    clip, _ = load_motion(path)
+    env = InstructionEnv(cfg, clip)
+    obs = env.reset()
+    every = max(1, int(round(1.0 / (fps * cfg.control_dt))))
+    frames, viewer, renderer = [], None, None
+    data = mujoco.MjData(env.model)       # a copy of copy 0's pose, to draw
+    if video is None:
+        import mujoco.viewer
+        if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+            raise CheckpointError("no display for the MuJoCo viewer: give --video PATH.gif "
+                                  "to record headless (with MUJOCO_GL=egl)")
+        viewer = mujoco.viewer.launch_passive(env.model, data)
+    else:
+        renderer = mujoco.Renderer(env.model, height, width)
+        camera = mujoco.MjvCamera()
+        camera.distance, camera.azimuth, camera.elevation = 2.8, 150.0, -10.0
+    k = 0
+    while True:
+        obs, _, term, trunc, info = env.step(mean_action(agent, norm, obs))
+        k += 1
+        if not (term[0] or trunc[0]):        # (a finished copy has been reset already)
+            data.qpos[:] = env.qpos[0]
+            mujoco.mj_kinematics(env.model, data)
+        if renderer is not None and k % every == 0:
+            camera.lookat[:] = [data.qpos[0], data.qpos[1], 0.85]
+            renderer.update_scene(data, camera)
+            frames.append(renderer.render().copy())
+        if viewer is not None:
+            viewer.sync()
+            time.sleep(cfg.control_dt)
+        if term[0] or trunc[0]:
+            log(f"{path.name}: {'completed' if trunc[0] else 'terminated'} after {k} steps "
+                f"({k * cfg.control_dt:.1f} s)")
+            break
+    if renderer is not None:
+        renderer.close()
+        write_gif(frames, video, 1.0 / (every * cfg.control_dt))
+        log(f"wrote {video}")
+
+
+def read_metrics(run_dir: str | os.PathLike) -> list[dict]:
+    """The metrics lines of a run (a line cut short by an interruption is skipped)."""
+    rows = []
+    with open(Path(run_dir) / "metrics.jsonl") as f:
+        for line in f:
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError:
+                pass
+    return rows
+
+
+def paper_figures(run_dir: str | os.PathLike, checkpoint: str | os.PathLike | None,
+                  out_dir: str | os.PathLike, episodes: int = 5, log=print) -> dict:
+    """Figs. 3, 5 and 6 of the paper, drawn with matplotlib into out_dir:
+    fig3_cumulative_reward.png: mean episode reward over training, motion switches marked;
+    fig5_tracking_error.png: average and max pelvis position and orientation error per task;
+    fig6_error_over_time.png: position and orientation error over time, guitar and violin.
+    Returns the evaluation used for Fig. 5."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    checkpoint = checkpoint or Path(run_dir) / "checkpoint.pt"
+
+    def save(fig, name):
+        tmp = out_dir / (name + ".tmp.png")
+        fig.savefig(tmp, dpi=90)
+        plt.close(fig)
+        os.replace(tmp, out_dir / (name + ".png"))
+        log(f"wrote {out_dir / (name + '.png')}")
+
+    rows = [r for r in read_metrics(run_dir) if r.get("episode_reward") is not None]
+    fig, ax = plt.subplots(figsize=(10, 4))
+    steps = np.array([r["step"] for r in rows])
+    ax.plot(steps / 1e6, [r["episode_reward"] for r in rows], lw=1)
+    colours = dict(zip(MOTIONS, plt.cm.tab10.colors))
+    for i, r in enumerate(rows):               # shade each slot by its motion
+        if i == 0 or r["motion"] != rows[i - 1]["motion"] or r["slot"] != rows[i - 1]["slot"]:
+            ax.axvline(r["step"] / 1e6, color=colours[r["motion"]], lw=0.8, alpha=0.8)
+    for name, colour in colours.items():
+        ax.plot([], [], color=colour, label=name)
+    ax.set_xlabel("environment steps (millions)")
+    ax.set_ylabel("mean episode reward")
+    ax.set_title("Fig. 3: cumulative reward during training (lines: motion switches)")
+    ax.legend(fontsize=7, ncol=7, loc="lower right")
+    fig.tight_layout()
+    save(fig, "fig3_cumulative_reward")
+
+    agent, norm, cfg = load_policy(checkpoint)
+    evaluation = {}
+    for name in MOTIONS:
+        clip, _ = load_motion(find_motion(name, _resolve(cfg.clips)))
+        evaluation[name] = evaluate_clip(cfg, clip, agent, norm, episodes)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    x = np.arange(len(MOTIONS))
+    for ax, key, unit in ((axes[0], "pos_err", "m"), (axes[1], "rot_err", "deg")):
+        suffix = "" if unit == "m" else "_deg"
+        ax.bar(x - 0.2, [evaluation[n][f"{key}_mean{suffix}"] for n in MOTIONS], 0.4,
+               label="average error")
+        ax.bar(x + 0.2, [evaluation[n][f"{key}_max{suffix}"] for n in MOTIONS], 0.4,
+               label="max error")
+        ax.set_xticks(x, MOTIONS, rotation=30, fontsize=8)
+        ax.set_ylabel(f"pelvis {'position' if unit == 'm' else 'orientation'} error ({unit})")
+        ax.legend(fontsize=8)
+    fig.suptitle(f"Fig. 5: motion tracking error ({episodes} episodes per task, mean action)")
+    fig.tight_layout()
+    save(fig, "fig5_tracking_error")
+
+    fig, axes = plt.subplots(2, 1, figsize=(9, 5), sharex=True)
+    for name in ("guitar", "violin"):
+        clip, _ = load_motion(find_motion(name, _resolve(cfg.clips)))
+        trace = tracking_trace(cfg, clip, agent, norm)
+        axes[0].plot(trace["time"], trace["pos_err"], label=name)
+        axes[1].plot(trace["time"], trace["rot_err_deg"], label=name)
+    axes[0].set_ylabel("position error (m)")
+    axes[1].set_ylabel("rotation error (deg)")
+    axes[1].set_xlabel("time (s)")
+    axes[0].legend()
+    fig.suptitle("Fig. 6: tracking error over time")
+    fig.tight_layout()
+    save(fig, "fig6_error_over_time")
+    return evaluation
+
+
+# =============================================================================================
+# 11. Joint-drive check, benchmark, and seeing a clip
 # =============================================================================================
 
 def measure_joint_tracking(cfg: Config, frequency: float = 1.0, amplitude: float = 0.5,
@@ -1259,7 +2052,7 @@ def write_json_atomic(path: str | os.PathLike, obj) -> None:
 
 
 # =============================================================================================
-# 8. Command line
+# 12. Command line
 # =============================================================================================
 
 def _motion_command(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
@@ -1271,7 +2064,7 @@ def _motion_command(args: argparse.Namespace, parser: argparse.ArgumentParser) -
             parser.error(str(error))
         report = {}
         print(f"{'motion':11s} {'clip':34s} {'frames':>6s} {'s':>5s} {'keypoint err (m)':>16s} "
-              f"{'clamped':>8s} {'foot slide (m)':>14s}")
+              f"{'clamped':>8s} {'foot slide (m)':>14s} {'balance shift (m)':>17s}")
         for name in names:
             path = find_motion(name, args.clips)
             clip, rep = load_motion(path, model)
@@ -1280,7 +2073,8 @@ def _motion_command(args: argparse.Namespace, parser: argparse.ArgumentParser) -
                 row.update(dataclasses.asdict(rep))
             report[name] = row
             err = f"{rep.mean_keypoint_error:16.3f}" if rep else f"{'(H1 clip)':>16s}"
-            extra = f"{rep.clamped_fraction:8.1%} {rep.foot_slide:14.3f}" if rep else ""
+            extra = f"{rep.clamped_fraction:8.1%} {rep.foot_slide:14.3f} " \
+                f"{rep.balance_shift_max:17.3f}" if rep else ""
             print(f"{name:11s} {path.name:34s} {len(clip.time):6d} {clip.duration:5.1f} {err} "
                   f"{extra}")
         print("keypoint err: mean distance between H1's and the (scaled) human's knees, ankles, "
@@ -1327,14 +2121,82 @@ def _motion_command(args: argparse.Namespace, parser: argparse.ArgumentParser) -
     return 0
 
 
+def _learning_command(args: argparse.Namespace, argv: list[str],
+                      parser: argparse.ArgumentParser) -> int:
+    """Train (default), resume, evaluate or play."""
+    given = {a[2:].split("=")[0].replace("-", "_") for a in argv if a.startswith("--")}
+    config_names = {f.name for f in dataclasses.fields(Config)}
+    overrides = {k: getattr(args, k) for k in given & config_names
+                 if k not in ("motions", "clips")}
+    if sum(bool(x) for x in (args.eval, args.play, args.resume)) > 1:
+        parser.error("give only one of --eval, --play and --resume")
+    if args.eval:
+        try:
+            targets = [t.strip() for t in args.motions.split(",")] if args.motions != "all" \
+                else list(MOTIONS)
+            if args.episodes < 1:
+                raise ValueError(f"--episodes must be at least 1, got {args.episodes}")
+            Config(**{**overrides})    # validate the overrides
+        except ValueError as error:
+            parser.error(str(error))
+        for t in targets:
+            if t not in MOTIONS and not Path(t).exists():
+                parser.error(f"--motions: {t!r} is neither a motion name ({', '.join(MOTIONS)}) "
+                             f"nor an existing clip path")
+        checkpoint = None if args.eval.lower() == "none" else args.eval
+        evaluate(checkpoint, targets, args.clips, args.episodes, overrides, args.json)
+        return 0
+    if args.play:
+        if not args.motion:
+            parser.error("--play needs --motion NAME (or a clip path)")
+        if args.video and not args.video.lower().endswith(".gif"):
+            parser.error(f"--video must end in .gif, got {args.video}")
+        play(args.play, args.motion, args.clips, args.video, overrides)
+        return 0
+    if args.resume:
+        train(Config(), args.resume, resume=True)
+        return 0
+    try:
+        cfg = config_from_args(args)
+    except ValueError as error:
+        parser.error(str(error))
+    run_dir = args.run_dir or str(HERE / "runs" / (cfg.motions.replace(",", "+") + "-"
+                                                   + time.strftime("%Y%m%d-%H%M%S")))
+    print(f"training {cfg.motions} for {cfg.steps:,} steps with {cfg.num_envs} copies; "
+          f"run folder {run_dir}")
+    train(cfg, run_dir)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="instruction_learning.py",
         description="Instruction learning for Unitree H1 whole-body motion (Xu et al.).")
+    parser.epilog = ("Train: instruction_learning.py --motions all [--steps N] [--run-dir DIR]; "
+                     "resume: --resume RUN_DIR; evaluate: --eval CHECKPOINT [--motions ...] "
+                     "[--episodes E] [--json PATH]; watch: --play CHECKPOINT --motion NAME "
+                     "[--video PATH.gif]. Every constant of the method is a flag (below).")
+    mode = parser.add_argument_group("what to do (default: train)")
+    mode.add_argument("--run-dir", metavar="DIR", help="training: where the config, metrics and "
+                      "checkpoints go (default: runs/<motions>-<date-time>)")
+    mode.add_argument("--resume", metavar="RUN_DIR", help="continue the training run in RUN_DIR "
+                      "from its checkpoint (its config is used)")
+    mode.add_argument("--eval", metavar="CHECKPOINT", help="evaluate a checkpoint (a .pt file or "
+                      "a run folder; 'none' for no policy, u_nn = 0) on --motions, which may "
+                      "also be paths of clips")
+    mode.add_argument("--episodes", type=int, default=10, help="evaluation episodes per motion")
+    mode.add_argument("--json", metavar="PATH", help="evaluation: also write the table as JSON")
+    mode.add_argument("--play", metavar="CHECKPOINT", help="run a checkpoint on --motion with "
+                      "physics, in the viewer or into --video")
+    mode.add_argument("--motion", help="the motion (name or clip path) for --play")
+    mode.add_argument("--video", metavar="PATH.gif", help="--play: record a GIF instead of "
+                      "opening the viewer")
+    add_config_flags(parser)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
     p = sub.add_parser("bench", help="physics and environment throughput")
-    p.add_argument("--steps", type=int, default=1000, help="control steps to time per case")
+    p.add_argument("--control-steps", type=int, default=1000,
+                   help="control steps to time per case")
     p.add_argument("--json", metavar="PATH", help="also write the figures as JSON to PATH")
     add_config_flags(p)
 
@@ -1367,19 +2229,43 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--height", type=int, default=240, help="video height in pixels")
     p.add_argument("--azimuth", type=float, default=150.0, help="camera azimuth, degrees")
 
+    p = sub.add_parser("figures", help="draw the paper's Figs. 3, 5 and 6 from a run folder "
+                       "and a checkpoint")
+    p.add_argument("run", help="the training run folder (metrics.jsonl)")
+    p.add_argument("--checkpoint", help="checkpoint to evaluate (default: RUN/checkpoint.pt)")
+    p.add_argument("--out", default="figures", help="output folder (default: figures/)")
+    p.add_argument("--episodes", type=int, default=5, help="evaluation episodes per task")
+
+    p = sub.add_parser("export", help="write a checkpoint's policy alone (no optimiser), "
+                       "for shipping")
+    p.add_argument("checkpoint", help="a checkpoint .pt or a run folder")
+    p.add_argument("output", help="output .pt path")
+
     p = sub.add_parser("convert", help="convert an AMASS file or an H2O folder into the "
                        "project's clip format (.clip.npz, H1 joint angles and pelvis pose)")
     p.add_argument("input", help="AMASS *_poses.npz / *_stageii.npz, or an H2O clip folder")
     p.add_argument("output", help="output path, ending in .clip.npz")
 
+    argv = sys.argv[1:] if argv is None else argv
     args = parser.parse_args(argv)
-    if args.command is None:
+    if args.command is None and not argv:
         parser.print_help()
         return 0
     try:
         if args.command in ("clips", "show", "convert"):
             return _motion_command(args, parser)
-    except MotionFileError as error:
+        if args.command == "export":
+            export_policy(args.checkpoint, args.output)
+            print(f"wrote {args.output}")
+            return 0
+        if args.command == "figures":
+            if not (Path(args.run) / "metrics.jsonl").is_file():
+                parser.error(f"{args.run}: not a training run folder (no metrics.jsonl)")
+            paper_figures(args.run, args.checkpoint, args.out, args.episodes)
+            return 0
+        if args.command is None:
+            return _learning_command(args, argv, parser)
+    except (MotionFileError, CheckpointError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     try:
@@ -1387,9 +2273,9 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as error:
         parser.error(str(error))
     if args.command == "bench":
-        if args.steps < 10:
-            parser.error(f"--steps must be at least 10, got {args.steps}")
-        bench(cfg, steps=args.steps, json_path=args.json)
+        if args.control_steps < 10:
+            parser.error(f"--control-steps must be at least 10, got {args.control_steps}")
+        bench(cfg, steps=args.control_steps, json_path=args.json)
     elif args.command == "drives":
         ahead = measure_joint_tracking(cfg, args.frequency, args.amplitude, aim_ahead=True)
         behind = measure_joint_tracking(cfg, args.frequency, args.amplitude, aim_ahead=False)

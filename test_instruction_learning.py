@@ -421,7 +421,7 @@ def test_cli_rejects_a_wrong_flag_with_a_clear_message():
 
 def test_bench_writes_its_figures_as_json(tmp_path):
     path = tmp_path / "bench.json"
-    result = run_cli("bench", "--steps", "100", "--num-envs", "8", "--json", str(path))
+    result = run_cli("bench", "--control-steps", "100", "--num-envs", "8", "--json", str(path))
     assert result.returncode == 0, result.stderr
     figures = json.loads(path.read_text())
     for key in ("physics_steps_per_s", "env_steps_per_s", "ratio"):
@@ -925,3 +925,198 @@ def test_convert_command_and_its_errors(tmp_path):
     assert "Traceback" not in result.stderr
     result = run_cli("convert", "clips/golf_drive01_poses.npz", str(tmp_path / "x.npz"))
     assert result.returncode == 2 and "must end in .clip.npz" in result.stderr
+
+
+# ============================================================================== PPO, curriculum, training
+
+import signal
+import time as _time
+
+import torch
+
+
+def test_gae_on_a_hand_computed_example():
+    gamma, lam = 0.9, 0.5
+    rewards = np.array([[1.0], [1.0], [1.0]])
+    values = np.array([[0.5], [0.6], [0.7]])
+    # step 1 terminates (no future); step 2 continues into V = 2 (end of rollout)
+    next_values = np.array([[0.6], [0.0], [2.0]])
+    dones = np.array([[0.0], [1.0], [0.0]])
+    adv, ret = il.gae(rewards, values, next_values, dones, gamma, lam)
+    d2 = 1 + 0.9 * 2.0 - 0.7            # 2.1
+    d1 = 1 + 0.0 - 0.6                  # 0.4, terminal: the chain stops here
+    d0 = 1 + 0.9 * 0.6 - 0.5            # 1.04
+    np.testing.assert_allclose(adv[:, 0], [d0 + 0.45 * d1, d1, d2])
+    np.testing.assert_allclose(ret, adv + values)
+
+
+def test_gae_bootstraps_a_truncated_episode_from_its_final_value():
+    # a truncated step carries V(final obs) in next_values, but the chain still stops
+    adv, _ = il.gae(np.array([[1.0], [0.0]]), np.array([[0.0], [5.0]]),
+                    np.array([[3.0], [0.0]]), np.array([[1.0], [0.0]]), 0.5, 1.0)
+    assert adv[0, 0] == pytest.approx(1 + 0.5 * 3.0)
+
+
+def test_clipped_surrogate():
+    ratio = torch.tensor([0.5, 1.0, 1.1, 1.5, 1.5, 0.5])
+    adv = torch.tensor([1.0, 1.0, 1.0, 1.0, -1.0, -1.0])
+    out = il.clipped_surrogate(ratio, adv, 0.2)
+    # A > 0: min(rA, clip(r)A); A < 0: the pessimistic (lower) one
+    np.testing.assert_allclose(out.numpy(), [0.5, 1.0, 1.1, 1.2, -1.5, -0.8])
+    ratio.requires_grad_(True)
+    il.clipped_surrogate(ratio, adv, 0.2).sum().backward()
+    # no gradient where clipping is active: r > 1 + eps with A > 0, r < 1 - eps with A < 0
+    np.testing.assert_allclose(ratio.grad.numpy(), [1, 1, 1, 0, -1, 0])
+
+
+def test_ppo_loss_runs_and_its_parts_have_the_right_sign():
+    cfg = il.Config()
+    agent = il.make_agent(cfg)
+    obs = torch.randn(64, il.OBS_SIZE)
+    with torch.no_grad():
+        dist, value = il.policy(agent, obs)
+        actions = dist.sample()
+        logp = dist.log_prob(actions).sum(-1)
+    loss, info = il.ppo_loss(agent, obs, actions, logp, torch.randn(64), value + 1.0, 0.2,
+                             0.005, 0.5)
+    assert info["value_loss"] == pytest.approx(0.5, rel=1e-4)       # (V - (V + 1))^2 / 2
+    assert info["clip_fraction"] == 0.0                             # same policy: ratio 1
+    assert info["entropy"] == pytest.approx(19 * (0.5 + 0.5 * np.log(2 * np.pi)), rel=1e-4)
+    loss.backward()
+
+
+def test_network_sizes_are_the_papers():
+    agent = il.make_agent(il.Config())
+    actor = [m for m in agent["actor"] if isinstance(m, torch.nn.Linear)]
+    critic = [m for m in agent["critic"] if isinstance(m, torch.nn.Linear)]
+    assert [(m.in_features, m.out_features) for m in actor] == [(46, 512), (512, 512),
+                                                              (512, 512), (512, 19)]
+    assert [(m.in_features, m.out_features) for m in critic] == [(46, 128), (128, 128), (128, 1)]
+
+
+def test_running_normaliser_matches_the_batch_statistics():
+    rng = np.random.default_rng(0)
+    data = rng.normal(3.0, 2.0, (1000, 5))
+    norm = il.RunningNorm(5)
+    for chunk in np.split(data, 10):
+        norm.update(chunk)
+    np.testing.assert_allclose(norm.mean, data.mean(0), rtol=1e-4)
+    np.testing.assert_allclose(norm.var, data.var(0), rtol=1e-3)
+    z = norm(data)
+    np.testing.assert_allclose(z.mean(0), 0.0, atol=1e-3)
+    assert np.abs(norm(np.full((1, 5), 1e6))).max() == 5.0          # clipped at +-5
+
+
+def test_schedule_decays_linearly():
+    assert il.schedule(3e-4, 0.0, 0.0) == 3e-4
+    assert il.schedule(3e-4, 0.0, 0.5) == pytest.approx(1.5e-4)
+    assert il.schedule(0.2, 0.1, 2.0) == pytest.approx(0.1)
+
+
+def test_curriculum_of_the_paper():
+    cur = il.make_curriculum(il.Config())
+    assert cur.slots == il.CURRICULUM and not cur.scaled
+    assert cur.phase2_start == 10_000_000
+    assert cur.slot_steps == (360_000, 36_000)   # 300 s and 30 s at 0.02 s, x 24 copies
+    slot = lambda step: il.curriculum_slot(cur, step)  # noqa: E731
+    assert slot(0) == (0, "golf", 1)
+    assert slot(359_999) == (0, "golf", 1) and slot(360_000) == (1, "golf", 1)
+    assert slot(720_000) == (2, "tennis", 1)
+    assert slot(4 * 360_000) == (4, "guitar", 1)
+    assert slot(12 * 360_000) == (12, "wave_right", 1)
+    assert slot(13 * 360_000) == (0, "golf", 1)               # a 4.68 M-step cycle
+    assert slot(10_000_000) == (0, "golf", 2)                 # phase 2 starts by itself
+    assert slot(10_000_000 + 5 * 36_000) == (5, "violin", 2)
+
+
+def test_curriculum_subsets_keep_the_pattern_and_short_runs_are_scaled():
+    cur = il.make_curriculum(il.Config(motions="guitar,golf"))
+    assert cur.slots == ("golf", "golf", "guitar", "golf", "golf")
+    short = il.make_curriculum(il.Config(steps=1_200_000))
+    assert short.scaled
+    assert short.slot_steps[0] * 13 <= 1_000_000 and short.slot_steps[1] * 13 <= 200_000
+    seen = {il.curriculum_slot(short, s)[1] for s in range(0, 1_000_000, 1000)}
+    assert seen == set(il.MOTIONS)                            # every motion visited
+
+
+def train_cli(*args, **kw):
+    return subprocess.Popen([sys.executable, "instruction_learning.py", *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, **kw)
+
+
+SMALL = ["--buffer-size", "960", "--minibatch-size", "480", "--num-envs", "8"]
+
+
+def test_interrupt_saves_a_checkpoint_and_resume_continues(tmp_path):
+    run = tmp_path / "run"
+    proc = train_cli("--motions", "wave_left", "--steps", "200000", "--run-dir", str(run),
+                     *SMALL)
+    lines = []
+    for line in proc.stdout:               # wait until training is under way
+        lines.append(line)
+        if line.startswith("step"):
+            break
+    proc.send_signal(signal.SIGINT)
+    out, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 0, "".join(lines) + out
+    assert "checkpoint saved (interrupted by SIGINT)" in out
+    state = il.load_checkpoint(run / "checkpoint.pt")
+    stopped_at = state["step"]
+    assert 0 < stopped_at < 200_000
+    metrics = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert metrics[-1]["step"] == stopped_at
+    # resume with a budget just above where it stopped: it continues the count
+    state["config"]["steps"] = stopped_at + 2000
+    il.save_checkpoint(run / "checkpoint.pt", state)
+    proc = train_cli("--resume", str(run))
+    out, _ = proc.communicate(timeout=300)
+    assert proc.returncode == 0, out
+    assert f"resuming {run} at step {stopped_at:,}" in out
+    metrics = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert metrics[-1]["step"] > stopped_at
+    assert il.load_checkpoint(run)["step"] == metrics[-1]["step"]
+
+
+def test_a_corrupt_or_foreign_checkpoint_gets_a_clear_error(tmp_path):
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"\x00garbage")
+    result = run_cli("--eval", str(bad))
+    assert result.returncode == 2 and "not a readable checkpoint" in result.stderr
+    assert "Traceback" not in result.stderr
+    torch.save({"weights": torch.zeros(3)}, tmp_path / "foreign.pt")
+    result = run_cli("--eval", str(tmp_path / "foreign.pt"))
+    assert result.returncode == 2 and "not a checkpoint of this project" in result.stderr
+    result = run_cli("--eval", str(tmp_path / "missing.pt"))
+    assert result.returncode == 2 and "no such checkpoint" in result.stderr
+
+
+def test_evaluation_json_schema(tmp_path):
+    run = tmp_path / "run"
+    proc = train_cli("--motions", "wave_left", "--steps", "2000", "--run-dir", str(run), *SMALL)
+    out, _ = proc.communicate(timeout=300)
+    assert proc.returncode == 0, out
+    path = tmp_path / "eval.json"
+    result = run_cli("--eval", str(run / "checkpoint.pt"), "--motions", "wave_left",
+                     "--episodes", "2", "--json", str(path))
+    assert result.returncode == 0, result.stderr
+    report = json.loads(path.read_text())
+    assert report["checkpoint"] == str(run / "checkpoint.pt")
+    row = report["motions"]["wave_left"]
+    for key in ("episodes", "completed", "pos_err_mean", "pos_err_max", "rot_err_mean_deg",
+                "rot_err_max_deg", "joint_dev_mean_deg"):
+        assert key in row
+    assert row["episodes"] == 2 and 0 <= row["completed"] <= 2
+    assert 0 <= row["pos_err_mean"] <= row["pos_err_max"]
+
+
+def test_a_short_training_run_makes_episodes_longer(tmp_path):
+    """A couple of minutes of PPO on golf: the robot stays up measurably longer than at
+    the start, when it is replaying the feedforward with exploration noise."""
+    run = tmp_path / "run"
+    proc = train_cli("--motions", "golf", "--steps", "160000", "--run-dir", str(run),
+                     "--seed", "3")
+    out, _ = proc.communicate(timeout=900)
+    assert proc.returncode == 0, out
+    metrics = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    first, last = metrics[0]["episode_length"], np.mean([m["episode_length"] for m in metrics[-2:]])
+    assert last > 1.1 * first, (first, last)
