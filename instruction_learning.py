@@ -136,7 +136,10 @@ class Config:
     value_coef: float = field(default=0.5, metadata={"help": "weight of the value loss"})
     max_grad_norm: float = field(default=0.5, metadata={"help": "gradient norm clip"})
     init_log_std: float = field(default=0.0, metadata={"help": "initial log std of the Gaussian "
-                                "policy (0: std 1 on u_nn, which is clipped to [-1, 1])"})
+                                "policy over the network's output a"})
+    action_clip: float = field(default=3.0, metadata={"help": "u_nn = clip(a, -c, c) / c: the "
+                               "reference clamps the network's output to [-3, 3] and divides by "
+                               "3, so u_nn is in [-1, 1] and a std of 1 in a is 1/3 in u_nn"})
     checkpoint_every: int = field(default=400_000, metadata={"help": "save a checkpoint every "
                                   "this many steps (the reference: 400 000)"})
     torch_threads: int = field(default=0, metadata={"help": "threads for the networks (0 = all "
@@ -164,6 +167,8 @@ class Config:
         if not 0.0 <= self.fast_phase_fraction < 1.0:
             raise ValueError(f"fast_phase_fraction must be in [0, 1), got "
                              f"{self.fast_phase_fraction}")
+        if self.action_clip <= 0:
+            raise ValueError(f"action_clip must be positive, got {self.action_clip}")
         if self.slot_seconds <= 0 or self.fast_slot_seconds <= 0:
             raise ValueError("slot_seconds and fast_slot_seconds must be positive")
         parse_motions(self.motions)   # raises a clear error for an unknown name
@@ -1323,6 +1328,11 @@ def ppo_loss(agent, obs, actions, old_logp, advantages, returns, epsilon: float,
                   "clip_fraction": ((ratio - 1).abs() > epsilon).float().mean().item()}
 
 
+def network_to_u_nn(a: np.ndarray, action_clip: float) -> np.ndarray:
+    """The network's output a as u_nn of Eq. (3): clip(a, -c, c) / c, in [-1, 1]."""
+    return np.clip(a, -action_clip, action_clip) / action_clip
+
+
 def schedule(start: float, end: float, progress: float) -> float:
     """Linear decay from start (progress 0) to end (progress 1), as ML-Agents' 'linear'."""
     return start + (end - start) * min(max(progress, 0.0), 1.0)
@@ -1490,7 +1500,8 @@ def train(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
                     action = dist.sample()
                     logp = dist.log_prob(action).sum(-1)
                 toc = time.perf_counter()
-                obs, reward, term, trunc, info = env.step(action.numpy().astype(np.float64))
+                u_nn = network_to_u_nn(action.numpy().astype(np.float64), cfg.action_clip)
+                obs, reward, term, trunc, info = env.step(u_nn)
                 t_policy += toc - tic
                 t_env += time.perf_counter() - toc
                 buf["obs"][t], buf["actions"][t], buf["logp"][t] = o, action.numpy(), logp.numpy()
@@ -1604,11 +1615,12 @@ def load_policy(checkpoint: str | os.PathLike):
     return agent, norm, cfg
 
 
-def mean_action(agent, norm: RunningNorm, obs: np.ndarray) -> np.ndarray:
+def mean_action(agent, norm: RunningNorm, obs: np.ndarray, action_clip: float) -> np.ndarray:
+    """u_nn of the policy's mean action (deterministic play, as evaluation in the paper)."""
     import torch
     with torch.no_grad():
-        return agent["actor"](torch.from_numpy(norm(obs).astype(np.float32))).numpy() \
-            .astype(np.float64)
+        a = agent["actor"](torch.from_numpy(norm(obs).astype(np.float32))).numpy()
+    return network_to_u_nn(a.astype(np.float64), action_clip)
 
 
 def evaluate_clip(cfg: Config, clip: Clip, agent=None, norm=None, episodes: int = 10,
@@ -1631,7 +1643,8 @@ def evaluate_clip(cfg: Config, clip: Clip, agent=None, norm=None, episodes: int 
     completed = np.zeros(episodes, dtype=bool)
     pos_err, rot_err, joint_dev, length = [], [], [], np.zeros(episodes, dtype=np.int64)
     while alive.any():
-        u_nn = np.zeros((episodes, NUM_JOINTS)) if agent is None else mean_action(agent, norm, obs)
+        u_nn = np.zeros((episodes, NUM_JOINTS)) if agent is None \
+            else mean_action(agent, norm, obs, cfg.action_clip)
         u_ff, _, _ = env.reference(env.step_count + 1)
         obs, _, term, trunc, info = env.step(u_nn)
         q = info["final_obs"][:, 8:27]
@@ -1659,7 +1672,8 @@ def tracking_trace(cfg: Config, clip: Clip, agent=None, norm=None) -> dict[str, 
     obs = env.reset()
     t, pos, rot = [], [], []
     while True:
-        u_nn = np.zeros((1, NUM_JOINTS)) if agent is None else mean_action(agent, norm, obs)
+        u_nn = np.zeros((1, NUM_JOINTS)) if agent is None \
+            else mean_action(agent, norm, obs, cfg.action_clip)
         obs, _, term, trunc, info = env.step(u_nn)
         t.append(len(t) * cfg.control_dt + cfg.control_dt)
         pos.append(info["pos_err"][0])
@@ -1723,7 +1737,7 @@ def play(checkpoint: str, target: str, clips_dir: str, video: str | None, overri
         camera.distance, camera.azimuth, camera.elevation = 2.8, 150.0, -10.0
     k = 0
     while True:
-        obs, _, term, trunc, info = env.step(mean_action(agent, norm, obs))
+        obs, _, term, trunc, info = env.step(mean_action(agent, norm, obs, cfg.action_clip))
         k += 1
         if not (term[0] or trunc[0]):        # (a finished copy has been reset already)
             data.qpos[:] = env.qpos[0]

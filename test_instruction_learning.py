@@ -1120,3 +1120,20 @@ def test_a_short_training_run_makes_episodes_longer(tmp_path):
     metrics = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     first, last = metrics[0]["episode_length"], np.mean([m["episode_length"] for m in metrics[-2:]])
     assert last > 1.1 * first, (first, last)
+
+
+# ============================================================================== notebooks
+
+NOTEBOOKS = Path(__file__).resolve().parent / "notebooks"
+
+
+@pytest.mark.parametrize("path", sorted(NOTEBOOKS.glob("*.ipynb")), ids=lambda p: p.name)
+def test_notebook_runs_top_to_bottom(path):
+    import nbformat
+    from nbclient import NotebookClient
+    nb = nbformat.read(path, as_version=4)
+    start = _time.perf_counter()
+    NotebookClient(nb, timeout=600, kernel_name="python3",
+                   resources={"metadata": {"path": str(path.parent)}}).execute()
+    assert _time.perf_counter() - start < 180      # each notebook runs in under 3 minutes
+    assert path.stat().st_size < 2_000_000        # and stays small
