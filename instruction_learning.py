@@ -857,6 +857,7 @@ def save_clip(clip: Clip, path: str | os.PathLike, source: str = "") -> None:
         np.savez_compressed(tmp, name=np.array(clip.name), time=clip.time, joints=clip.joints,
                             pelvis_pos=clip.pelvis_pos, pelvis_quat=clip.pelvis_quat,
                             joint_names=np.array(JOINT_NAMES), source=np.array(source))
+        os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -1360,6 +1361,7 @@ def save_checkpoint(path: Path, state: dict) -> None:
     os.close(fd)
     try:
         torch.save(state, tmp)
+        os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -1424,7 +1426,7 @@ def train(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
     if resume:
         state = load_checkpoint(run_dir / "checkpoint.pt", for_training=True)
         cfg = config_from_checkpoint(state)
-    torch.set_num_threads(cfg.torch_threads or os.cpu_count())
+    torch_threads = cfg.torch_threads or os.cpu_count()
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
 
@@ -1488,6 +1490,9 @@ def train(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
     try:
         while step < cfg.steps and stop["signal"] is None:
             # ---- collect T steps from each of the N copies
+            # One torch thread here: a 24-row forward pass gains nothing from more, and idle
+            # torch worker threads spin-wait on the core that MuJoCo's second thread needs.
+            torch.set_num_threads(1)
             t_env = t_policy = 0.0
             for t in range(T):
                 slot, motion, phase = curriculum_slot(cur, step)
@@ -1528,6 +1533,7 @@ def train(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
             buf["next_values"] += not_done * following   # continuing: V of the next obs
 
             # ---- PPO update: `epochs` passes over the buffer in minibatches
+            torch.set_num_threads(torch_threads)
             tic = time.perf_counter()
             progress = step / cfg.steps
             lr = schedule(cfg.learning_rate, 0.0, progress)
@@ -1726,11 +1732,11 @@ def play(checkpoint: str, target: str, clips_dir: str, video: str | None, overri
     frames, viewer, renderer = [], None, None
     data = mujoco.MjData(env.model)       # a copy of copy 0's pose, to draw
     if video is None:
-        import mujoco.viewer
+        from mujoco import viewer as mujoco_viewer   # (a plain `import mujoco.viewer` here
         if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
             raise CheckpointError("no display for the MuJoCo viewer: give --video PATH.gif "
                                   "to record headless (with MUJOCO_GL=egl)")
-        viewer = mujoco.viewer.launch_passive(env.model, data)
+        viewer = mujoco_viewer.launch_passive(env.model, data)   # would shadow `mujoco`)
     else:
         renderer = mujoco.Renderer(env.model, height, width)
         camera = mujoco.MjvCamera()
@@ -2059,6 +2065,7 @@ def write_json_atomic(path: str | os.PathLike, obj) -> None:
     try:
         with os.fdopen(fd, "w") as f:
             json.dump(obj, f, indent=2)
+        os.chmod(tmp, 0o644)         # mkstemp makes it private; a result file is not
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

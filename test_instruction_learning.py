@@ -1090,11 +1090,18 @@ def test_a_corrupt_or_foreign_checkpoint_gets_a_clear_error(tmp_path):
     assert result.returncode == 2 and "no such checkpoint" in result.stderr
 
 
-def test_evaluation_json_schema(tmp_path):
-    run = tmp_path / "run"
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    """A two-update training run on wave_left: a real checkpoint and metrics to work on."""
+    run = tmp_path_factory.mktemp("tiny") / "run"
     proc = train_cli("--motions", "wave_left", "--steps", "2000", "--run-dir", str(run), *SMALL)
     out, _ = proc.communicate(timeout=300)
     assert proc.returncode == 0, out
+    return run
+
+
+def test_evaluation_json_schema(tmp_path, tiny_run):
+    run = tiny_run
     path = tmp_path / "eval.json"
     result = run_cli("--eval", str(run / "checkpoint.pt"), "--motions", "wave_left",
                      "--episodes", "2", "--json", str(path))
@@ -1137,3 +1144,43 @@ def test_notebook_runs_top_to_bottom(path):
                    resources={"metadata": {"path": str(path.parent)}}).execute()
     assert _time.perf_counter() - start < 180      # each notebook runs in under 3 minutes
     assert path.stat().st_size < 2_000_000        # and stays small
+
+
+def test_play_writes_a_video_of_the_policy(tmp_path, tiny_run):
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+    video = tmp_path / "play.gif"
+    result = subprocess.run([sys.executable, "instruction_learning.py", "--play",
+                             str(tiny_run / "checkpoint.pt"), "--motion", "wave_left",
+                             "--video", str(video), "--max-episode-steps", "10"],
+                            capture_output=True, text=True, timeout=300, env=env)
+    assert result.returncode == 0, result.stderr
+    import imageio.v3 as iio
+    frames = iio.imread(video, index=None)
+    assert 1 <= len(frames) <= 10 and frames.std() > 5
+    result = run_cli("--play", str(tiny_run / "checkpoint.pt"))
+    assert result.returncode == 2 and "--play needs --motion" in result.stderr
+
+
+def test_figures_command_draws_figs_3_5_and_6(tmp_path, tiny_run):
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+    result = subprocess.run([sys.executable, "instruction_learning.py", "figures", str(tiny_run),
+                             "--out", str(tmp_path / "fig"), "--episodes", "1"],
+                            capture_output=True, text=True, timeout=600, env=env)
+    assert result.returncode == 0, result.stderr
+    for name in ("fig3_cumulative_reward", "fig5_tracking_error", "fig6_error_over_time"):
+        assert (tmp_path / "fig" / f"{name}.png").stat().st_size > 10_000
+    result = run_cli("figures", str(tmp_path))
+    assert result.returncode == 2 and "not a training run folder" in result.stderr
+
+
+def test_training_on_a_folder_of_h2o_clips(tmp_path):
+    folder = tmp_path / "h2o"
+    write_h2o(folder / "guitar_right99_poses", T=90)
+    run = tmp_path / "run"
+    proc = train_cli("--motions", "guitar", "--clips", str(folder), "--steps", "1000",
+                     "--run-dir", str(run), *SMALL)
+    out, _ = proc.communicate(timeout=300)
+    assert proc.returncode == 0, out
+    result = run_cli("--motions", "golf", "--clips", str(folder), "--steps", "1000",
+                     "--run-dir", str(tmp_path / "run2"))
+    assert result.returncode == 2 and "no clip for motion 'golf'" in result.stderr
