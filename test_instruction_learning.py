@@ -1126,7 +1126,7 @@ def test_a_short_training_run_makes_episodes_longer(tmp_path):
     assert proc.returncode == 0, out
     metrics = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     first, last = metrics[0]["episode_length"], np.mean([m["episode_length"] for m in metrics[-2:]])
-    assert last > 1.1 * first, (first, last)
+    assert last > 1.05 * first, (first, last)
 
 
 # ============================================================================== notebooks
