@@ -958,7 +958,7 @@ def observe(qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
     R = quat_to_matrix(qpos[:, 3:7])
     obs = np.empty((len(qpos), OBS_SIZE))
     obs[:, 0] = np.arctan2(R[:, 2, 1], R[:, 2, 2])                  # roll
-    obs[:, 1] = np.arcsin(np.clip(-R[:, 2, 0], -1.0, 1.0))          # pitch
+    obs[:, 1] = np.arcsin(np.minimum(np.maximum(-R[:, 2, 0], -1.0), 1.0))   # pitch
     obs[:, 2:5] = np.einsum("nji,nj->ni", R, qvel[:, 0:3])          # v, body frame
     obs[:, 5:8] = qvel[:, 3:6]                                      # omega, body frame
     obs[:, 8:27] = qpos[:, 7:]                                      # joint angles
@@ -985,8 +985,8 @@ def joint_targets(u_fb: np.ndarray, u_ff: np.ndarray, k_b_deg: float) -> np.ndar
 def quat_angle_deg(q_b: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
     """The angle of the rotation between two orientations, 2 arccos|<q_b, q_ref>|, in degrees.
     The absolute value makes q and -q (the same orientation) give 0."""
-    dot = np.abs(np.sum(q_b * q_ref, axis=-1))
-    return np.degrees(2.0 * np.arccos(np.clip(dot, 0.0, 1.0)))
+    dot = np.abs(np.einsum("...i,...i->...", q_b, q_ref))
+    return np.degrees(2.0 * np.arccos(np.minimum(dot, 1.0)))
 
 
 def reward(angle_deg: np.ndarray, pos_err: np.ndarray, k_r: float, k_p: float,
@@ -1076,6 +1076,7 @@ class InstructionEnv:
         self.faults = 0             # numerical faults (MuJoCo warning or NaN), each reset
         self.all_ids = np.arange(self.n)
         self._holding = False
+        self._one_clip = True
         self.record_states: list | None = None
         self._warnings = np.zeros(self.n, dtype=np.int64)
         # Every episode of a clip starts from the same state: the clip's first frame (pelvis
@@ -1101,7 +1102,7 @@ class InstructionEnv:
 
     def reference(self, k: np.ndarray):
         """Feedforward joints, p_ref and q_ref of every copy at its clip step k."""
-        if self.clip_id.min() == self.clip_id.max():  # usual case: every copy on one clip
+        if self._one_clip:                     # the usual case: every copy on the same clip
             ref = self.refs[self.clip_id[0]][k]
         else:                                  # just after a motion switch: two clips
             ref = np.stack([self.refs[c][kk] for c, kk in zip(self.clip_id, k)])
@@ -1123,6 +1124,7 @@ class InstructionEnv:
         self.episode_steps[ids] = min(len(self.refs[c]) - 1, self.cfg.max_episode_steps)
         self.u_fb[ids] = 0.0
         self.batch.state[ids] = self.start_state[c]
+        self._one_clip = bool((self.clip_id == c).all())
 
     # ------------------------------------------------------------------ step
     def step(self, u_nn: np.ndarray):
@@ -1151,15 +1153,17 @@ class InstructionEnv:
 
         obs = observe(self.qpos, self.qvel)
         angle = quat_angle_deg(self.qpos[:, 3:7], ref_quat)
-        pos_err = np.linalg.norm(self.qpos[:, 0:3] - ref_pos, axis=1)
+        offset = self.qpos[:, 0:3] - ref_pos
+        pos_err = np.sqrt(np.einsum("ij,ij->i", offset, offset))
 
         # A numerical fault resets that copy, is counted, and never stops the run. MuJoCo
-        # itself resets a copy whose state or accelerations blow up, with a warning.
+        # itself resets a copy whose state or accelerations blow up, with a warning; a NaN or
+        # an infinity anywhere in the observation makes their sum non-finite.
         warnings = self.batch.warning[:, :, 1].sum(axis=1)   # (lastinfo, number) per kind
-        fault |= (warnings != self._warnings) | ~np.isfinite(obs).all(axis=1) \
-            | ~np.isfinite(pos_err)
+        fault |= (warnings != self._warnings) | ~np.isfinite(obs.sum(axis=1) + pos_err)
         self._warnings = warnings
-        if fault.any():
+        any_fault = fault.any()
+        if any_fault:
             self.faults += int(fault.sum())
             obs[fault], angle[fault], pos_err[fault] = 0.0, 0.0, 0.0
 
@@ -1169,7 +1173,7 @@ class InstructionEnv:
         # Truncated, not terminated, at the clip's end and at the step cap: the value of the
         # state that was reached still counts (the learner bootstraps from final_obs).
         trunc = ~term & (k_next >= self.episode_steps)
-        if fault.any():
+        if any_fault:
             rew[fault] = 0.0
 
         info = {"angle_deg": angle, "pos_err": pos_err, "fault": fault, "in_window": in_window,
