@@ -1077,6 +1077,7 @@ class InstructionEnv:
         self.all_ids = np.arange(self.n)
         self._holding = False
         self._one_clip = True
+        self.seconds_physics = 0.0  # time spent in MuJoCo, for the benchmark's breakdown
         self.record_states: list | None = None
         self._warnings = np.zeros(self.n, dtype=np.int64)
         # Every episode of a clip starts from the same state: the clip's first frame (pelvis
@@ -1145,10 +1146,12 @@ class InstructionEnv:
         if self.record_states is not None:   # the benchmark replays these states
             self.record_states.append(self.batch.state.copy())
         fault = np.zeros(self.n, dtype=bool)
+        tic = time.perf_counter()
         try:
             self.batch.step(nstep=cfg.substeps)                           # physics
         except mujoco.batch.SimulationError as error:                     # a copy raised
             fault[error.ids] = True
+        self.seconds_physics += time.perf_counter() - tic
         self.step_count = k_next
 
         obs = observe(self.qpos, self.qvel)
@@ -1498,6 +1501,7 @@ def train(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
             # torch worker threads spin-wait on the core that MuJoCo's second thread needs.
             torch.set_num_threads(1)
             t_env = t_policy = 0.0
+            physics_before = env.seconds_physics
             for t in range(T):
                 slot, motion, phase = curriculum_slot(cur, step)
                 env.set_clip(motions.index(motion))    # takes effect at each next episode
@@ -1579,8 +1583,9 @@ def train(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
                     "completed": float(np.mean([c for _, _, c in recent])) if recent else None,
                     "episodes": episodes_total + len(finished), "faults": env.faults,
                     "lr": lr, "epsilon": epsilon, "beta": beta,
-                    "seconds_env": round(t_env, 2), "seconds_policy": round(t_policy, 2),
-                    "seconds_update": round(t_update, 2),
+                    "seconds_env": round(t_env, 3), "seconds_policy": round(t_policy, 3),
+                    "seconds_physics": round(env.seconds_physics - physics_before, 3),
+                    "seconds_update": round(t_update, 3),
                     **{k: float(np.mean([s[k] for s in stats])) for k in stats[0]}}
             episodes_total += max(0, len(finished) - 100)
             finished = finished[-100:]
@@ -1892,7 +1897,8 @@ def measure_joint_tracking(cfg: Config, frequency: float = 1.0, amplitude: float
     return dict(zip(JOINT_NAMES, rms.tolist()))
 
 
-def bench(cfg: Config, steps: int = 1000, json_path: str | None = None) -> dict:
+def bench(cfg: Config, steps: int = 1000, json_path: str | None = None,
+          train_updates: int = 3) -> dict:
     """Throughput, in control steps per second summed over the copies.
 
     env: InstructionEnv.step with random actions (Eqs. 3-6, physics, resets).
@@ -1965,6 +1971,28 @@ def bench(cfg: Config, steps: int = 1000, json_path: str | None = None) -> dict:
                              np.repeat(controls[i], sub, axis=1), nstep=sub, state=out)
         results["rollout_steps_per_s"] = n * k / _seconds(roll)
 
+    # The training loop: a real training run for a few PPO updates (the first one, which
+    # pays for warming up, is left out), its time split into physics, the rest of the
+    # environment step, policy inference and the PPO update.
+    if train_updates > 0:
+        with tempfile.TemporaryDirectory() as tmp:
+            per_update = cfg.buffer_size // cfg.num_envs * cfg.num_envs
+            tcfg = dataclasses.replace(cfg, steps=(train_updates + 1) * per_update,
+                                       checkpoint_every=10**12)
+            train(tcfg, tmp, log=lambda *a: None)
+            warm_up, *rows = read_metrics(tmp)
+        samples = rows[-1]["step"] - warm_up["step"]
+        wall = rows[-1]["wall_seconds"] - warm_up["wall_seconds"]
+        physics = sum(r["seconds_physics"] for r in rows)
+        results.update({
+            "train_updates": len(rows), "train_samples": samples,
+            "train_steps_per_s": samples / wall,
+            "seconds_physics": physics,
+            "seconds_env_other": sum(r["seconds_env"] for r in rows) - physics,
+            "seconds_policy": sum(r["seconds_policy"] for r in rows),
+            "seconds_update": sum(r["seconds_update"] for r in rows),
+            "projected_12M_hours": 12e6 / (samples / wall) / 3600})
+
     print(f"H1 benchmark: {n} copies, {sub} physics substeps of {cfg.physics_dt} s per "
           f"{cfg.control_dt} s control step, {nthread} threads, random actions, "
           f"median of {rounds} rounds of {k} control steps")
@@ -1974,6 +2002,13 @@ def bench(cfg: Config, steps: int = 1000, json_path: str | None = None) -> dict:
     print(f"  for comparison, the same physics stepped by a Python loop of mj_step (1 thread): "
           f"{results['mj_step_loop_1thread_steps_per_s']:.0f}; by mujoco.rollout "
           f"({nthread} threads): {results['rollout_steps_per_s']:.0f} control steps/s")
+    if train_updates > 0:
+        r = results
+        print(f"  training loop ({r['train_updates']} PPO updates, {r['train_samples']} samples): "
+              f"{r['train_steps_per_s']:.0f} steps/s; of its time physics "
+              f"{r['seconds_physics']:.1f} s, rest of the env step {r['seconds_env_other']:.1f} s, "
+              f"policy {r['seconds_policy']:.1f} s, PPO update {r['seconds_update']:.1f} s; "
+              f"projected 12 M steps: {r['projected_12M_hours']:.2f} h")
     if json_path:
         write_json_atomic(json_path, results)
         print(f"  written to {json_path}")
@@ -2222,6 +2257,8 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("bench", help="physics and environment throughput")
     p.add_argument("--control-steps", type=int, default=1000,
                    help="control steps to time per case")
+    p.add_argument("--train-updates", type=int, default=3,
+                   help="PPO updates of a real training run to time (0: skip)")
     p.add_argument("--json", metavar="PATH", help="also write the figures as JSON to PATH")
     add_config_flags(p)
 
@@ -2300,7 +2337,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "bench":
         if args.control_steps < 10:
             parser.error(f"--control-steps must be at least 10, got {args.control_steps}")
-        bench(cfg, steps=args.control_steps, json_path=args.json)
+        bench(cfg, steps=args.control_steps, json_path=args.json,
+              train_updates=args.train_updates)
     elif args.command == "drives":
         ahead = measure_joint_tracking(cfg, args.frequency, args.amplitude, aim_ahead=True)
         behind = measure_joint_tracking(cfg, args.frequency, args.amplitude, aim_ahead=False)

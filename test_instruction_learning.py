@@ -421,11 +421,17 @@ def test_cli_rejects_a_wrong_flag_with_a_clear_message():
 
 def test_bench_writes_its_figures_as_json(tmp_path):
     path = tmp_path / "bench.json"
-    result = run_cli("bench", "--control-steps", "100", "--num-envs", "8", "--json", str(path))
+    result = run_cli("bench", "--control-steps", "100", "--num-envs", "8", "--json", str(path),
+                     "--train-updates", "2", "--buffer-size", "960", "--minibatch-size", "480")
     assert result.returncode == 0, result.stderr
     figures = json.loads(path.read_text())
-    for key in ("physics_steps_per_s", "env_steps_per_s", "ratio"):
-        assert figures[key] > 0
+    for key in ("physics_steps_per_s", "env_steps_per_s", "ratio", "train_steps_per_s",
+                "seconds_physics", "seconds_env_other", "seconds_policy", "seconds_update",
+                "projected_12M_hours"):
+        assert figures[key] > 0, key
+    assert figures["train_updates"] == 2 and figures["train_samples"] == 2 * 960
+    assert figures["projected_12M_hours"] == pytest.approx(
+        12e6 / figures["train_steps_per_s"] / 3600)
     assert figures["ratio"] == pytest.approx(
         figures["env_steps_per_s"] / figures["physics_steps_per_s"], rel=0.5)
     assert "ratio env / physics" in result.stdout
