@@ -1287,6 +1287,9 @@ def make_agent(cfg: Config):
     return agent
 
 
+HALF_LOG_2PI = 0.5 * float(np.log(2 * np.pi))
+
+
 def policy(agent, obs):
     """The Gaussian policy pi(u_nn | o) and the value V(o), for normalised observations."""
     import torch
@@ -1508,10 +1511,15 @@ def train(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
                 norm.update(obs)
                 o = norm(obs).astype(np.float32)
                 tic = time.perf_counter()
-                with torch.no_grad():
-                    dist, value = policy(agent, torch.from_numpy(o))
-                    action = dist.sample()
-                    logp = dist.log_prob(action).sum(-1)
+                with torch.inference_mode():
+                    # a ~ N(mean, std), and log pi(a) = sum -(a - mean)^2 / 2 std^2 - log std
+                    # - log(2 pi) / 2: written out, as torch.distributions costs more than
+                    # the network itself on 24 rows
+                    x = torch.from_numpy(o)
+                    mean, value = agent["actor"](x), agent["critic"](x).squeeze(-1)
+                    noise = torch.randn_like(mean)
+                    action = mean + agent.log_std.exp() * noise
+                    logp = (-0.5 * noise ** 2 - agent.log_std - HALF_LOG_2PI).sum(-1)
                 toc = time.perf_counter()
                 u_nn = network_to_u_nn(action.numpy().astype(np.float64), cfg.action_clip)
                 obs, reward, term, trunc, info = env.step(u_nn)
