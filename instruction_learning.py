@@ -745,7 +745,8 @@ def retarget(motion: HumanMotion, model: mujoco.MjModel | None = None,
     dist = np.linalg.norm((keypoints - hips[:, None]) - (human_kp - human_hips[:, None]) * scale,
                           axis=-1)
     # stance foot slide: horizontal motion of the lower foot's lowest sole point
-    soles_xy = keypoints[:, [KEYPOINTS_INDEX["left_ankle"], KEYPOINTS_INDEX["right_ankle"]], :2]
+    ankles = [list(KEYPOINTS).index("left_ankle"), list(KEYPOINTS).index("right_ankle")]
+    soles_xy = keypoints[:, ankles, :2]
     stance = np.argmin(lowest, axis=1)
     step = np.linalg.norm(np.diff(soles_xy, axis=0), axis=-1)    # (T-1, 2)
     slide = step[np.arange(len(step)), stance[1:]] if len(step) else np.zeros(1)
@@ -757,9 +758,6 @@ def retarget(motion: HumanMotion, model: mujoco.MjModel | None = None,
     if dt is not None:
         clip = resample_clip(clip, dt)
     return clip, report
-
-
-KEYPOINTS_INDEX = {name: i for i, name in enumerate(KEYPOINTS)}
 
 
 # --- Eq. (1): the paper's conversion from the Z-up motion-capture world to Unity's Y-up world
@@ -1664,28 +1662,27 @@ def evaluate_clip(cfg: Config, clip: Clip, agent=None, norm=None, episodes: int 
     obs = observe(env.qpos, env.qvel)
     alive = np.ones(episodes, dtype=bool)
     completed = np.zeros(episodes, dtype=bool)
-    pos_err, rot_err, joint_dev, length = [], [], [], np.zeros(episodes, dtype=np.int64)
+    pos_err, rot_err, joint_dev = [], [], []     # per step, of the copies still playing
+    length = np.zeros(episodes, dtype=np.int64)
     while alive.any():
         u_nn = np.zeros((episodes, NUM_JOINTS)) if agent is None \
             else mean_action(agent, norm, obs, cfg.action_clip)
         u_ff, _, _ = env.reference(env.step_count + 1)
         obs, _, term, trunc, info = env.step(u_nn)
         q = info["final_obs"][:, 8:27]
-        for i in np.flatnonzero(alive):
-            pos_err.append((i, info["pos_err"][i]))
-            rot_err.append((i, info["angle_deg"][i]))
-            joint_dev.append((i, np.degrees(np.abs(q[i] - u_ff[i]).mean())))
+        pos_err.append(info["pos_err"][alive])
+        rot_err.append(info["angle_deg"][alive])
+        joint_dev.append(np.degrees(np.abs(q - u_ff).mean(axis=1))[alive])
         length[alive] += 1
         completed |= alive & trunc
         alive &= ~(term | trunc)
-    values = lambda rows: np.array([v for _, v in rows])  # noqa: E731
+    pos_err, rot_err, joint_dev = (np.concatenate(x) for x in (pos_err, rot_err, joint_dev))
     return {"episodes": episodes, "completed": int(completed.sum()),
             "terminated": int(episodes - completed.sum()),
             "clip_steps": int(len(env.refs[0]) - 1), "mean_length": float(length.mean()),
-            "pos_err_mean": float(values(pos_err).mean()), "pos_err_max": float(values(pos_err).max()),
-            "rot_err_mean_deg": float(values(rot_err).mean()),
-            "rot_err_max_deg": float(values(rot_err).max()),
-            "joint_dev_mean_deg": float(values(joint_dev).mean())}
+            "pos_err_mean": float(pos_err.mean()), "pos_err_max": float(pos_err.max()),
+            "rot_err_mean_deg": float(rot_err.mean()), "rot_err_max_deg": float(rot_err.max()),
+            "joint_dev_mean_deg": float(joint_dev.mean())}
 
 
 def tracking_trace(cfg: Config, clip: Clip, agent=None, norm=None) -> dict[str, np.ndarray]:
@@ -1756,8 +1753,7 @@ def play(checkpoint: str, target: str, clips_dir: str, video: str | None, overri
         viewer = mujoco_viewer.launch_passive(env.model, data)   # would shadow `mujoco`)
     else:
         renderer = mujoco.Renderer(env.model, height, width)
-        camera = mujoco.MjvCamera()
-        camera.distance, camera.azimuth, camera.elevation = 2.8, 150.0, -10.0
+        camera = tracking_camera()
     k = 0
     while True:
         obs, _, term, trunc, info = env.step(mean_action(agent, norm, obs, cfg.action_clip))
@@ -2029,6 +2025,13 @@ def _seconds(fn, *args) -> float:
     return time.perf_counter() - start
 
 
+def tracking_camera(azimuth: float = 150.0) -> mujoco.MjvCamera:
+    """A free camera 2.8 m from the robot, slightly above; set its lookat each frame."""
+    camera = mujoco.MjvCamera()
+    camera.distance, camera.azimuth, camera.elevation = 2.8, azimuth, -10.0
+    return camera
+
+
 def render_clip(clip: Clip, path: str | os.PathLike | None = None, fps: float = 25.0,
                 width: int = 320, height: int = 240, seconds: float | None = None,
                 azimuth: float = 150.0) -> list[np.ndarray]:
@@ -2040,8 +2043,7 @@ def render_clip(clip: Clip, path: str | os.PathLike | None = None, fps: float = 
     duration = clip.duration if seconds is None else min(seconds, clip.duration)
     times = np.arange(0.0, duration + 1e-9, 1.0 / fps)
     joints, pos, quat = sample_clip(clip, times)
-    camera = mujoco.MjvCamera()
-    camera.distance, camera.azimuth, camera.elevation = 2.8, azimuth, -10.0
+    camera = tracking_camera(azimuth)
     frames = []
     with mujoco.Renderer(model, height, width) as renderer:
         for k in range(len(times)):
@@ -2204,7 +2206,7 @@ def _learning_command(args: argparse.Namespace, argv: list[str],
                 else list(MOTIONS)
             if args.episodes < 1:
                 raise ValueError(f"--episodes must be at least 1, got {args.episodes}")
-            Config(**{**overrides})    # validate the overrides
+            Config(**overrides)    # validate the overrides
         except ValueError as error:
             parser.error(str(error))
         for t in targets:
