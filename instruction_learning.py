@@ -31,6 +31,7 @@ as in MuJoCo. The paper's k_b and the reward's angles are in degrees, as in the 
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import json
 import os
@@ -144,6 +145,23 @@ class Config:
                                   "this many steps (the reference: 400 000)"})
     torch_threads: int = field(default=0, metadata={"help": "threads for the networks (0 = all "
                                "cores)"})
+    precision: str = field(default="auto", metadata={"help": "arithmetic of the actor's matrix "
+                           "products: 'bf16' (bfloat16, float32 weights and sums: 2.4x faster "
+                           "where the CPU has bf16 instructions), 'fp32', or 'auto' (bf16 if "
+                           "the CPU has them)"})
+    # --- the ablation (README "What instruction learning buys"): not in the paper
+    feedforward: bool = field(default=True, metadata={"help": "add u_ff in Eq. (4); false: "
+                              "u_total = k_b u_fb, the policy outputs the whole joint target "
+                              "(pure RL; give it a large k_b and the joint reward)"})
+    joint_reward_weight: float = field(default=0.0, metadata={"help": "w_j of a DeepMimic-style "
+                                       "joint-tracking term added to Eq. (5): "
+                                       "w_j exp(-k_j sum_i (theta_i - u_ff,i)^2), radians"})
+    joint_reward_scale: float = field(default=2.0, metadata={"help": "k_j of that term, per "
+                                      "rad^2 (DeepMimic: 2)"})
+    observe_phase: bool = field(default=False, metadata={"help": "append the clip phase "
+                                "k / K in [0, 1] to the observation (47 values): without the "
+                                "feedforward the policy needs it to know where in the motion "
+                                "it is"})
 
     def __post_init__(self):
         substeps = self.control_dt / self.physics_dt
@@ -171,11 +189,17 @@ class Config:
             raise ValueError(f"action_clip must be positive, got {self.action_clip}")
         if self.slot_seconds <= 0 or self.fast_slot_seconds <= 0:
             raise ValueError("slot_seconds and fast_slot_seconds must be positive")
+        if self.precision not in ("auto", "bf16", "fp32"):
+            raise ValueError(f"precision must be auto, bf16 or fp32, got {self.precision!r}")
         parse_motions(self.motions)   # raises a clear error for an unknown name
 
     @property
     def substeps(self) -> int:
         return int(round(self.control_dt / self.physics_dt))
+
+    @property
+    def obs_size(self) -> int:
+        return OBS_SIZE + int(self.observe_phase)
 
 
 def add_config_flags(parser: argparse.ArgumentParser, cls=Config) -> None:
@@ -988,9 +1012,12 @@ def quat_angle_deg(q_b: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
 
 
 def reward(angle_deg: np.ndarray, pos_err: np.ndarray, k_r: float, k_p: float,
-           in_window: np.ndarray | bool = False) -> np.ndarray:
+           in_window: np.ndarray | bool = False, joint_sq_err: np.ndarray | float = 0.0,
+           joint_weight: float = 0.0, joint_scale: float = 2.0) -> np.ndarray:
     r_alive = 1.0                                 # r_a = 1 at every step before termination
     r_body = -k_r * angle_deg - k_p * pos_err     # Eq. (5): r_b = -k_r angle - k_p |p_b - p_ref|
+    if joint_weight:  # not in the paper: the ablation's joint-tracking term (DeepMimic's r^p)
+        r_body = r_body + joint_weight * np.exp(-joint_scale * joint_sq_err)
     # Sec. 2.3: during the switching window only the alive term counts.
     return r_alive + np.where(in_window, 0.0, r_body)
 
@@ -1082,7 +1109,7 @@ class InstructionEnv:
         # pose and joint angles), zero velocity, servo targets = those angles. Build it once
         # per clip; a reset is then one copy of a state row.
         self.start_state = np.empty((len(self.clips), self.batch.nstate))
-        self.start_obs = np.empty((len(self.clips), OBS_SIZE))
+        self.start_obs = np.empty((len(self.clips), OBS_SIZE))   # without the phase
         for c, ref in enumerate(self.refs):
             self.batch.reset([0], stage=mujoco.mjtStage.mjSTAGE_NONE)
             self.qpos[0, 7:], self.qpos[0, 0:3], self.qpos[0, 3:7] = ref[0, :19], ref[0, 19:22], \
@@ -1112,7 +1139,13 @@ class InstructionEnv:
         """Reset copies ids (all by default) to their clip's first frame: pelvis pose and joint
         angles from the clip, zero velocity, zero feedback. Returns the observation of all."""
         self._reset(ids)
-        return observe(self.qpos, self.qvel)
+        return self._with_phase(observe(self.qpos, self.qvel))
+
+    def _with_phase(self, obs: np.ndarray) -> np.ndarray:
+        """The observation, with the clip phase k / K appended if cfg.observe_phase."""
+        if not self.cfg.observe_phase:
+            return obs
+        return np.hstack([obs, (self.step_count / self.episode_steps)[:, None]])
 
     def _reset(self, ids: np.ndarray | None = None) -> None:
         ids = self.all_ids if ids is None else np.asarray(ids)
@@ -1132,7 +1165,7 @@ class InstructionEnv:
         u_ff, ref_pos, ref_quat = self.reference(k_next)
 
         self.u_fb = feedback_filter(self.u_fb, u_nn, cfg.k_k)             # Eq. (3)
-        self.ctrl[:] = joint_targets(self.u_fb, u_ff, cfg.k_b)            # Eq. (4)
+        self.ctrl[:] = joint_targets(self.u_fb, u_ff if cfg.feedforward else 0.0, cfg.k_b)  # Eq. (4)
         # (MuJoCo clamps each target to its joint's range: ctrlrange = joint range.)
 
         in_window = k_next <= cfg.switch_window                           # Sec. 2.3
@@ -1168,7 +1201,11 @@ class InstructionEnv:
             self.faults += int(fault.sum())
             obs[fault], angle[fault], pos_err[fault] = 0.0, 0.0, 0.0
 
-        rew = reward(angle, pos_err, cfg.k_r, cfg.k_p, in_window)        # Eq. (5)
+        joint_sq_err = 0.0
+        if cfg.joint_reward_weight:
+            joint_sq_err = np.sum((self.qpos[:, 7:] - u_ff) ** 2, axis=1)
+        rew = reward(angle, pos_err, cfg.k_r, cfg.k_p, in_window, joint_sq_err,  # Eq. (5)
+                     cfg.joint_reward_weight, cfg.joint_reward_scale)
         term = terminated(angle, pos_err, cfg.max_angle_deg, cfg.max_pos_err, in_window) \
             | fault                                                       # Eq. (6)
         # Truncated, not terminated, at the clip's end and at the step cap: the value of the
@@ -1177,14 +1214,15 @@ class InstructionEnv:
         if any_fault:
             rew[fault] = 0.0
 
+        final_obs = self._with_phase(obs)
         info = {"angle_deg": angle, "pos_err": pos_err, "fault": fault, "in_window": in_window,
-                "final_obs": obs}
+                "final_obs": final_obs}
         done = np.flatnonzero(term | trunc)
         if len(done):
-            info["final_obs"] = obs.copy()
+            info["final_obs"] = final_obs.copy()
             self._reset(done)
             obs[done] = self.start_obs[self.next_clip]
-        return obs, rew, term, trunc, info
+        return self._with_phase(obs), rew, term, trunc, info
 
 
 # =============================================================================================
@@ -1276,11 +1314,11 @@ def make_agent(cfg: Config):
     """The actor-critic as a torch ModuleDict: actor (mean), log_std, critic."""
     import torch
     import torch.nn as nn
-    actor = mlp([OBS_SIZE, 512, 512, 512, NUM_JOINTS])
+    actor = mlp([cfg.obs_size, 512, 512, 512, NUM_JOINTS])
     with torch.no_grad():       # small initial actions: start from the feedforward's replay
         actor[-1].weight.mul_(0.01)
         actor[-1].bias.zero_()
-    agent = nn.ModuleDict({"actor": actor, "critic": mlp([OBS_SIZE, 128, 128, 1])})
+    agent = nn.ModuleDict({"actor": actor, "critic": mlp([cfg.obs_size, 128, 128, 1])})
     agent.log_std = nn.Parameter(torch.full((NUM_JOINTS,), cfg.init_log_std))
     return agent
 
@@ -1288,10 +1326,28 @@ def make_agent(cfg: Config):
 HALF_LOG_2PI = 0.5 * float(np.log(2 * np.pi))
 
 
-def policy(agent, obs):
+def use_bf16(cfg: Config) -> bool:
+    """Whether the actor's matrix products run in bfloat16 (Config.precision)."""
+    import torch
+    if cfg.precision == "auto":
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    return cfg.precision == "bf16"
+
+
+def actor_mean(agent, obs, bf16: bool = False):
+    """The actor's output. bf16: mixed precision (torch.autocast): the weights stay float32
+    and Adam updates them in float32, the matrix products take bfloat16 inputs (8 bits of
+    mantissa) and sum in float32. The critic stays float32: it is 1/25 of the arithmetic
+    and its targets (returns ~100) would lose their last digits."""
+    import torch
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        return agent["actor"](obs).float()
+
+
+def policy(agent, obs, bf16: bool = False):
     """The Gaussian policy pi(u_nn | o) and the value V(o), for normalised observations."""
     import torch
-    mean = agent["actor"](obs)
+    mean = actor_mean(agent, obs, bf16)
     return torch.distributions.Normal(mean, agent.log_std.exp().expand_as(mean)), \
         agent["critic"](obs).squeeze(-1)
 
@@ -1321,10 +1377,10 @@ def clipped_surrogate(ratio, advantages, epsilon: float):
 
 
 def ppo_loss(agent, obs, actions, old_logp, advantages, returns, epsilon: float, beta: float,
-             value_coef: float):
+             value_coef: float, bf16: bool = False):
     """The PPO objective on one minibatch (Schulman et al. 2017), to be minimised."""
     import torch
-    dist, value = policy(agent, obs)
+    dist, value = policy(agent, obs, bf16)
     logp = dist.log_prob(actions).sum(-1)
     ratio = torch.exp(logp - old_logp)                                 # r_t = pi / pi_old
     adv = (advantages - advantages.mean()) / (advantages.std() + 1e-8)  # normalised A_t
@@ -1422,11 +1478,12 @@ def config_from_checkpoint(state: dict, **overrides) -> Config:
 
 
 def train(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
-          log=print) -> dict:
+          log=print, on_update=None) -> dict:
     """PPO with the curriculum. Writes run_dir/config.json, metrics.jsonl (one line per
     update) and checkpoint.pt (periodically, at the end, and on Ctrl-C / SIGTERM).
-    resume=True continues from run_dir/checkpoint.pt (its config wins). Returns the last
-    metrics line."""
+    resume=True continues from run_dir/checkpoint.pt (its config wins). on_update(step,
+    agent, norm), if given, is called before the first update and after each one (the
+    ablation evaluates there). Returns the last metrics line."""
     import signal
     import torch
     run_dir = Path(run_dir)
@@ -1435,6 +1492,8 @@ def train(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
         state = load_checkpoint(run_dir / "checkpoint.pt", for_training=True)
         cfg = config_from_checkpoint(state)
     torch_threads = cfg.torch_threads or os.cpu_count()
+    bf16 = use_bf16(cfg)
+    act_dtype = torch.bfloat16 if bf16 else torch.float32
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
 
@@ -1447,7 +1506,7 @@ def train(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
     cur = make_curriculum(cfg)
     agent = make_agent(cfg)
     optimizer = torch.optim.Adam(agent.parameters(), lr=cfg.learning_rate, eps=1e-5)
-    norm = RunningNorm(OBS_SIZE)
+    norm = RunningNorm(cfg.obs_size)
     step, iteration, wall_before = 0, 0, 0.0
     if state is not None:
         _restore(agent, optimizer, norm, state)
@@ -1467,7 +1526,7 @@ def train(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
 
     T, N = cfg.buffer_size // cfg.num_envs, cfg.num_envs
     buf = {k: np.zeros((T, N) + shape, dtype=np.float32) for k, shape in (
-        ("obs", (OBS_SIZE,)), ("actions", (NUM_JOINTS,)), ("logp", ()), ("values", ()),
+        ("obs", (cfg.obs_size,)), ("actions", (NUM_JOINTS,)), ("logp", ()), ("values", ()),
         ("rewards", ()), ("dones", ()), ("next_values", ()))}
     ep_return, ep_length = np.zeros(N), np.zeros(N, dtype=np.int64)
     finished = []                       # (return, length, completed) of recent episodes
@@ -1495,6 +1554,8 @@ def train(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
     env.set_clip(motions.index(motion))
     obs = env.reset()
     line = {}
+    if on_update is not None:
+        on_update(step, agent, norm)
     try:
         while step < cfg.steps and stop["signal"] is None:
             # ---- collect T steps from each of the N copies
@@ -1503,6 +1564,11 @@ def train(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
             torch.set_num_threads(1)
             t_env = t_policy = 0.0
             physics_before = env.seconds_physics
+            # The actor that acts: in bf16 a bfloat16 copy of its weights, cast once here (the
+            # update's autocast rounds them the same way), not at every step.
+            acting = copy.deepcopy(agent["actor"]).to(act_dtype) if bf16 else agent["actor"]
+            log_std = agent.log_std.detach().numpy().copy()
+            std = np.exp(log_std)
             for t in range(T):
                 slot, motion, phase = curriculum_slot(cur, step)
                 env.set_clip(motions.index(motion))    # takes effect at each next episode
@@ -1510,21 +1576,22 @@ def train(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
                 o = norm(obs).astype(np.float32)
                 tic = time.perf_counter()
                 with torch.inference_mode():
-                    # a ~ N(mean, std), and log pi(a) = sum -(a - mean)^2 / 2 std^2 - log std
-                    # - log(2 pi) / 2: written out, as torch.distributions costs more than
-                    # the network itself on 24 rows
                     x = torch.from_numpy(o)
-                    mean, value = agent["actor"](x), agent["critic"](x).squeeze(-1)
-                    noise = torch.randn_like(mean)
-                    action = mean + agent.log_std.exp() * noise
-                    logp = (-0.5 * noise ** 2 - agent.log_std - HALF_LOG_2PI).sum(-1)
+                    mean = acting(x.to(act_dtype)).float().numpy()
+                    value = agent["critic"](x).squeeze(-1).numpy()
+                # a ~ N(mean, std), and log pi(a) = sum -(a - mean)^2 / 2 std^2 - log std
+                # - log(2 pi) / 2: written out in numpy, as torch.distributions costs more
+                # than the network itself on 24 rows
+                noise = rng.standard_normal(mean.shape, dtype=np.float32)
+                action = mean + std * noise
+                logp = (-0.5 * noise ** 2 - log_std - HALF_LOG_2PI).sum(-1)
                 toc = time.perf_counter()
-                u_nn = network_to_u_nn(action.numpy().astype(np.float64), cfg.action_clip)
+                u_nn = network_to_u_nn(action.astype(np.float64), cfg.action_clip)
                 obs, reward, term, trunc, info = env.step(u_nn)
                 t_policy += toc - tic
                 t_env += time.perf_counter() - toc
-                buf["obs"][t], buf["actions"][t], buf["logp"][t] = o, action.numpy(), logp.numpy()
-                buf["values"][t], buf["rewards"][t] = value.numpy(), reward
+                buf["obs"][t], buf["actions"][t], buf["logp"][t] = o, action, logp
+                buf["values"][t], buf["rewards"][t] = value, reward
                 done = term | trunc
                 buf["dones"][t] = done
                 # V(s_t+1): filled from the next step's value below; truncated copies need the
@@ -1567,7 +1634,8 @@ def train(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
                     idx = order[lo:lo + cfg.minibatch_size]
                     loss, info_ = ppo_loss(agent, flat["obs"][idx], flat["actions"][idx],
                                            flat["logp"][idx], flat["advantages"][idx],
-                                           flat["returns"][idx], epsilon, beta, cfg.value_coef)
+                                           flat["returns"][idx], epsilon, beta, cfg.value_coef,
+                                           bf16)
                     optimizer.zero_grad()
                     loss.backward()
                     # clip the actor's and the critic's gradients separately: the value loss
@@ -1609,6 +1677,8 @@ def train(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
             if step - last_checkpoint >= cfg.checkpoint_every:
                 checkpoint()
                 last_checkpoint = step
+            if on_update is not None:
+                on_update(step, agent, norm)
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
@@ -1630,7 +1700,7 @@ def load_policy(checkpoint: str | os.PathLike):
     """(agent, normaliser, config) of a checkpoint, ready to act."""
     state = load_checkpoint(checkpoint)
     cfg = config_from_checkpoint(state)
-    agent, norm = make_agent(cfg), RunningNorm(OBS_SIZE)
+    agent, norm = make_agent(cfg), RunningNorm(cfg.obs_size)
     _restore(agent, None, norm, state)
     agent.eval()
     return agent, norm, cfg
@@ -1659,7 +1729,7 @@ def evaluate_clip(cfg: Config, clip: Clip, agent=None, norm=None, episodes: int 
     noise = rng.uniform(-1, 1, (episodes, NUM_JOINTS)) * np.radians(start_noise_deg)
     noise[0] = 0.0
     env.qpos[:, 7:] += noise
-    obs = observe(env.qpos, env.qvel)
+    obs = env._with_phase(observe(env.qpos, env.qvel))
     alive = np.ones(episodes, dtype=bool)
     completed = np.zeros(episodes, dtype=bool)
     pos_err, rot_err, joint_dev = [], [], []     # per step, of the copies still playing
@@ -1778,10 +1848,10 @@ def play(checkpoint: str, target: str, clips_dir: str, video: str | None, overri
         log(f"wrote {video}")
 
 
-def read_metrics(run_dir: str | os.PathLike) -> list[dict]:
+def read_metrics(run_dir: str | os.PathLike, name: str = "metrics.jsonl") -> list[dict]:
     """The metrics lines of a run (a line cut short by an interruption is skipped)."""
     rows = []
-    with open(Path(run_dir) / "metrics.jsonl") as f:
+    with open(Path(run_dir) / name) as f:
         for line in f:
             try:
                 rows.append(json.loads(line))
@@ -1865,7 +1935,221 @@ def paper_figures(run_dir: str | os.PathLike, checkpoint: str | os.PathLike | No
 
 
 # =============================================================================================
-# 11. Joint-drive check, benchmark, and seeing a clip
+# 11. What instruction learning buys: the ablation (not in the paper)
+# =============================================================================================
+# The paper says the feedforward "significantly" speeds up training but never trains without
+# it. Here every variant trains on one motion with the same seed and step budget and is
+# evaluated every `eval_every` steps (10 mean-action episodes, evaluate_clip):
+#   kb0:   k_b = 0, pure replay of the feedforward. The policy's output is multiplied by 0, so
+#          training cannot change it: evaluated once, drawn as a flat line.
+#   kb10, kb30 (the paper), kb60: instruction learning with that k_b (degrees).
+#   no_ff: no feedforward, u_total = k_b u_fb: the policy outputs the whole joint target, with
+#          k_b the largest |u_ff| of the clip rounded up to 10 degrees (so it can reach every
+#          pose of the motion), the clip phase observed (else nothing tells it where in the
+#          motion it is) and a DeepMimic-style joint term in the reward (else nothing asks for
+#          the motion): r = 1 - k_r angle - k_p |dp| + w_j exp(-k_j sum_i (theta_i - u_ff,i)^2).
+# Criterion: at least 9 of 10 evaluation episodes complete the clip with a mean pelvis
+# position error under 0.1 m.
+
+ABLATION_VARIANTS = ("kb0", "kb10", "kb30", "kb60", "no_ff")
+ABLATION_LABELS = {"kb0": "k_b = 0 (replay)", "kb10": "k_b = 10", "kb30": "k_b = 30 (paper)",
+                   "kb60": "k_b = 60", "no_ff": "no feedforward (pure RL)"}
+
+
+def ablation_config(base: Config, variant: str, motion: str, clip: Clip, seed: int,
+                    steps: int) -> Config:
+    """The training config of one ablation run."""
+    cfg = dataclasses.replace(base, motions=motion, seed=seed, steps=steps)
+    if variant == "no_ff":
+        k_b = float(np.ceil(np.degrees(np.abs(clip.joints)).max() / 10.0) * 10.0)
+        return dataclasses.replace(cfg, feedforward=False, k_b=k_b, observe_phase=True,
+                                   joint_reward_weight=base.joint_reward_weight or 1.0)
+    if variant not in ABLATION_VARIANTS:
+        raise ValueError(f"unknown ablation variant {variant!r}; expected one of "
+                         f"{', '.join(ABLATION_VARIANTS)}")
+    return dataclasses.replace(cfg, k_b=float(variant[2:]))
+
+
+def _read_jsonl(path: Path) -> list[dict]:
+    """The rows of a JSON-lines file ([] if there is none; a line cut short is skipped)."""
+    return read_metrics(path.parent, path.name) if path.is_file() else []
+
+
+def ablation_run(cfg: Config, clip: Clip, run_dir: Path, eval_every: int, episodes: int = 10,
+                 log=print) -> list[dict]:
+    """Train one variant (resuming if run_dir holds a checkpoint) and evaluate it every
+    eval_every steps into run_dir/evals.jsonl. Returns the evaluations."""
+    evals_path = run_dir / "evals.jsonl"
+    done = _read_jsonl(evals_path)
+
+    def evaluate_now(step: int, agent, norm) -> None:
+        last = done[-1]["step"] if done else None
+        if not (last is None or step >= last + eval_every or (step >= cfg.steps and step != last)):
+            return
+        result = evaluate_clip(cfg, clip, None if cfg.k_b == 0 else agent, norm, episodes)
+        row = {"step": step, **{k: result[k] for k in (
+            "completed", "episodes", "mean_length", "clip_steps", "pos_err_mean",
+            "rot_err_mean_deg", "joint_dev_mean_deg")}}
+        done.append(row)
+        with open(evals_path, "a") as f:
+            f.write(json.dumps(row) + "\n")
+
+    if cfg.k_b == 0:            # replay: nothing to learn, evaluate once
+        if not done:
+            run_dir.mkdir(parents=True, exist_ok=True)
+            write_json_atomic(run_dir / "config.json", dataclasses.asdict(cfg))
+            evaluate_now(0, None, None)
+        return done
+    finished = (run_dir / "metrics.jsonl").is_file() and \
+        (read_metrics(run_dir) or [{"step": 0}])[-1]["step"] >= cfg.steps
+    if not finished:
+        resume = (run_dir / "checkpoint.pt").is_file()
+        train(cfg, run_dir, resume=resume, on_update=evaluate_now,
+              log=lambda msg: log(f"  [{run_dir.parent.parent.name}/{run_dir.parent.name}/"
+                                  f"{run_dir.name}] {msg}"))
+    return done
+
+
+def steps_to_criterion(evals: list[dict], completed: int = 9, pos_err: float = 0.1):
+    """The first evaluated step meeting the criterion, or None."""
+    for row in evals:
+        if row["completed"] >= completed and row["pos_err_mean"] < pos_err:
+            return row["step"]
+    return None
+
+
+def ablation(base: Config, motions: list[str], variants: list[str], seeds: list[int],
+             steps: int, eval_every: int, run_dir: str | os.PathLike, train_runs: bool = True,
+             log=print) -> dict:
+    """Train (unless train_runs is False: report only) every motion x variant x seed into
+    run_dir/<motion>/<variant>/seed<k>/, then write run_dir/ablation.json (the table) and
+    run_dir/ablation.png (the learning curves). Interrupted? Run it again: finished runs are
+    kept, unfinished ones resume from their checkpoints."""
+    run_dir = Path(run_dir)
+    clips = {m: load_motion(find_motion(m, _resolve(base.clips)))[0] for m in motions}
+    for motion in motions:
+        for variant in variants:
+            for seed in seeds:
+                cfg = ablation_config(base, variant, motion, clips[motion], seed, steps)
+                folder = run_dir / motion / variant / f"seed{seed}"
+                if train_runs:
+                    log(f"ablation: {motion} {variant} seed {seed} ({steps:,} steps)")
+                    ablation_run(cfg, clips[motion], folder, eval_every, log=log)
+    return ablation_report(run_dir, log=log)
+
+
+def ablation_report(run_dir: str | os.PathLike, completed: int = 9, pos_err: float = 0.1,
+                    log=print) -> dict:
+    """The table and the figure of whatever runs run_dir holds."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    run_dir = Path(run_dir)
+    table = {}
+    for folder in sorted(run_dir.glob("*/*/seed*")):
+        evals = _read_jsonl(folder / "evals.jsonl")
+        if not evals:
+            continue
+        cfg = json.loads((folder / "config.json").read_text())
+        motion, variant, seed = folder.parent.parent.name, folder.parent.name, folder.name
+        metrics = read_metrics(folder) if (folder / "metrics.jsonl").is_file() else []
+        table.setdefault(motion, {}).setdefault(variant, {})[seed] = {
+            "k_b": cfg["k_b"], "feedforward": cfg["feedforward"],
+            "joint_reward_weight": cfg["joint_reward_weight"], "budget": cfg["steps"],
+            "trained_steps": metrics[-1]["step"] if metrics else 0,
+            "steps_to_criterion": steps_to_criterion(evals, completed, pos_err),
+            "final": evals[-1], "evals": evals,
+            "train_curve": [(m["step"], m["episode_length"]) for m in metrics]}
+    if not table:
+        raise FileNotFoundError(f"{run_dir}: no ablation runs (expected "
+                                f"<motion>/<variant>/seed<k>/evals.jsonl)")
+    order = [v for v in ABLATION_VARIANTS]
+    log(f"criterion: >= {completed}/10 episodes complete with mean pelvis error < {pos_err} m")
+    log(f"{'motion':8s} {'variant':26s} {'k_b':>5s} {'seeds':>5s} {'steps to criterion':>28s} "
+        f"{'final: done, pos err (m)':>25s}")
+    for motion, variants in table.items():
+        for variant in sorted(variants, key=order.index):
+            runs = variants[variant]
+            hits = [r["steps_to_criterion"] for r in runs.values()]
+            budget = max(r["budget"] for r in runs.values())
+            hit_text = ", ".join("never" if h is None else f"{h:,}" for h in hits)
+            final = ", ".join(f"{r['final']['completed']}/10 {r['final']['pos_err_mean']:.3f}"
+                              for r in runs.values())
+            k_b = next(iter(runs.values()))["k_b"]
+            log(f"{motion:8s} {ABLATION_LABELS[variant]:26s} {k_b:5.0f} {len(runs):5d} "
+                f"{hit_text:>28s} {final:>25s}" + (f"   (never: not within {budget:,})"
+                                                  if None in hits else ""))
+
+    # Learning curves: one column per motion; training episode length (with exploration
+    # noise), evaluation episodes completed, evaluation pelvis error. Mean over seeds, each
+    # seed faint.
+    motions = list(table)
+    fig, axes = plt.subplots(3, len(motions), figsize=(5.5 * len(motions), 9), squeeze=False,
+                             sharex="col")
+    colours = dict(zip(ABLATION_VARIANTS, ("0.5", "tab:orange", "tab:blue", "tab:green",
+                                           "tab:red")))
+    for col, motion in enumerate(motions):
+        budget = max(r["budget"] for v in table[motion].values() for r in v.values())
+        for variant in sorted(table[motion], key=order.index):
+            runs, c = table[motion][variant], colours[variant]
+            label = ABLATION_LABELS[variant]
+            if variant == "kb0":     # evaluated once: the replay does not change
+                e = next(iter(runs.values()))["final"]
+                for row, y in ((1, e["completed"]), (2, e["pos_err_mean"])):
+                    axes[row, col].axhline(y, color=c, ls="--", label=label)
+                axes[0, col].axhline(e["mean_length"], color=c, ls="--", label=label)
+                continue
+            for r in runs.values():
+                x = [s for s, _ in r["train_curve"]]
+                axes[0, col].plot(x, [n for _, n in r["train_curve"]], color=c, alpha=0.3, lw=0.8)
+                s = [e["step"] for e in r["evals"]]
+                axes[1, col].plot(s, [e["completed"] for e in r["evals"]], color=c, alpha=0.3,
+                                  lw=0.8)
+                axes[2, col].plot(s, [e["pos_err_mean"] for e in r["evals"]], color=c,
+                                  alpha=0.3, lw=0.8)
+            # the mean over seeds, at the evaluation steps all seeds share
+            common = sorted(set.intersection(*[{e["step"] for e in r["evals"]}
+                                               for r in runs.values()]))
+            for row, key in ((1, "completed"), (2, "pos_err_mean")):
+                mean = [np.mean([next(e[key] for e in r["evals"] if e["step"] == s)
+                                 for r in runs.values()]) for s in common]
+                axes[row, col].plot(common, mean, color=c, marker="o", ms=3,
+                                    label=f"{label} ({len(runs)} seed{'s' * (len(runs) > 1)})")
+            steps_ = sorted(set.intersection(*[{s for s, _ in r["train_curve"]}
+                                               for r in runs.values()]))
+            curves = [dict(r["train_curve"]) for r in runs.values()]
+            axes[0, col].plot(steps_, [np.mean([cv[s] or 0 for cv in curves]) for s in steps_],
+                              color=c, label=label)
+        clip_steps = next(iter(next(iter(table[motion].values())).values()))["final"]["clip_steps"]
+        axes[0, col].axhline(clip_steps, color="k", lw=0.5)
+        axes[0, col].set_title(f"{motion} (budget {budget:,} steps)")
+        axes[0, col].set_ylabel("training episode length (steps)")
+        axes[1, col].set_ylabel(f"evaluation: episodes completed (of 10)")
+        axes[1, col].axhline(completed, color="k", lw=0.5, ls=":")
+        axes[2, col].set_ylabel("evaluation: mean pelvis error (m)")
+        axes[2, col].axhline(pos_err, color="k", lw=0.5, ls=":")
+        axes[2, col].set_ylim(0, 0.3)
+        axes[2, col].set_xlabel("environment steps")
+        axes[1, col].legend(fontsize=7)
+    fig.suptitle("Instruction learning against pure RL and a k_b sweep (same seeds and budget)")
+    fig.tight_layout()
+    tmp = run_dir / "ablation.png.tmp.png"
+    fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    os.replace(tmp, run_dir / "ablation.png")
+    summary = {m: {v: {s: {k: r[k] for k in ("k_b", "feedforward", "joint_reward_weight",
+                                              "budget", "trained_steps", "steps_to_criterion",
+                                              "final")}
+                       for s, r in runs.items()} for v, runs in vs.items()}
+               for m, vs in table.items()}
+    summary["criterion"] = {"completed_of_10": completed, "pos_err_mean_below_m": pos_err}
+    write_json_atomic(run_dir / "ablation.json", summary)
+    log(f"wrote {run_dir / 'ablation.json'} and {run_dir / 'ablation.png'}")
+    return summary
+
+
+# =============================================================================================
+# 12. Joint-drive check, benchmark, and seeing a clip
 # =============================================================================================
 
 def measure_joint_tracking(cfg: Config, frequency: float = 1.0, amplitude: float = 0.5,
@@ -1995,7 +2279,9 @@ def bench(cfg: Config, steps: int = 1000, json_path: str | None = None,
             "seconds_env_other": sum(r["seconds_env"] for r in rows) - physics,
             "seconds_policy": sum(r["seconds_policy"] for r in rows),
             "seconds_update": sum(r["seconds_update"] for r in rows),
-            "projected_12M_hours": 12e6 / (samples / wall) / 3600})
+            "projected_12M_hours": 12e6 / (samples / wall) / 3600,
+            "train_to_physics_ratio": samples / wall / results["physics_steps_per_s"]})
+        results.update(training_bounds(cfg, results["physics_steps_per_s"]))
 
     print(f"H1 benchmark: {n} copies, {sub} physics substeps of {cfg.physics_dt} s per "
           f"{cfg.control_dt} s control step, {nthread} threads, random actions, "
@@ -2013,10 +2299,40 @@ def bench(cfg: Config, steps: int = 1000, json_path: str | None = None,
               f"{r['seconds_physics']:.1f} s, rest of the env step {r['seconds_env_other']:.1f} s, "
               f"policy {r['seconds_policy']:.1f} s, PPO update {r['seconds_update']:.1f} s; "
               f"projected 12 M steps: {r['projected_12M_hours']:.2f} h")
+        print(f"  training / physics throughput {r['train_to_physics_ratio']:.2f}; lower bounds "
+              f"on 12 M steps: physics alone {r['bound_physics_12M_hours']:.2f} h, the PPO "
+              f"update's arithmetic ({r['update_mflop_per_sample']:.2f} MFLOP per sample and "
+              f"epoch, {r['precision']} products at {r['matmul_gflop_per_s']:.0f} GFLOP/s) "
+              f"{r['bound_update_12M_hours']:.2f} h")
     if json_path:
         write_json_atomic(json_path, results)
         print(f"  written to {json_path}")
     return results
+
+
+def training_bounds(cfg: Config, physics_steps_per_s: float) -> dict:
+    """Two lower bounds on the wall time of 12 M training steps: physics alone, and the PPO
+    update's arithmetic, cfg.epochs passes of forward + backward through both networks at the
+    rate this machine multiplies a 2048 x 512 by a 512 x 512 matrix (in the actor's precision).
+    Forward: 2 in out FLOP per layer and sample; backward: twice that (weight and input
+    gradients), less the first layer's input gradient, which nothing needs."""
+    import torch
+    bf16 = use_bf16(cfg)
+    flop = 0.0
+    for sizes in ([cfg.obs_size, 512, 512, 512, NUM_JOINTS], [cfg.obs_size, 128, 128, 1]):
+        forward = sum(2 * a * b for a, b in zip(sizes[:-1], sizes[1:]))
+        flop += 3 * forward - 2 * sizes[0] * sizes[1]
+    torch.set_num_threads(cfg.torch_threads or os.cpu_count())
+    dtype = torch.bfloat16 if bf16 else torch.float32
+    a, b = torch.randn(cfg.minibatch_size, 512, dtype=dtype), torch.randn(512, 512, dtype=dtype)
+    for _ in range(5):
+        a @ b
+    reps = 100
+    rate = 2 * cfg.minibatch_size * 512 * 512 * reps / _seconds(lambda: [a @ b for _ in range(reps)])
+    return {"precision": "bf16" if bf16 else "fp32", "matmul_gflop_per_s": rate / 1e9,
+            "update_mflop_per_sample": flop / 1e6,
+            "bound_physics_12M_hours": 12e6 / physics_steps_per_s / 3600,
+            "bound_update_12M_hours": 12e6 * cfg.epochs * flop / rate / 3600}
 
 
 def _seconds(fn, *args) -> float:
@@ -2122,7 +2438,7 @@ def write_json_atomic(path: str | os.PathLike, obj) -> None:
 
 
 # =============================================================================================
-# 12. Command line
+# 13. Command line
 # =============================================================================================
 
 def _motion_command(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
@@ -2308,6 +2624,22 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default="figures", help="output folder (default: figures/)")
     p.add_argument("--episodes", type=int, default=5, help="evaluation episodes per task")
 
+    p = sub.add_parser("ablation", help="what instruction learning buys: train each variant "
+                       "(k_b sweep, no feedforward) with the same seed and budget, evaluate as "
+                       "it learns, then tabulate and plot (README 'What instruction learning "
+                       "buys')")
+    p.add_argument("--variants", default=",".join(ABLATION_VARIANTS),
+                   help="comma-separated subset of " + ", ".join(ABLATION_VARIANTS))
+    p.add_argument("--seeds", default="1", help="comma-separated seeds, one run each")
+    p.add_argument("--eval-every", type=int, default=100_000,
+                   help="evaluate (10 mean-action episodes) every this many steps")
+    p.add_argument("--run-dir", default="runs/ablation", help="where the runs, ablation.json "
+                   "and ablation.png go (default: runs/ablation)")
+    p.add_argument("--report-only", action="store_true",
+                   help="train nothing: tabulate and plot the runs RUN_DIR holds")
+    add_config_flags(p)
+    p.set_defaults(motions="guitar,golf", steps=1_000_000)   # the budget of each run
+
     p = sub.add_parser("export", help="write a checkpoint's policy alone (no optimiser), "
                        "for shipping")
     p.add_argument("checkpoint", help="a checkpoint .pt or a run folder")
@@ -2344,7 +2676,28 @@ def main(argv: list[str] | None = None) -> int:
         cfg = config_from_args(args)
     except ValueError as error:
         parser.error(str(error))
-    if args.command == "bench":
+    if args.command == "ablation":
+        variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+        unknown = [v for v in variants if v not in ABLATION_VARIANTS]
+        if unknown or not variants:
+            parser.error(f"--variants: unknown {unknown or variants}; expected a comma-separated "
+                         f"subset of {', '.join(ABLATION_VARIANTS)}")
+        try:
+            seeds = [int(x) for x in args.seeds.split(",")]
+        except ValueError:
+            parser.error(f"--seeds: expected comma-separated integers, got {args.seeds!r}")
+        if args.eval_every < 1:
+            parser.error(f"--eval-every must be positive, got {args.eval_every}")
+        try:
+            if args.report_only:
+                ablation_report(args.run_dir)
+            else:
+                ablation(cfg, parse_motions(cfg.motions), variants, seeds, cfg.steps,
+                         args.eval_every, args.run_dir)
+        except (FileNotFoundError, MotionFileError, CheckpointError) as error:
+            print(f"error: {error}", file=sys.stderr)
+            return 2
+    elif args.command == "bench":
         if args.control_steps < 10:
             parser.error(f"--control-steps must be at least 10, got {args.control_steps}")
         bench(cfg, steps=args.control_steps, json_path=args.json,
