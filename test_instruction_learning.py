@@ -253,6 +253,11 @@ def test_reward_values():
     assert il.reward(np.array([10.0]), np.array([0.05]), 0.01, 1.0)[0] == pytest.approx(0.85)
     # in the switching window only the alive term counts
     assert il.reward(np.array([10.0]), np.array([0.05]), 0.01, 1.0, np.array([True]))[0] == 1.0
+    # the ablation's joint term: + w_j exp(-k_j sum (theta - u_ff)^2), 0.5 rad^2 off, k_j = 2
+    r = il.reward(np.array([10.0]), np.array([0.05]), 0.01, 1.0, False, np.array([0.5]), 1.0, 2.0)
+    assert r[0] == pytest.approx(0.85 + np.exp(-1.0))
+    r = il.reward(np.array([0.0]), np.array([0.0]), 0.01, 1.0, np.array([True]), np.array([0.0]), 1.0)
+    assert r[0] == 1.0                        # not in the switching window either
 
 
 def test_environment_reward_is_one_at_a_perfect_match():
@@ -419,6 +424,94 @@ def test_cli_rejects_a_wrong_flag_with_a_clear_message():
     assert "Traceback" not in result.stderr
 
 
+def test_without_feedforward_the_target_is_the_feedback_alone():
+    env = small_env(num_envs=2, feedforward=False, k_b=90.0)
+    u_nn = np.full((2, il.NUM_JOINTS), 0.5)
+    env.step(u_nn)
+    # Eq. (4) with u_ff = 0: k_b u_fb, u_fb = (1 - k_k) u_nn after one step from 0
+    expected = np.radians(90.0) * (1 - env.cfg.k_k) * 0.5
+    lo, hi = env.model.actuator_ctrlrange.T
+    assert np.allclose(env.ctrl, np.clip(expected, lo, hi))
+    env = small_env(num_envs=2, k_b=0.0)
+    u_ff, _, _ = env.reference(env.step_count + 1)
+    env.step(u_nn)
+    assert np.allclose(env.ctrl, np.clip(u_ff, lo, hi))      # with it, k_b = 0 replays u_ff
+
+
+def test_the_phase_observation_counts_through_the_clip():
+    env = small_env(num_envs=2, observe_phase=True, max_episode_steps=4, switch_window=0)
+    obs = env.reset()
+    assert obs.shape == (2, il.OBS_SIZE + 1) == (2, env.cfg.obs_size) and (obs[:, -1] == 0).all()
+    for k in range(1, 4):
+        obs, _, term, trunc, info = env.step(np.zeros((2, il.NUM_JOINTS)))
+        assert np.allclose(obs[~(term | trunc), -1], k / 4)
+    obs, _, _, trunc, info = env.step(np.zeros((2, il.NUM_JOINTS)))
+    assert trunc.all() and np.allclose(info["final_obs"][:, -1], 1.0)
+    assert (obs[:, -1] == 0).all()                            # the next episode starts at 0
+    agent = il.make_agent(env.cfg)
+    assert agent["actor"][0].in_features == agent["critic"][0].in_features == il.OBS_SIZE + 1
+
+
+def test_bf16_actor_is_close_to_float32_and_precision_is_checked():
+    import torch
+    agent = il.make_agent(il.Config())
+    with torch.no_grad():
+        agent["actor"][-1].weight.normal_(0, 0.05)      # outputs of order 1, not 0.01
+        x = torch.randn(256, il.OBS_SIZE)
+        full, half = il.actor_mean(agent, x, False), il.actor_mean(agent, x, True)
+    assert half.dtype == torch.float32
+    assert 0 < (half - full).abs().max() < 0.02 * full.abs().max()  # 8-bit mantissa products
+    assert il.use_bf16(il.Config(precision="fp32")) is False
+    assert il.use_bf16(il.Config(precision="bf16")) is True
+    with pytest.raises(ValueError, match="precision must be auto, bf16 or fp32"):
+        il.Config(precision="fp16")
+
+
+def test_ablation_configs_and_the_criterion():
+    clip, _ = il.load_motion(il.find_motion("golf"))
+    base = il.Config()
+    cfg = il.ablation_config(base, "no_ff", "golf", clip, 3, 5000)
+    top = np.degrees(np.abs(clip.joints)).max()
+    assert cfg.k_b >= top and cfg.k_b - top < 10 and cfg.k_b % 10 == 0
+    assert (cfg.feedforward, cfg.observe_phase, cfg.joint_reward_weight) == (False, True, 1.0)
+    assert (cfg.motions, cfg.seed, cfg.steps) == ("golf", 3, 5000)
+    cfg = il.ablation_config(base, "kb60", "golf", clip, 1, 5000)
+    assert cfg.k_b == 60.0 and cfg.feedforward and cfg.joint_reward_weight == 0.0
+    rows = [{"step": 0, "completed": 10, "pos_err_mean": 0.2},
+            {"step": 10, "completed": 8, "pos_err_mean": 0.05},
+            {"step": 20, "completed": 9, "pos_err_mean": 0.09}]
+    assert il.steps_to_criterion(rows) == 20
+    assert il.steps_to_criterion(rows[:2]) is None
+    assert il.steps_to_criterion(rows, completed=8) == 10
+
+
+def test_ablation_command_trains_evaluates_resumes_and_reports(tmp_path):
+    out = tmp_path / "abl"
+    args = ("ablation", "--motions", "guitar", "--variants", "kb0,kb30,no_ff", "--steps", "4000",
+            "--eval-every", "2000", "--buffer-size", "960", "--minibatch-size", "480",
+            "--num-envs", "8", "--run-dir", str(out))
+    result = run_cli(*args, timeout=600)
+    assert result.returncode == 0, result.stderr
+    table = json.loads((out / "ablation.json").read_text())
+    runs = table["guitar"]
+    assert set(runs) == {"kb0", "kb30", "no_ff"}
+    # the feedforward alone plays guitar: replay meets the criterion before any training
+    assert runs["kb0"]["seed1"]["steps_to_criterion"] == 0
+    assert runs["no_ff"]["seed1"]["k_b"] >= 80 and runs["no_ff"]["seed1"]["feedforward"] is False
+    evals = [json.loads(x) for x in (out / "guitar/kb30/seed1/evals.jsonl").read_text().splitlines()]
+    assert [e["step"] for e in evals] == [0, 2880, 4800]   # updates of 960 steps
+    assert (out / "ablation.png").stat().st_size > 10_000
+    assert "steps to criterion" in result.stdout
+    lines = (out / "guitar/kb30/seed1/metrics.jsonl").read_text()
+    result = run_cli(*args, timeout=600)           # everything finished: nothing retrains
+    assert result.returncode == 0, result.stderr
+    assert (out / "guitar/kb30/seed1/metrics.jsonl").read_text() == lines
+    result = run_cli("ablation", "--report-only", "--run-dir", str(tmp_path / "none"))
+    assert result.returncode == 2 and "no ablation runs" in result.stderr
+    result = run_cli("ablation", "--variants", "kb20")
+    assert result.returncode == 2 and "kb20" in result.stderr and "no_ff" in result.stderr
+
+
 def test_bench_writes_its_figures_as_json(tmp_path):
     path = tmp_path / "bench.json"
     result = run_cli("bench", "--control-steps", "100", "--num-envs", "8", "--json", str(path),
@@ -427,8 +520,16 @@ def test_bench_writes_its_figures_as_json(tmp_path):
     figures = json.loads(path.read_text())
     for key in ("physics_steps_per_s", "env_steps_per_s", "ratio", "train_steps_per_s",
                 "seconds_physics", "seconds_env_other", "seconds_policy", "seconds_update",
-                "projected_12M_hours"):
+                "projected_12M_hours", "train_to_physics_ratio", "bound_physics_12M_hours",
+                "bound_update_12M_hours", "matmul_gflop_per_s"):
         assert figures[key] > 0, key
+    assert figures["train_to_physics_ratio"] == pytest.approx(
+        figures["train_steps_per_s"] / figures["physics_steps_per_s"])
+    # the update's arithmetic: (3 x forward - the first layer's input gradient) per epoch
+    actor = 2 * (46 * 512 + 512 * 512 * 2 + 512 * 19)
+    critic = 2 * (46 * 128 + 128 * 128 + 128)
+    assert figures["update_mflop_per_sample"] == pytest.approx(
+        (3 * actor - 2 * 46 * 512 + 3 * critic - 2 * 46 * 128) / 1e6)
     assert figures["train_updates"] == 2 and figures["train_samples"] == 2 * 960
     assert figures["projected_12M_hours"] == pytest.approx(
         12e6 / figures["train_steps_per_s"] / 3600)
