@@ -1515,6 +1515,8 @@ def train(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
         rng.bit_generator.state = state["numpy_rng"]
         torch.set_rng_state(state["torch_rng"])
         log(f"resuming {run_dir} at step {step:,} of {cfg.steps:,}")
+        # lines logged after the checkpoint are of updates about to be redone: drop them
+        keep_rows_up_to(run_dir / "metrics.jsonl", step)
     else:
         run_dir.mkdir(parents=True, exist_ok=True)
         write_json_atomic(run_dir / "config.json", dataclasses.asdict(cfg))
@@ -1980,6 +1982,9 @@ def ablation_run(cfg: Config, clip: Clip, run_dir: Path, eval_every: int, episod
     """Train one variant (resuming if run_dir holds a checkpoint) and evaluate it every
     eval_every steps into run_dir/evals.jsonl. Returns the evaluations."""
     evals_path = run_dir / "evals.jsonl"
+    resume = (run_dir / "checkpoint.pt").is_file()
+    if resume:   # evaluations after the checkpoint are of a policy about to be retrained
+        keep_rows_up_to(evals_path, int(load_checkpoint(run_dir, for_training=True)["step"]))
     done = _read_jsonl(evals_path)
 
     def evaluate_now(step: int, agent, norm) -> None:
@@ -2003,7 +2008,6 @@ def ablation_run(cfg: Config, clip: Clip, run_dir: Path, eval_every: int, episod
     finished = (run_dir / "metrics.jsonl").is_file() and \
         (read_metrics(run_dir) or [{"step": 0}])[-1]["step"] >= cfg.steps
     if not finished:
-        resume = (run_dir / "checkpoint.pt").is_file()
         train(cfg, run_dir, resume=resume, on_update=evaluate_now,
               log=lambda msg: log(f"  [{run_dir.parent.parent.name}/{run_dir.parent.name}/"
                                   f"{run_dir.name}] {msg}"))
@@ -2418,6 +2422,20 @@ def plot_joints(clip: Clip, path: str | os.PathLike) -> None:
     tmp = path.with_name(path.name + ".tmp" + path.suffix)
     fig.savefig(tmp, dpi=80)
     plt.close(fig)
+    os.replace(tmp, path)
+
+
+def keep_rows_up_to(path: Path, step: int) -> None:
+    """Rewrite a JSON-lines log (atomically) without its rows past `step`."""
+    if not path.is_file():
+        return
+    rows = read_metrics(path.parent, path.name)
+    if all(r["step"] <= step for r in rows):
+        return
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        f.writelines(json.dumps(r) + "\n" for r in rows if r["step"] <= step)
+    os.chmod(tmp, 0o644)
     os.replace(tmp, path)
 
 
