@@ -2043,8 +2043,9 @@ def ablation(base: Config, motions: list[str], variants: list[str], seeds: list[
 
 
 def ablation_report(run_dir: str | os.PathLike, completed: int = 9, pos_err: float = 0.1,
-                    log=print) -> dict:
-    """The table and the figure of whatever runs run_dir holds."""
+                    out_dir: str | os.PathLike | None = None, log=print) -> dict:
+    """The table and the figure of whatever runs run_dir holds, written to out_dir (default
+    run_dir) as ablation.json and ablation.png."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -2081,8 +2082,9 @@ def ablation_report(run_dir: str | os.PathLike, completed: int = 9, pos_err: flo
                               for r in runs.values())
             k_b = next(iter(runs.values()))["k_b"]
             log(f"{motion:8s} {ABLATION_LABELS[variant]:26s} {k_b:5.0f} {len(runs):5d} "
-                f"{hit_text:>28s} {final:>25s}" + (f"   (never: not within {budget:,})"
-                                                  if None in hits else ""))
+                f"{hit_text:>28s} {final:>25s}" + (
+                    "   (replay: nothing to train)" if variant == "kb0" else
+                    f"   (never: not within {budget:,})" if None in hits else ""))
 
     # Learning curves: one column per motion; training episode length (with exploration
     # noise), evaluation episodes completed, evaluation pelvis error. Mean over seeds, each
@@ -2137,18 +2139,20 @@ def ablation_report(run_dir: str | os.PathLike, completed: int = 9, pos_err: flo
         axes[1, col].legend(fontsize=7)
     fig.suptitle("Instruction learning against pure RL and a k_b sweep (same seeds and budget)")
     fig.tight_layout()
-    tmp = run_dir / "ablation.png.tmp.png"
+    out_dir = Path(out_dir or run_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tmp = out_dir / "ablation.png.tmp.png"
     fig.savefig(tmp, dpi=90)
     plt.close(fig)
-    os.replace(tmp, run_dir / "ablation.png")
+    os.replace(tmp, out_dir / "ablation.png")
     summary = {m: {v: {s: {k: r[k] for k in ("k_b", "feedforward", "joint_reward_weight",
                                               "budget", "trained_steps", "steps_to_criterion",
                                               "final")}
                        for s, r in runs.items()} for v, runs in vs.items()}
                for m, vs in table.items()}
     summary["criterion"] = {"completed_of_10": completed, "pos_err_mean_below_m": pos_err}
-    write_json_atomic(run_dir / "ablation.json", summary)
-    log(f"wrote {run_dir / 'ablation.json'} and {run_dir / 'ablation.png'}")
+    write_json_atomic(out_dir / "ablation.json", summary)
+    log(f"wrote {out_dir / 'ablation.json'} and {out_dir / 'ablation.png'}")
     return summary
 
 
