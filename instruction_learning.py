@@ -1103,7 +1103,6 @@ class InstructionEnv:
         self._holding = False
         self._one_clip = True
         self.seconds_physics = 0.0  # time spent in MuJoCo, for the benchmark's breakdown
-        self.record_states: list | None = None
         self._warnings = np.zeros(self.n, dtype=np.int64)
         # Every episode of a clip starts from the same state: the clip's first frame (pelvis
         # pose and joint angles), zero velocity, servo targets = those angles. Build it once
@@ -1174,8 +1173,6 @@ class InstructionEnv:
             self.mocap_pos[:, 0], self.mocap_quat[:, 0] = ref_pos, ref_quat  # ... at p_ref, q_ref
             self._holding = bool(in_window.any())
 
-        if self.record_states is not None:   # the benchmark replays these states
-            self.record_states.append(self.batch.state.copy())
         fault = np.zeros(self.n, dtype=bool)
         tic = time.perf_counter()
         try:
@@ -1717,13 +1714,14 @@ def mean_action(agent, norm: RunningNorm, obs: np.ndarray, action_clip: float) -
 
 
 def evaluate_clip(cfg: Config, clip: Clip, agent=None, norm=None, episodes: int = 10,
-                  start_noise_deg: float = 1.0, seed: int = 0) -> dict:
+                  start_noise_deg: float = 1.0, seed: int = 0, trace: bool = False) -> dict:
     """Play a clip from its start `episodes` times at once (one copy each) with the policy's
     mean action (agent None: u_nn = 0, which with k_b = 0 is pure replay), until each
     episode ends. Physics and policy are deterministic, so copies after the first start with
     the joints perturbed by a small random offset (start_noise_deg, uniform) to make the
     episodes differ. Per step: pelvis position error (m), orientation error (deg) and the
-    mean |joint angle - feedforward| (deg) over the 19 joints."""
+    mean |joint angle - feedforward| (deg) over the 19 joints. trace: also return the first
+    episode's errors step by step (result["trace"])."""
     cfg = dataclasses.replace(cfg, num_envs=episodes, threads=min(cfg.threads or 0, episodes))
     env = InstructionEnv(cfg, clip)
     rng = np.random.default_rng(seed)
@@ -1736,6 +1734,7 @@ def evaluate_clip(cfg: Config, clip: Clip, agent=None, norm=None, episodes: int 
     completed = np.zeros(episodes, dtype=bool)
     pos_err, rot_err, joint_dev = [], [], []     # per step, of the copies still playing
     length = np.zeros(episodes, dtype=np.int64)
+    first = {"time": [], "pos_err": [], "rot_err_deg": []}      # episode 0, step by step
     while alive.any():
         u_nn = np.zeros((episodes, NUM_JOINTS)) if agent is None \
             else mean_action(agent, norm, obs, cfg.action_clip)
@@ -1745,34 +1744,31 @@ def evaluate_clip(cfg: Config, clip: Clip, agent=None, norm=None, episodes: int 
         pos_err.append(info["pos_err"][alive])
         rot_err.append(info["angle_deg"][alive])
         joint_dev.append(np.degrees(np.abs(q - u_ff).mean(axis=1))[alive])
+        if alive[0]:
+            first["time"].append((length[0] + 1) * cfg.control_dt)
+            first["pos_err"].append(info["pos_err"][0])
+            first["rot_err_deg"].append(info["angle_deg"][0])
         length[alive] += 1
         completed |= alive & trunc
         alive &= ~(term | trunc)
     pos_err, rot_err, joint_dev = (np.concatenate(x) for x in (pos_err, rot_err, joint_dev))
-    return {"episodes": episodes, "completed": int(completed.sum()),
+    result = {"episodes": episodes, "completed": int(completed.sum()),
             "terminated": int(episodes - completed.sum()),
             "clip_steps": int(len(env.refs[0]) - 1), "mean_length": float(length.mean()),
             "pos_err_mean": float(pos_err.mean()), "pos_err_max": float(pos_err.max()),
             "rot_err_mean_deg": float(rot_err.mean()), "rot_err_max_deg": float(rot_err.max()),
             "joint_dev_mean_deg": float(joint_dev.mean())}
+    if trace:
+        result["trace"] = {k: np.array(v) for k, v in first.items()}
+        result["trace"]["completed"] = bool(completed[0])
+    return result
 
 
 def tracking_trace(cfg: Config, clip: Clip, agent=None, norm=None) -> dict[str, np.ndarray]:
     """One episode from the clip's start with the mean action: time, pelvis position error
-    and orientation error per step (for Fig. 6)."""
-    env = InstructionEnv(dataclasses.replace(cfg, num_envs=1, threads=1), clip)
-    obs = env.reset()
-    t, pos, rot = [], [], []
-    while True:
-        u_nn = np.zeros((1, NUM_JOINTS)) if agent is None \
-            else mean_action(agent, norm, obs, cfg.action_clip)
-        obs, _, term, trunc, info = env.step(u_nn)
-        t.append(len(t) * cfg.control_dt + cfg.control_dt)
-        pos.append(info["pos_err"][0])
-        rot.append(info["angle_deg"][0])
-        if term[0] or trunc[0]:
-            return {"time": np.array(t), "pos_err": np.array(pos), "rot_err_deg": np.array(rot),
-                    "completed": bool(trunc[0])}
+    and orientation error per step (for Fig. 6), and whether it completed."""
+    return evaluate_clip(dataclasses.replace(cfg, threads=1), clip, agent, norm, episodes=1,
+                         trace=True)["trace"]
 
 
 def evaluate(checkpoint: str | None, targets: list[str], clips_dir: str, episodes: int,
@@ -2229,9 +2225,9 @@ def bench(cfg: Config, steps: int = 1000, json_path: str | None = None,
         start = env.batch.state.copy()
         envs.append(n * k / _seconds(env_steps))
         env.batch.state[:] = start            # the same episodes again, recording the states
-        env.record_states = recorded = []
+        env.batch = recorder = _RecordingBatch(batch)
         env_steps()
-        env.record_states = None
+        env.batch, recorded = batch, recorder.states
         phys.append(n * k / _seconds(physics, recorded))
     phys, envs = np.array(phys[1:]), np.array(envs[1:])
     results = {"physics_steps_per_s": float(np.median(phys)),
@@ -2316,6 +2312,20 @@ def bench(cfg: Config, steps: int = 1000, json_path: str | None = None,
         write_json_atomic(json_path, results)
         print(f"  written to {json_path}")
     return results
+
+
+class _RecordingBatch:
+    """A Batch that keeps a copy of the state before every step: the benchmark replays them."""
+
+    def __init__(self, batch):
+        self.batch, self.states = batch, []
+
+    def __getattr__(self, name):
+        return getattr(self.batch, name)
+
+    def step(self, **kwargs):
+        self.states.append(self.batch.state.copy())
+        self.batch.step(**kwargs)
 
 
 def training_bounds(cfg: Config, physics_steps_per_s: float) -> dict:
