@@ -19,8 +19,9 @@ The file follows the paper's order:
   8. PPO (Sec. 2.2)
   9. training
  10. evaluation (Sec. 3.2), watching the policy, the paper's figures
- 11. joint-drive check, benchmark, kinematic playback of a clip
- 12. command line
+ 11. the ablation: what instruction learning buys (a k_b sweep and pure RL; not in the paper)
+ 12. joint-drive check, benchmark, kinematic playback of a clip
+ 13. command line
 
 Run `python instruction_learning.py --help` for the commands; README.md has the details.
 
@@ -2067,26 +2068,28 @@ def ablation_report(run_dir: str | os.PathLike, completed: int = 9, pos_err: flo
     order = [v for v in ABLATION_VARIANTS]
     log(f"criterion: >= {completed}/10 episodes complete with mean pelvis error < {pos_err} m")
     log(f"{'motion':8s} {'variant':26s} {'k_b':>5s} {'seeds':>5s} {'steps to criterion':>28s} "
-        f"{'final: done, pos err (m)':>25s}")
+        f"{'final: done, pos err (m), joint dev (deg)':>42s}")
     for motion, variants in table.items():
         for variant in sorted(variants, key=order.index):
             runs = variants[variant]
             hits = [r["steps_to_criterion"] for r in runs.values()]
             budget = max(r["budget"] for r in runs.values())
             hit_text = ", ".join("never" if h is None else f"{h:,}" for h in hits)
-            final = ", ".join(f"{r['final']['completed']}/10 {r['final']['pos_err_mean']:.3f}"
-                              for r in runs.values())
+            final = ", ".join(f"{r['final']['completed']}/10 {r['final']['pos_err_mean']:.3f} "
+                              f"{r['final']['joint_dev_mean_deg']:.1f}" for r in runs.values())
             k_b = next(iter(runs.values()))["k_b"]
             log(f"{motion:8s} {ABLATION_LABELS[variant]:26s} {k_b:5.0f} {len(runs):5d} "
-                f"{hit_text:>28s} {final:>25s}" + (
+                f"{hit_text:>28s} {final:>42s}" + (
                     "   (replay: nothing to train)" if variant == "kb0" else
                     f"   (never: not within {budget:,})" if None in hits else ""))
 
     # Learning curves: one column per motion; training episode length (with exploration
-    # noise), evaluation episodes completed, evaluation pelvis error. Mean over seeds, each
-    # seed faint.
+    # noise), evaluation episodes completed, evaluation pelvis error, evaluation joint
+    # deviation from the reference (the criterion does not look at the joints: a robot that
+    # stands still near the reference pelvis would pass it). Mean over seeds, each seed faint.
     motions = list(table)
-    fig, axes = plt.subplots(3, len(motions), figsize=(5.5 * len(motions), 9), squeeze=False,
+    metrics = ((1, "completed"), (2, "pos_err_mean"), (3, "joint_dev_mean_deg"))
+    fig, axes = plt.subplots(4, len(motions), figsize=(5.5 * len(motions), 11), squeeze=False,
                              sharex="col")
     colours = dict(zip(ABLATION_VARIANTS, ("0.5", "tab:orange", "tab:blue", "tab:green",
                                            "tab:red")))
@@ -2097,22 +2100,21 @@ def ablation_report(run_dir: str | os.PathLike, completed: int = 9, pos_err: flo
             label = ABLATION_LABELS[variant]
             if variant == "kb0":     # evaluated once: the replay does not change
                 e = next(iter(runs.values()))["final"]
-                for row, y in ((1, e["completed"]), (2, e["pos_err_mean"])):
-                    axes[row, col].axhline(y, color=c, ls="--", label=label)
+                for row, key in metrics:
+                    axes[row, col].axhline(e[key], color=c, ls="--", label=label)
                 axes[0, col].axhline(e["mean_length"], color=c, ls="--", label=label)
                 continue
             for r in runs.values():
                 x = [s for s, _ in r["train_curve"]]
                 axes[0, col].plot(x, [n for _, n in r["train_curve"]], color=c, alpha=0.3, lw=0.8)
                 s = [e["step"] for e in r["evals"]]
-                axes[1, col].plot(s, [e["completed"] for e in r["evals"]], color=c, alpha=0.3,
-                                  lw=0.8)
-                axes[2, col].plot(s, [e["pos_err_mean"] for e in r["evals"]], color=c,
-                                  alpha=0.3, lw=0.8)
+                for row, key in metrics:
+                    axes[row, col].plot(s, [e[key] for e in r["evals"]], color=c, alpha=0.3,
+                                        lw=0.8)
             # the mean over seeds, at the evaluation steps all seeds share
             common = sorted(set.intersection(*[{e["step"] for e in r["evals"]}
                                                for r in runs.values()]))
-            for row, key in ((1, "completed"), (2, "pos_err_mean")):
+            for row, key in metrics:
                 mean = [np.mean([next(e[key] for e in r["evals"] if e["step"] == s)
                                  for r in runs.values()]) for s in common]
                 axes[row, col].plot(common, mean, color=c, marker="o", ms=3,
@@ -2128,10 +2130,13 @@ def ablation_report(run_dir: str | os.PathLike, completed: int = 9, pos_err: flo
         axes[0, col].set_ylabel("training episode length (steps)")
         axes[1, col].set_ylabel(f"evaluation: episodes completed (of 10)")
         axes[1, col].axhline(completed, color="k", lw=0.5, ls=":")
+        axes[1, col].set_ylim(-0.3, 10.3)
         axes[2, col].set_ylabel("evaluation: mean pelvis error (m)")
         axes[2, col].axhline(pos_err, color="k", lw=0.5, ls=":")
         axes[2, col].set_ylim(0, 0.3)
-        axes[2, col].set_xlabel("environment steps")
+        axes[3, col].set_ylabel("evaluation: mean |joint - u_ff| (deg)")
+        axes[3, col].set_ylim(bottom=0)
+        axes[3, col].set_xlabel("environment steps")
         axes[1, col].legend(fontsize=7)
     fig.suptitle("Instruction learning against pure RL and a k_b sweep (same seeds and budget)")
     fig.tight_layout()
