@@ -1175,12 +1175,17 @@ def test_interrupt_saves_a_checkpoint_and_resume_continues(tmp_path):
     # resume with a budget just above where it stopped: it continues the count
     state["config"]["steps"] = stopped_at + 2000
     il.save_checkpoint(run / "checkpoint.pt", state)
+    # an update logged after the last checkpoint (a run killed between the two) is redone
+    with open(run / "metrics.jsonl", "a") as f:
+        f.write(json.dumps({**metrics[-1], "step": stopped_at + 1}) + "\n")
     proc = train_cli("--resume", str(run))
     out, _ = proc.communicate(timeout=300)
     assert proc.returncode == 0, out
     assert f"resuming {run} at step {stopped_at:,}" in out
     metrics = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     assert metrics[-1]["step"] > stopped_at
+    steps = [m["step"] for m in metrics]
+    assert steps == sorted(set(steps))          # the stale line is gone, nothing repeats
     assert il.load_checkpoint(run)["step"] == metrics[-1]["step"]
 
 
