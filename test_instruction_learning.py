@@ -1230,10 +1230,14 @@ def test_evaluation_json_schema(tmp_path, tiny_run):
 
 def test_a_short_training_run_makes_episodes_longer(tmp_path):
     """A couple of minutes of PPO on golf: the robot stays up measurably longer than at
-    the start, when it is replaying the feedforward with exploration noise."""
+    the start, when it is replaying the feedforward with exploration noise. The initial
+    exploration noise is e^-1 of the default: at the default, the first ~400 000 steps on golf
+    alone mostly widen the policy (its entropy rises) and the episode length barely moves
+    (README, the ablation's curves); with less noise the gain shows within 160 000 steps
+    (x 1.14-1.16 over seeds 3 and 4)."""
     run = tmp_path / "run"
     proc = train_cli("--motions", "golf", "--steps", "160000", "--run-dir", str(run),
-                     "--seed", "3")
+                     "--seed", "3", "--init-log-std", "-1")
     out, _ = proc.communicate(timeout=900)
     assert proc.returncode == 0, out
     metrics = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
