@@ -1975,13 +1975,23 @@ def _read_jsonl(path: Path) -> list[dict]:
 
 
 def ablation_run(cfg: Config, clip: Clip, run_dir: Path, eval_every: int, episodes: int = 10,
-                 log=print) -> list[dict]:
+                 log=print) -> bool:
     """Train one variant (resuming if run_dir holds a checkpoint) and evaluate it every
-    eval_every steps into run_dir/evals.jsonl. Returns the evaluations."""
+    eval_every steps into run_dir/evals.jsonl. Returns whether the run is complete (False:
+    training was interrupted by Ctrl-C or SIGTERM)."""
     evals_path = run_dir / "evals.jsonl"
     resume = (run_dir / "checkpoint.pt").is_file()
-    if resume:   # evaluations after the checkpoint are of a policy about to be retrained
-        keep_rows_up_to(evals_path, int(load_checkpoint(run_dir, for_training=True)["step"]))
+    if resume:
+        state = load_checkpoint(run_dir, for_training=True)
+        # a folder left by another experiment (another budget, say) is not resumed as this one
+        ignore = ("threads", "torch_threads", "checkpoint_every")
+        differ = {k: (v, getattr(cfg, k)) for k, v in state["config"].items()
+                  if k not in ignore and hasattr(cfg, k) and v != getattr(cfg, k)}
+        if differ:
+            raise CheckpointError(f"{run_dir}: holds a run with another config (checkpoint vs "
+                                  f"now: {differ}); delete it or use another --run-dir")
+        # evaluations after the checkpoint are of a policy about to be retrained
+        keep_rows_up_to(evals_path, int(state["step"]))
     done = _read_jsonl(evals_path)
 
     def evaluate_now(step: int, agent, norm) -> None:
@@ -2001,14 +2011,16 @@ def ablation_run(cfg: Config, clip: Clip, run_dir: Path, eval_every: int, episod
             run_dir.mkdir(parents=True, exist_ok=True)
             write_json_atomic(run_dir / "config.json", dataclasses.asdict(cfg))
             evaluate_now(0, None, None)
-        return done
-    finished = (run_dir / "metrics.jsonl").is_file() and \
-        (read_metrics(run_dir) or [{"step": 0}])[-1]["step"] >= cfg.steps
-    if not finished:
+        return True
+
+    def finished() -> bool:
+        return (run_dir / "metrics.jsonl").is_file() and \
+            (read_metrics(run_dir) or [{"step": 0}])[-1]["step"] >= cfg.steps
+    if not finished():
         train(cfg, run_dir, resume=resume, on_update=evaluate_now,
               log=lambda msg: log(f"  [{run_dir.parent.parent.name}/{run_dir.parent.name}/"
                                   f"{run_dir.name}] {msg}"))
-    return done
+    return finished()
 
 
 def steps_to_criterion(evals: list[dict], completed: int = 9, pos_err: float = 0.1):
@@ -2020,9 +2032,8 @@ def steps_to_criterion(evals: list[dict], completed: int = 9, pos_err: float = 0
 
 
 def ablation(base: Config, motions: list[str], variants: list[str], seeds: list[int],
-             steps: int, eval_every: int, run_dir: str | os.PathLike, train_runs: bool = True,
-             log=print) -> dict:
-    """Train (unless train_runs is False: report only) every motion x variant x seed into
+             steps: int, eval_every: int, run_dir: str | os.PathLike, log=print) -> dict:
+    """Train every motion x variant x seed into
     run_dir/<motion>/<variant>/seed<k>/, then write run_dir/ablation.json (the table) and
     run_dir/ablation.png (the learning curves). Interrupted? Run it again: finished runs are
     kept, unfinished ones resume from their checkpoints."""
@@ -2033,9 +2044,10 @@ def ablation(base: Config, motions: list[str], variants: list[str], seeds: list[
             for seed in seeds:
                 cfg = ablation_config(base, variant, motion, clips[motion], seed, steps)
                 folder = run_dir / motion / variant / f"seed{seed}"
-                if train_runs:
-                    log(f"ablation: {motion} {variant} seed {seed} ({steps:,} steps)")
-                    ablation_run(cfg, clips[motion], folder, eval_every, log=log)
+                log(f"ablation: {motion} {variant} seed {seed} ({steps:,} steps)")
+                if not ablation_run(cfg, clips[motion], folder, eval_every, log=log):
+                    log("ablation interrupted: run the same command again to resume")
+                    return ablation_report(run_dir, log=log)
     return ablation_report(run_dir, log=log)
 
 
@@ -2078,10 +2090,14 @@ def ablation_report(run_dir: str | os.PathLike, completed: int = 9, pos_err: flo
             final = ", ".join(f"{r['final']['completed']}/10 {r['final']['pos_err_mean']:.3f} "
                               f"{r['final']['joint_dev_mean_deg']:.1f}" for r in runs.values())
             k_b = next(iter(runs.values()))["k_b"]
+            short = [r["trained_steps"] for r in runs.values()
+                     if variant != "kb0" and r["trained_steps"] < r["budget"]]
             log(f"{motion:8s} {ABLATION_LABELS[variant]:26s} {k_b:5.0f} {len(runs):5d} "
                 f"{hit_text:>28s} {final:>42s}" + (
                     "   (replay: nothing to train)" if variant == "kb0" else
-                    f"   (never: not within {budget:,})" if None in hits else ""))
+                    f"   (never: not within {budget:,})" if None in hits else "")
+                + (f"   UNFINISHED: {', '.join(f'{n:,}' for n in short)} steps so far"
+                   if short else ""))
 
     # Learning curves: one column per motion; training episode length (with exploration
     # noise), evaluation episodes completed, evaluation pelvis error, evaluation joint

@@ -506,6 +506,10 @@ def test_ablation_command_trains_evaluates_resumes_and_reports(tmp_path):
     result = run_cli(*args, timeout=600)           # everything finished: nothing retrains
     assert result.returncode == 0, result.stderr
     assert (out / "guitar/kb30/seed1/metrics.jsonl").read_text() == lines
+    # the same folder with another budget is another experiment: refused, not resumed
+    result = run_cli(*[("8000" if a == "4000" else a) for a in args], timeout=600)
+    assert result.returncode == 2 and "holds a run with another config" in result.stderr
+    assert "'steps': (4000, 8000)" in result.stderr
     result = run_cli("ablation", "--report-only", "--run-dir", str(tmp_path / "none"))
     assert result.returncode == 2 and "no ablation runs" in result.stderr
     result = run_cli("ablation", "--variants", "kb20")
