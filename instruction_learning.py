@@ -1139,6 +1139,10 @@ class InstructionEnv:
         """Reset copies ids (all by default) to their clip's first frame: pelvis pose and joint
         angles from the clip, zero velocity, zero feedback. Returns the observation of all."""
         self._reset(ids)
+        return self.observation()
+
+    def observation(self) -> np.ndarray:
+        """The observation of every copy's current state (Eq. 2, plus the phase if asked)."""
         return self._with_phase(observe(self.qpos, self.qvel))
 
     def _with_phase(self, obs: np.ndarray) -> np.ndarray:
@@ -1730,12 +1734,12 @@ def evaluate_clip(cfg: Config, clip: Clip, agent=None, norm=None, episodes: int 
     noise = rng.uniform(-1, 1, (episodes, NUM_JOINTS)) * np.radians(start_noise_deg)
     noise[0] = 0.0
     env.qpos[:, 7:] += noise
-    obs = env._with_phase(observe(env.qpos, env.qvel))
+    obs = env.observation()
     alive = np.ones(episodes, dtype=bool)
     completed = np.zeros(episodes, dtype=bool)
     pos_err, rot_err, joint_dev = [], [], []     # per step, of the copies still playing
     length = np.zeros(episodes, dtype=np.int64)
-    first = {"time": [], "pos_err": [], "rot_err_deg": []}      # episode 0, step by step
+    first = {"pos_err": [], "rot_err_deg": []}      # episode 0, step by step
     while alive.any():
         u_nn = np.zeros((episodes, NUM_JOINTS)) if agent is None \
             else mean_action(agent, norm, obs, cfg.action_clip)
@@ -1746,7 +1750,6 @@ def evaluate_clip(cfg: Config, clip: Clip, agent=None, norm=None, episodes: int 
         rot_err.append(info["angle_deg"][alive])
         joint_dev.append(np.degrees(np.abs(q - u_ff).mean(axis=1))[alive])
         if alive[0]:
-            first["time"].append((length[0] + 1) * cfg.control_dt)
             first["pos_err"].append(info["pos_err"][0])
             first["rot_err_deg"].append(info["angle_deg"][0])
         length[alive] += 1
@@ -1761,6 +1764,7 @@ def evaluate_clip(cfg: Config, clip: Clip, agent=None, norm=None, episodes: int 
             "joint_dev_mean_deg": float(joint_dev.mean())}
     if trace:
         result["trace"] = {k: np.array(v) for k, v in first.items()}
+        result["trace"]["time"] = np.arange(1, length[0] + 1) * cfg.control_dt
         result["trace"]["completed"] = bool(completed[0])
     return result
 
@@ -1998,7 +2002,7 @@ def ablation_run(cfg: Config, clip: Clip, run_dir: Path, eval_every: int, episod
         last = done[-1]["step"] if done else None
         if not (last is None or step >= last + eval_every or (step >= cfg.steps and step != last)):
             return
-        result = evaluate_clip(cfg, clip, None if cfg.k_b == 0 else agent, norm, episodes)
+        result = evaluate_clip(cfg, clip, agent, norm, episodes)
         row = {"step": step, **{k: result[k] for k in (
             "completed", "episodes", "mean_length", "clip_steps", "pos_err_mean",
             "rot_err_mean_deg", "joint_dev_mean_deg")}}
@@ -2077,12 +2081,11 @@ def ablation_report(run_dir: str | os.PathLike, completed: int = 9, pos_err: flo
     if not table:
         raise FileNotFoundError(f"{run_dir}: no ablation runs (expected "
                                 f"<motion>/<variant>/seed<k>/evals.jsonl)")
-    order = [v for v in ABLATION_VARIANTS]
     log(f"criterion: >= {completed}/10 episodes complete with mean pelvis error < {pos_err} m")
     log(f"{'motion':8s} {'variant':26s} {'k_b':>5s} {'seeds':>5s} {'steps to criterion':>28s} "
         f"{'final: done, pos err (m), joint dev (deg)':>42s}")
     for motion, variants in table.items():
-        for variant in sorted(variants, key=order.index):
+        for variant in sorted(variants, key=ABLATION_VARIANTS.index):
             runs = variants[variant]
             hits = [r["steps_to_criterion"] for r in runs.values()]
             budget = max(r["budget"] for r in runs.values())
@@ -2111,7 +2114,7 @@ def ablation_report(run_dir: str | os.PathLike, completed: int = 9, pos_err: flo
                                            "tab:red")))
     for col, motion in enumerate(motions):
         budget = max(r["budget"] for v in table[motion].values() for r in v.values())
-        for variant in sorted(table[motion], key=order.index):
+        for variant in sorted(table[motion], key=ABLATION_VARIANTS.index):
             runs, c = table[motion][variant], colours[variant]
             label = ABLATION_LABELS[variant]
             if variant == "kb0":     # evaluated once: the replay does not change
