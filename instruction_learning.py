@@ -101,6 +101,11 @@ class Config:
                                "error exceeds this many metres, Eq. (6)"})
     max_episode_steps: int = field(default=1000, metadata={"help": "truncate an episode after "
                                    "this many control steps (the reference's MaxStep)"})
+    random_start: float = field(default=0.0, metadata={"help": "share of training episodes "
+                                "that start at a random frame of the clip (with the clip's "
+                                "velocities) instead of its first; 0 = the reference system, "
+                                "which always starts at frame 1. Evaluation always starts at "
+                                "the first frame"})
     # --- simulation ---
     num_envs: int = field(default=24, metadata={"help": "copies of the robot stepped together "
                           "(the paper used 24)"})
@@ -111,16 +116,28 @@ class Config:
     threads: int = field(default=0, metadata={"help": "physics threads (0 = all cores)"})
     seed: int = field(default=1, metadata={"help": "random seed"})
     # --- motions and curriculum, Sec. 2.5 ---
-    motions: str = field(default="all", metadata={"help": "'all' or a comma-separated subset of "
-                         "golf, tennis, guitar, violin, wave_both, wave_left, wave_right"})
+    motions: str = field(default="all", metadata={"help": "comma-separated, mixed: 'all' (the "
+                         "paper's seven), motion names (golf, tennis, guitar, violin, wave_both, "
+                         "wave_left, wave_right; looked up in --clips), clip paths (AMASS .npz, "
+                         "H2O folder, .clip.npz) and folders of clips"})
     clips: str = field(default="clips", metadata={"help": "folder of clips (AMASS .npz, H2O "
                        "folders or .clip.npz), motions matched by name prefix"})
+    prepare_clips: bool = field(default=True, metadata={"help": "imported H1 clips (H2O "
+                                "folders, .clip.npz): put the planted soles flat on the floor "
+                                "and the centre of mass over the feet (prepare_clip), as this "
+                                "project's own retargeting does; false: play them as they are"})
+    planted_tol: float = field(default=0.05, metadata={"help": "prepare_clip: a foot counts as "
+                               "planted when its lowest sole point is within this many metres "
+                               "of the other foot's"})
     slot_seconds: float = field(default=300.0, metadata={"help": "phase 1: simulated seconds "
                                 "per curriculum slot (per copy)"})
     fast_slot_seconds: float = field(default=30.0, metadata={"help": "phase 2: simulated seconds "
                                      "per curriculum slot"})
     fast_phase_fraction: float = field(default=2 / 12, metadata={"help": "share of the run in "
                                        "phase 2 (paper: the last 2 M of 12 M steps)"})
+    curriculum: str = field(default="", metadata={"help": "the slot pattern, comma-separated "
+                            "motion names (empty: the paper's 13 slots for its motions, else "
+                            "built from the motions by curriculum_pattern)"})
     # --- PPO, Sec. 2.2 ---
     steps: int = field(default=12_000_000, metadata={"help": "total environment steps (summed "
                        "over the copies; paper: 12 M)"})
@@ -169,6 +186,10 @@ class Config:
         if self.physics_dt <= 0 or abs(substeps - round(substeps)) > 1e-6 or round(substeps) < 1:
             raise ValueError(f"control_dt ({self.control_dt}) must be a whole multiple of "
                              f"physics_dt ({self.physics_dt})")
+        if not 0.0 <= self.random_start <= 1.0:
+            raise ValueError(f"random_start must be in [0, 1], got {self.random_start}")
+        if self.planted_tol <= 0:
+            raise ValueError(f"planted_tol must be positive, got {self.planted_tol}")
         if not 0.0 <= self.k_k < 1.0:
             raise ValueError(f"k_k must be in [0, 1), got {self.k_k}")
         if self.num_envs < 1:
@@ -192,7 +213,8 @@ class Config:
             raise ValueError("slot_seconds and fast_slot_seconds must be positive")
         if self.precision not in ("auto", "bf16", "fp32"):
             raise ValueError(f"precision must be auto, bf16 or fp32, got {self.precision!r}")
-        parse_motions(self.motions)   # raises a clear error for an unknown name
+        if not all(item.strip() for item in self.motions.split(",")):
+            raise ValueError(f"motions: expected a comma-separated list, got {self.motions!r}")
 
     @property
     def substeps(self) -> int:
@@ -375,6 +397,15 @@ def standing_clip(duration: float = 10.0, name: str = "stand") -> Clip:
                 joints=np.tile(key.qpos[7:], (T, 1)),
                 pelvis_pos=np.tile(key.qpos[:3], (T, 1)),
                 pelvis_quat=np.tile(key.qpos[3:7], (T, 1)))
+
+
+def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The Hamilton product a b of (w, x, y, z) quaternions, row by row."""
+    aw, ax, ay, az = np.moveaxis(a, -1, 0)
+    bw, bx, by, bz = np.moveaxis(b, -1, 0)
+    return np.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw],
+                    axis=-1)
 
 
 def quat_slerp(q0: np.ndarray, q1: np.ndarray, s: np.ndarray) -> np.ndarray:
@@ -612,7 +643,7 @@ def shift_yaw_to_torso(joints: np.ndarray, pelvis_rot: np.ndarray,
 
 def balance_over_feet(joints: np.ndarray, pelvis_pos: np.ndarray, pelvis_quat: np.ndarray,
                       planted: np.ndarray, model: mujoco.MjModel | None = None,
-                      iterations: int = 3):
+                      iterations: int = 3, max_shift: float = 0.15):
     """Make each frame statically balanced fore and aft, with the planted feet flat on the
     floor. A person's mass is spread differently from H1's (H1 carries 18 kg of torso over a
     short foot), so a human pose copied joint by joint can put H1's centre of mass behind its
@@ -622,7 +653,10 @@ def balance_over_feet(joints: np.ndarray, pelvis_pos: np.ndarray, pelvis_quat: n
     its heading until the centre of mass is over the middle of the planted feet, and the legs
     follow by inverse kinematics (hip roll, hip pitch, knee: damped least squares on MuJoCo's
     Jacobian of each ankle), and the ankles level the planted feet. The upper body's pose and
-    orientation do not change. Returns joints, pelvis positions and the shift per frame (m)."""
+    orientation do not change. The shift is limited to max_shift (m): where the feet cannot
+    carry the centre of mass (a pose the legs cannot reach), the frame stays nearer the
+    person's instead of the inverse kinematics running away. Returns joints, pelvis positions
+    and the shift per frame (m)."""
     model = model or load_model()
     data = mujoco.MjData(model)
     joints, pelvis_pos = joints.copy(), pelvis_pos.copy()
@@ -657,6 +691,7 @@ def balance_over_feet(joints: np.ndarray, pelvis_pos: np.ndarray, pelvis_quat: n
             centre = np.mean([data.site_xpos[legs[i][1]] for i in range(2) if planted[t, i]],
                              axis=0)
             error = float((data.subtree_com[1] - centre) @ heading)
+            error = shift[t] - np.clip(shift[t] - error, -max_shift, max_shift)
             pelvis_pos[t] -= error * heading
             shift[t] -= error
             for i, (ankle_site, _, foot_body, dofs, ankle_joint) in enumerate(legs):
@@ -712,6 +747,28 @@ def sole_heights(model: mujoco.MjModel, data: mujoco.MjData, geoms: np.ndarray) 
     lowest point is its centre, less half its length along the axis's z, less its radius."""
     axis_z = data.geom_xmat[geoms, 8] * model.geom_size[geoms, 1]
     return np.min(data.geom_xpos[geoms, 2] - np.abs(axis_z) - model.geom_size[geoms, 0], axis=1)
+
+
+def prepare_clip(clip: Clip, model: mujoco.MjModel | None = None,
+                 planted_tol: float = 0.05) -> tuple[Clip, float]:
+    """An imported H1 clip (an H2O folder, a .clip.npz) made playable by H1's own body, with
+    the same two corrections this project's retargeting applies to human motion: per frame,
+    the feet that stand (lowest sole point within planted_tol of the other foot's) are put
+    flat on the floor and the centre of mass over the middle of them (balance_over_feet),
+    then the lower sole is put on the floor. Why: the H2O clips float the soles 0.6-2.5 cm
+    above the floor at their first frame and 4 cm below to 4.4 cm above it later, never
+    drive the ankles (so a standing foot is tilted by the leg's lean), and let the centre of
+    mass wander towards a foot's edge; replayed, the robot drops, rocks on a heel or a toe
+    and falls (violin), and the policy has to learn to undo the data before it can learn the
+    motion. Returns the clip and the largest fore-aft pelvis shift (m)."""
+    model = model or load_model()
+    _, lowest = h1_kinematics(clip.joints, clip.pelvis_pos, clip.pelvis_quat, model)
+    planted = lowest < lowest.min(axis=1, keepdims=True) + planted_tol
+    joints, pos, shift = balance_over_feet(clip.joints, clip.pelvis_pos, clip.pelvis_quat,
+                                           planted, model)
+    _, lowest = h1_kinematics(joints, pos, clip.pelvis_quat, model)
+    pos[:, 2] -= lowest.min(axis=1)
+    return Clip(clip.name, clip.time, joints, pos, clip.pelvis_quat), float(np.abs(shift).max())
 
 
 @dataclass
@@ -907,14 +964,18 @@ def load_clip_file(path: str | os.PathLike) -> Clip:
 
 
 def load_motion(path: str | os.PathLike, model: mujoco.MjModel | None = None,
-                dt: float | None = None) -> tuple[Clip, RetargetReport | None]:
+                dt: float | None = None, prepare: bool = False,
+                planted_tol: float = 0.05) -> tuple[Clip, RetargetReport | None]:
     """Any motion the project reads, as an H1 clip: an AMASS file (retargeted), an H2O clip
-    folder, or a .clip.npz. Returns the clip and, for AMASS files, the retargeting report."""
+    folder, or a .clip.npz. prepare: pass an imported H1 clip (H2O, .clip.npz) through
+    prepare_clip (AMASS files get the same corrections from retarget). Returns the clip and,
+    for AMASS files, the retargeting report."""
     path = Path(path)
-    if path.is_dir():
-        clip, report = load_h2o_folder(path), None
-    elif path.name.endswith(".clip.npz"):
-        clip, report = load_clip_file(path), None
+    if path.is_dir() or path.name.endswith(".clip.npz"):
+        clip = load_h2o_folder(path) if path.is_dir() else load_clip_file(path)
+        if prepare:
+            clip, _ = prepare_clip(clip, model, planted_tol)
+        report = None
     elif path.suffix == ".npz":
         clip, report = retarget(load_amass(path), model, dt=None)
     elif not path.exists():
@@ -957,6 +1018,69 @@ def find_motion(name: str, folder: str | os.PathLike = CLIPS_DIR) -> Path:
         raise MotionFileError(f"{folder}: no clip for motion '{name}' (expected an AMASS .npz, "
                               f"an H2O folder or a .clip.npz whose name starts with '{prefix}')")
     return found[0]
+
+
+# --- any motion set: names, clip paths and folders of clips, mixed
+
+def is_clip_path(path: Path) -> bool:
+    """An AMASS .npz, a .clip.npz, or an H2O clip folder (one with a dof.csv)."""
+    return (path.is_file() and path.suffix == ".npz") or (path / "dof.csv").is_file()
+
+
+def clip_name(path: Path) -> str:
+    """A motion's name from its file: golf_drive01_poses.npz -> golf_drive01_poses."""
+    return path.name.removesuffix(".clip.npz").removesuffix(".npz")
+
+
+def motion_paths(spec: str, clips_dir: str | os.PathLike = CLIPS_DIR) -> dict[str, Path]:
+    """The motions of --motions, in the order given: {name: clip path}. spec is comma-separated,
+    mixed: 'all' (the paper's seven, found by name in clips_dir), motion names (the same),
+    clip paths (AMASS .npz, H2O folder, .clip.npz; named after the file) and folders (every
+    clip in them, sorted). The same clip twice is kept once; two clips of one name are an
+    error (the name identifies a motion in logs, metrics and tables)."""
+    found: dict[str, Path] = {}
+
+    def add(name: str, path: Path) -> None:
+        if name in found and found[name].resolve() != path.resolve():
+            raise MotionFileError(f"--motions: two clips are named {name!r} ({found[name]} and "
+                                  f"{path}); rename one")
+        found.setdefault(name, path)
+
+    for item in (x.strip() for x in spec.split(",")):
+        if item in ("all", *MOTIONS):
+            for name in (MOTIONS if item == "all" else [item]):
+                add(name, find_motion(name, _resolve(clips_dir)))
+            continue
+        path = Path(item)
+        if is_clip_path(path):
+            add(clip_name(path), path)
+        elif path.is_dir():
+            inside = sorted(p for p in path.iterdir() if is_clip_path(p))
+            if not inside:
+                raise MotionFileError(f"{path}: no clips in this folder (expected AMASS .npz "
+                                      f"files, .clip.npz files or H2O clip folders)")
+            for p in inside:
+                add(clip_name(p), p)
+        else:
+            raise MotionFileError(
+                f"--motions: {item!r} is neither 'all', a motion name ({', '.join(MOTIONS)}), "
+                f"nor an existing clip (AMASS .npz, H2O folder, .clip.npz) or folder of clips")
+    if not found:
+        raise MotionFileError(f"--motions: no motions in {spec!r}")
+    return found
+
+
+def load_motions(cfg: Config, spec: str | None = None, model: mujoco.MjModel | None = None
+                 ) -> dict[str, Clip]:
+    """The clips of a motion set (cfg.motions by default), each named as in motion_paths and
+    prepared as the config says (prepare_clips)."""
+    clips = {}
+    for name, path in motion_paths(spec or cfg.motions, cfg.clips).items():
+        clip, _ = load_motion(path, model, prepare=cfg.prepare_clips,
+                              planted_tol=cfg.planted_tol)
+        clip.name = name
+        clips[name] = clip
+    return clips
 
 
 # =============================================================================================
@@ -1085,6 +1209,7 @@ class InstructionEnv:
         if isinstance(clips, Clip):
             clips = [clips]
         self.clips = [resample_clip(c, cfg.control_dt) for c in clips]
+        self.rng = np.random.default_rng(cfg.seed)    # random start frames (random_start)
         # Per clip and control step: [feedforward joints (19) | p_ref (3) | q_ref (4)].
         self.refs = [np.hstack([c.joints, c.pelvis_pos, c.pelvis_quat]) for c in self.clips]
         self.model = load_model(cfg.physics_dt)
@@ -1097,6 +1222,7 @@ class InstructionEnv:
         self.next_clip = 0
         self.clip_id = np.zeros(self.n, dtype=np.int64)
         self.step_count = np.zeros(self.n, dtype=np.int64)
+        self.start_step = np.zeros(self.n, dtype=np.int64)     # the frame each episode began at
         self.u_fb = np.zeros((self.n, NUM_JOINTS))
         self.episode_steps = np.zeros(self.n, dtype=np.int64)   # when each episode truncates
         self.faults = 0             # numerical faults (MuJoCo warning or NaN), each reset
@@ -1105,19 +1231,34 @@ class InstructionEnv:
         self._one_clip = True
         self.seconds_physics = 0.0  # time spent in MuJoCo, for the benchmark's breakdown
         self._warnings = np.zeros(self.n, dtype=np.int64)
-        # Every episode of a clip starts from the same state: the clip's first frame (pelvis
-        # pose and joint angles), zero velocity, servo targets = those angles. Build it once
-        # per clip; a reset is then one copy of a state row.
-        self.start_state = np.empty((len(self.clips), self.batch.nstate))
-        self.start_obs = np.empty((len(self.clips), OBS_SIZE))   # without the phase
-        for c, ref in enumerate(self.refs):
-            self.batch.reset([0], stage=mujoco.mjtStage.mjSTAGE_NONE)
-            self.qpos[0, 7:], self.qpos[0, 0:3], self.qpos[0, 3:7] = ref[0, :19], ref[0, 19:22], \
-                ref[0, 22:]
-            self.ctrl[0] = ref[0, :19]
-            self.start_state[c] = self.batch.state[0]
-            self.start_obs[c] = observe(self.qpos[:1], self.qvel[:1])[0]
+        # An episode starts from a frame of its clip: that frame's pelvis pose and joint
+        # angles, servo targets = those angles; at the first frame with zero velocity (as the
+        # reference system), at a later one (random_start) with the clip's own velocities.
+        # Build these states once per clip; a reset is then one copy of a state row.
+        self.start_states = [self._start_states(ref) for ref in self.refs]
         self._reset()
+
+    def _start_states(self, ref: np.ndarray) -> np.ndarray:
+        """(K, nstate): the simulation state at each frame k of a clip (ref, per control step)."""
+        dt = self.cfg.control_dt
+        joint_vel = np.gradient(ref[:, :19], dt, axis=0)
+        pelvis_vel = np.gradient(ref[:, 19:22], dt, axis=0)          # world frame
+        q, q_next = ref[:, 22:], np.vstack([ref[1:, 22:], ref[-1:, 22:]])
+        # angular velocity in the body frame from q^-1 q_next, the small rotation over dt
+        dq = quat_multiply(q * [1, -1, -1, -1], q_next)
+        dq *= np.sign(dq[:, :1] + 1e-12)
+        omega = 2.0 * dq[:, 1:] / dt
+        states = np.empty((len(ref), self.batch.nstate))
+        for k in range(len(ref)):
+            self.batch.reset([0], stage=mujoco.mjtStage.mjSTAGE_NONE)
+            self.qpos[0, 7:], self.qpos[0, 0:3], self.qpos[0, 3:7] = ref[k, :19], ref[k, 19:22], \
+                ref[k, 22:]
+            if k > 0:
+                self.qvel[0, 6:], self.qvel[0, 0:3], self.qvel[0, 3:6] = joint_vel[k], \
+                    pelvis_vel[k], omega[k]
+            self.ctrl[0] = ref[k, :19]
+            states[k] = self.batch.state[0]
+        return states
 
     # ------------------------------------------------------------------ clip bookkeeping
     def set_clip(self, index: int) -> None:
@@ -1149,17 +1290,23 @@ class InstructionEnv:
         """The observation, with the clip phase k / K appended if cfg.observe_phase."""
         if not self.cfg.observe_phase:
             return obs
-        return np.hstack([obs, (self.step_count / self.episode_steps)[:, None]])
+        clip_steps = np.array([len(r) - 1 for r in self.refs])[self.clip_id]
+        return np.hstack([obs, (self.step_count / clip_steps)[:, None]])
 
     def _reset(self, ids: np.ndarray | None = None) -> None:
         ids = self.all_ids if ids is None else np.asarray(ids)
         c = self.next_clip
+        last = len(self.refs[c]) - 1
+        start = np.zeros(len(ids), dtype=np.int64)
+        if self.cfg.random_start:       # some episodes start at a random frame (not the last)
+            late = self.rng.random(len(ids)) < self.cfg.random_start
+            start[late] = self.rng.integers(0, last, late.sum())
         self.clip_id[ids] = c
-        self.step_count[ids] = 0
+        self.step_count[ids] = self.start_step[ids] = start
         # The last step of a clip ends on its last frame; the step cap may come first.
-        self.episode_steps[ids] = min(len(self.refs[c]) - 1, self.cfg.max_episode_steps)
+        self.episode_steps[ids] = np.minimum(last, start + self.cfg.max_episode_steps)
         self.u_fb[ids] = 0.0
-        self.batch.state[ids] = self.start_state[c]
+        self.batch.state[ids] = self.start_states[c][start]
         self._one_clip = bool((self.clip_id == c).all())
 
     # ------------------------------------------------------------------ step
@@ -1172,7 +1319,7 @@ class InstructionEnv:
         self.ctrl[:] = joint_targets(self.u_fb, u_ff if cfg.feedforward else 0.0, cfg.k_b)  # Eq. (4)
         # (MuJoCo clamps each target to its joint's range: ctrlrange = joint range.)
 
-        in_window = k_next <= cfg.switch_window                           # Sec. 2.3
+        in_window = k_next - self.start_step <= cfg.switch_window         # Sec. 2.3
         if cfg.hold_pelvis and (self._holding or in_window.any()):
             self.eq_active[:, 0] = in_window           # weld the pelvis to the anchor ...
             self.mocap_pos[:, 0], self.mocap_quat[:, 0] = ref_pos, ref_quat  # ... at p_ref, q_ref
@@ -1223,7 +1370,7 @@ class InstructionEnv:
         if len(done):
             info["final_obs"] = final_obs.copy()
             self._reset(done)
-            obs[done] = self.start_obs[self.next_clip]
+            obs[done] = observe(self.qpos[done], self.qvel[done])
         return self._with_phase(obs), rew, term, trunc, info
 
 
@@ -1246,13 +1393,30 @@ class Curriculum:
     scaled: bool            # slots shortened so each phase visits every motion
 
 
+def curriculum_pattern(motions: list[str], hard: set[str]) -> tuple:
+    """The paper's slot pattern, generalised to any motion set: every motion gets a slot, in
+    the given order, and each `hard` motion (one that pure replay cannot play to the end) gets
+    two slots in a row, twice per cycle, as the paper gave golf and tennis. The easy motions
+    are split between the two halves of the cycle. For the paper's seven with hard = {golf,
+    tennis} this is exactly the paper's 13 slots (a test checks it)."""
+    twice = tuple(m for m in motions if m in hard for _ in range(2))
+    easy = [m for m in motions if m not in hard]
+    half = (len(easy) + 1) // 2
+    return twice + tuple(easy[:half]) + twice + tuple(easy[half:])
+
+
 def make_curriculum(cfg: Config) -> Curriculum:
-    """The slot schedule for cfg.motions and cfg.steps. A subset keeps the pattern's order
-    and repeats (golf, guitar -> golf, golf, guitar, golf, golf). When a phase is too short
-    for one full cycle at the paper's slot length, its slots are shortened so that the phase
-    visits every motion once (and `scaled` says so)."""
-    motions = parse_motions(cfg.motions)
-    slots = tuple(m for m in CURRICULUM if m in motions)
+    """The slot schedule for cfg.steps: the pattern cfg.curriculum if set, else the paper's
+    13 slots restricted to cfg.motions (paper names only: a subset keeps the pattern's order
+    and repeats, golf, guitar -> golf, golf, guitar, golf, golf; train() builds a pattern for
+    any other set). When a phase is too short for one full cycle at the paper's slot length,
+    its slots are shortened so that the phase visits every motion once (and `scaled` says
+    so)."""
+    if cfg.curriculum:
+        slots = tuple(m.strip() for m in cfg.curriculum.split(","))
+    else:
+        motions = parse_motions(cfg.motions)
+        slots = tuple(m for m in CURRICULUM if m in motions)
     phase2_start = int(round(cfg.steps * (1.0 - cfg.fast_phase_fraction)))
     slot_steps = [int(round(seconds / cfg.control_dt)) * cfg.num_envs
                   for seconds in (cfg.slot_seconds, cfg.fast_slot_seconds)]
@@ -1332,8 +1496,19 @@ def use_bf16(cfg: Config) -> bool:
     """Whether the actor's matrix products run in bfloat16 (Config.precision)."""
     import torch
     if cfg.precision == "auto":
-        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+        return cpu_has_bf16() and bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
     return cfg.precision == "bf16"
+
+
+def cpu_has_bf16() -> bool:
+    """Whether the CPU multiplies bfloat16 in hardware (x86: the avx512_bf16 or amx_bf16
+    flags; ARM: bf16). oneDNN also reports bf16 as supported on plain AVX-512, where it is
+    emulated and 5-10x slower than float32 (seen on an Intel Xeon without avx512_bf16)."""
+    try:
+        flags = Path("/proc/cpuinfo").read_text().split()
+    except OSError:          # not Linux: trust oneDNN
+        return True
+    return any(f in flags for f in ("avx512_bf16", "amx_bf16", "bf16"))
 
 
 def actor_mean(agent, obs, bf16: bool = False):
@@ -1499,13 +1674,16 @@ def train(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
 
-    motions = parse_motions(cfg.motions)
-    clips = []
-    for name in motions:
-        clip, _ = load_motion(find_motion(name, _resolve(cfg.clips)))
-        clips.append(clip)
-    env = InstructionEnv(cfg, clips)
+    clips = load_motions(cfg)
+    motions = list(clips)
+    if not cfg.curriculum:
+        cfg = dataclasses.replace(cfg, curriculum=",".join(plan_curriculum(cfg, clips, log)))
+    unknown = set(cfg.curriculum.split(",")) - set(motions)
+    if unknown:
+        raise ValueError(f"curriculum: {sorted(unknown)} are not among the motions {motions}")
+    env = InstructionEnv(cfg, list(clips.values()))
     cur = make_curriculum(cfg)
+    log(f"curriculum ({len(cur.slots)} slots per cycle): {', '.join(cur.slots)}")
     agent = make_agent(cfg)
     optimizer = torch.optim.Adam(agent.parameters(), lr=cfg.learning_rate, eps=1e-5)
     norm = RunningNorm(cfg.obs_size)
@@ -1690,6 +1868,22 @@ def train(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
     return line
 
 
+def plan_curriculum(cfg: Config, clips: dict[str, Clip], log=print) -> tuple:
+    """The slot pattern of a run: the paper's 13 slots for the paper's motions (a subset of
+    them keeps its order and repeats); for any other set, curriculum_pattern with the motions
+    that pure replay cannot play to the end as the hard ones (one replay from each clip's
+    start, k_b = 0), as the paper repeated the two motions that need the feedback most."""
+    if set(clips) <= set(MOTIONS):
+        return make_curriculum(dataclasses.replace(cfg, motions=",".join(clips))).slots
+    replay = dataclasses.replace(cfg, k_b=0.0, threads=1)
+    hard = {name for name, clip in clips.items()
+            if not evaluate_clip(replay, clip, episodes=1)["completed"]}
+    log(f"curriculum: pure replay cannot play {sorted(hard) or 'none'} to the end: "
+        f"{'they get' if hard else 'a hard motion would get'} two slots in a row, twice a "
+        f"cycle (as the paper's golf and tennis); the others one slot each")
+    return curriculum_pattern(list(clips), hard)
+
+
 def _resolve(folder: str) -> Path:
     """A clips folder relative to the working directory, or else to this file."""
     path = Path(folder)
@@ -1727,7 +1921,8 @@ def evaluate_clip(cfg: Config, clip: Clip, agent=None, norm=None, episodes: int 
     episodes differ. Per step: pelvis position error (m), orientation error (deg) and the
     mean |joint angle - feedforward| (deg) over the 19 joints. trace: also return the first
     episode's errors step by step (result["trace"])."""
-    cfg = dataclasses.replace(cfg, num_envs=episodes, threads=min(cfg.threads or 0, episodes))
+    cfg = dataclasses.replace(cfg, num_envs=episodes, threads=min(cfg.threads or 0, episodes),
+                              random_start=0.0)
     env = InstructionEnv(cfg, clip)
     rng = np.random.default_rng(seed)
     obs = env.reset()
@@ -1776,30 +1971,31 @@ def tracking_trace(cfg: Config, clip: Clip, agent=None, norm=None) -> dict[str, 
                          trace=True)["trace"]
 
 
-def evaluate(checkpoint: str | None, targets: list[str], clips_dir: str, episodes: int,
+def evaluate(checkpoint: str | None, motions: str, clips_dir: str, episodes: int,
              overrides: dict, json_path: str | None = None, log=print) -> dict:
-    """Evaluate a checkpoint (None: no policy, u_nn = 0) on motions by name or clips by path.
-    overrides: config values to change for the evaluation (e.g. k_b = 0 for pure replay)."""
+    """Evaluate a checkpoint (None: no policy, u_nn = 0) on a motion set (as --motions: names,
+    clip paths, folders). overrides: config values to change for the evaluation (e.g.
+    k_b = 0 for pure replay)."""
     if checkpoint is None:
         agent = norm = None
         cfg = Config(**overrides)
     else:
         agent, norm, cfg = load_policy(checkpoint)
         cfg = dataclasses.replace(cfg, **overrides)
+    cfg = dataclasses.replace(cfg, clips=clips_dir)
+    paths = motion_paths(motions, clips_dir)
     results = {}
     log(f"{'motion':30s} {'done':>7s} {'pos err mean/max (m)':>21s} "
         f"{'rot err mean/max (deg)':>23s} {'joint dev (deg)':>15s}")
-    for target in targets:
-        path = find_motion(target, _resolve(clips_dir)) if target in MOTIONS else Path(target)
-        clip, _ = load_motion(path)
-        name = target if target in MOTIONS else path.name
+    for name, clip in load_motions(cfg, motions).items():
         r = evaluate_clip(cfg, clip, agent, norm, episodes)
-        r["clip"] = str(path)
+        r["clip"] = str(paths[name])
         results[name] = r
         log(f"{name:30s} {r['completed']:>3d}/{r['episodes']:<3d} {r['pos_err_mean']:10.3f} / "
             f"{r['pos_err_max']:.3f} {r['rot_err_mean_deg']:11.2f} / {r['rot_err_max_deg']:6.2f} "
             f"{r['joint_dev_mean_deg']:15.2f}")
-    report = {"checkpoint": checkpoint, "k_b": cfg.k_b, "motions": results}
+    report = {"checkpoint": checkpoint, "k_b": cfg.k_b, "prepare_clips": cfg.prepare_clips,
+              "motions": results}
     if json_path:
         write_json_atomic(json_path, report)
     return report
@@ -1810,9 +2006,10 @@ def play(checkpoint: str, target: str, clips_dir: str, video: str | None, overri
     """Run the policy on one clip with physics: the MuJoCo viewer where a display exists, or
     a GIF with --video (headless, MUJOCO_GL=egl)."""
     agent, norm, cfg = load_policy(checkpoint)
-    cfg = dataclasses.replace(cfg, num_envs=1, threads=1, **overrides)
-    path = find_motion(target, _resolve(clips_dir)) if target in MOTIONS else Path(target)
-    clip, _ = load_motion(path)
+    cfg = dataclasses.replace(cfg, num_envs=1, threads=1, clips=clips_dir, random_start=0.0,
+                              **overrides)
+    (name, path), = motion_paths(target, clips_dir).items()
+    clip = load_motions(cfg, target)[name]
     env = InstructionEnv(cfg, clip)
     obs = env.reset()
     every = max(1, int(round(1.0 / (fps * cfg.control_dt))))
@@ -1868,7 +2065,9 @@ def paper_figures(run_dir: str | os.PathLike, checkpoint: str | os.PathLike | No
     """Figs. 3, 5 and 6 of the paper, drawn with matplotlib into out_dir:
     fig3_cumulative_reward.png: mean episode reward over training, motion switches marked;
     fig5_tracking_error.png: average and max pelvis position and orientation error per task;
-    fig6_error_over_time.png: position and orientation error over time, guitar and violin.
+    fig6_error_over_time.png: position and orientation error over time, guitar and violin
+    (the paper's choice: its smallest and largest error), or for another motion set the
+    motions with the smallest and the largest mean position error.
     Returns the evaluation used for Fig. 5."""
     import matplotlib
     matplotlib.use("Agg")
@@ -1884,11 +2083,15 @@ def paper_figures(run_dir: str | os.PathLike, checkpoint: str | os.PathLike | No
         os.replace(tmp, out_dir / (name + ".png"))
         log(f"wrote {out_dir / (name + '.png')}")
 
+    agent, norm, cfg = load_policy(checkpoint)
+    clips = load_motions(cfg)
+    names = list(clips)
     rows = [r for r in read_metrics(run_dir) if r.get("episode_reward") is not None]
     fig, ax = plt.subplots(figsize=(10, 4))
     steps = np.array([r["step"] for r in rows])
     ax.plot(steps / 1e6, [r["episode_reward"] for r in rows], lw=1)
-    colours = dict(zip(MOTIONS, plt.cm.tab10.colors))
+    palette = plt.cm.tab10.colors if len(names) <= 10 else plt.cm.tab20.colors
+    colours = {name: palette[i % len(palette)] for i, name in enumerate(names)}
     for i, r in enumerate(rows):               # shade each slot by its motion
         if i == 0 or r["motion"] != rows[i - 1]["motion"] or r["slot"] != rows[i - 1]["slot"]:
             ax.axvline(r["step"] / 1e6, color=colours[r["motion"]], lw=0.8, alpha=0.8)
@@ -1897,24 +2100,21 @@ def paper_figures(run_dir: str | os.PathLike, checkpoint: str | os.PathLike | No
     ax.set_xlabel("environment steps (millions)")
     ax.set_ylabel("mean episode reward")
     ax.set_title("Fig. 3: cumulative reward during training (lines: motion switches)")
-    ax.legend(fontsize=7, ncol=7, loc="lower right")
+    ax.legend(fontsize=7, ncol=min(len(names), 7), loc="lower right")
     fig.tight_layout()
     save(fig, "fig3_cumulative_reward")
 
-    agent, norm, cfg = load_policy(checkpoint)
-    evaluation = {}
-    for name in MOTIONS:
-        clip, _ = load_motion(find_motion(name, _resolve(cfg.clips)))
-        evaluation[name] = evaluate_clip(cfg, clip, agent, norm, episodes)
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    x = np.arange(len(MOTIONS))
+    evaluation = {name: evaluate_clip(cfg, clip, agent, norm, episodes)
+                  for name, clip in clips.items()}
+    fig, axes = plt.subplots(1, 2, figsize=(max(11, 0.6 * len(names)), 4))
+    x = np.arange(len(names))
     for ax, key, unit in ((axes[0], "pos_err", "m"), (axes[1], "rot_err", "deg")):
         suffix = "" if unit == "m" else "_deg"
-        ax.bar(x - 0.2, [evaluation[n][f"{key}_mean{suffix}"] for n in MOTIONS], 0.4,
+        ax.bar(x - 0.2, [evaluation[n][f"{key}_mean{suffix}"] for n in names], 0.4,
                label="average error")
-        ax.bar(x + 0.2, [evaluation[n][f"{key}_max{suffix}"] for n in MOTIONS], 0.4,
+        ax.bar(x + 0.2, [evaluation[n][f"{key}_max{suffix}"] for n in names], 0.4,
                label="max error")
-        ax.set_xticks(x, MOTIONS, rotation=30, fontsize=8)
+        ax.set_xticks(x, names, rotation=30, fontsize=8)
         ax.set_ylabel(f"pelvis {'position' if unit == 'm' else 'orientation'} error ({unit})")
         ax.legend(fontsize=8)
     fig.suptitle(f"Fig. 5: motion tracking error ({episodes} episodes per task, mean action)")
@@ -1922,9 +2122,11 @@ def paper_figures(run_dir: str | os.PathLike, checkpoint: str | os.PathLike | No
     save(fig, "fig5_tracking_error")
 
     fig, axes = plt.subplots(2, 1, figsize=(9, 5), sharex=True)
-    for name in ("guitar", "violin"):
-        clip, _ = load_motion(find_motion(name, _resolve(cfg.clips)))
-        trace = tracking_trace(cfg, clip, agent, norm)
+    by_error = sorted(names, key=lambda n: evaluation[n]["pos_err_mean"])
+    shown = ("guitar", "violin") if {"guitar", "violin"} <= set(names) else \
+        tuple(dict.fromkeys([by_error[0], by_error[-1]]))
+    for name in shown:
+        trace = tracking_trace(cfg, clips[name], agent, norm)
         axes[0].plot(trace["time"], trace["pos_err"], label=name)
         axes[1].plot(trace["time"], trace["rot_err_deg"], label=name)
     axes[0].set_ylabel("position error (m)")
@@ -1988,7 +2190,7 @@ def ablation_run(cfg: Config, clip: Clip, run_dir: Path, eval_every: int, episod
     if resume:
         state = load_checkpoint(run_dir, for_training=True)
         # a folder left by another experiment (another budget, say) is not resumed as this one
-        ignore = ("threads", "torch_threads", "checkpoint_every")
+        ignore = ("threads", "torch_threads", "checkpoint_every", "curriculum")
         differ = {k: (v, getattr(cfg, k)) for k, v in state["config"].items()
                   if k not in ignore and hasattr(cfg, k) and v != getattr(cfg, k)}
         if differ:
@@ -2035,18 +2237,20 @@ def steps_to_criterion(evals: list[dict], completed: int = 9, pos_err: float = 0
     return None
 
 
-def ablation(base: Config, motions: list[str], variants: list[str], seeds: list[int],
-             steps: int, eval_every: int, run_dir: str | os.PathLike, log=print) -> dict:
-    """Train every motion x variant x seed into
+def ablation(base: Config, variants: list[str], seeds: list[int], steps: int,
+             eval_every: int, run_dir: str | os.PathLike, log=print) -> dict:
+    """Train every motion of base.motions x variant x seed into
     run_dir/<motion>/<variant>/seed<k>/, then write run_dir/ablation.json (the table) and
     run_dir/ablation.png (the learning curves). Interrupted? Run it again: finished runs are
     kept, unfinished ones resume from their checkpoints."""
     run_dir = Path(run_dir)
-    clips = {m: load_motion(find_motion(m, _resolve(base.clips)))[0] for m in motions}
-    for motion in motions:
+    paths = motion_paths(base.motions, base.clips)
+    clips = load_motions(base)
+    for motion in clips:
+        spec = motion if motion in MOTIONS else str(paths[motion])   # what each run trains on
         for variant in variants:
             for seed in seeds:
-                cfg = ablation_config(base, variant, motion, clips[motion], seed, steps)
+                cfg = ablation_config(base, variant, spec, clips[motion], seed, steps)
                 folder = run_dir / motion / variant / f"seed{seed}"
                 log(f"ablation: {motion} {variant} seed {seed} ({steps:,} steps)")
                 if not ablation_run(cfg, clips[motion], folder, eval_every, log=log):
@@ -2500,15 +2704,11 @@ def write_json_atomic(path: str | os.PathLike, obj) -> None:
 def _motion_command(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     model = load_model()
     if args.command == "clips":
-        try:
-            names = parse_motions(args.motions)
-        except ValueError as error:
-            parser.error(str(error))
+        paths = motion_paths(args.motions, args.clips)
         report = {}
         print(f"{'motion':11s} {'clip':34s} {'frames':>6s} {'s':>5s} {'keypoint err (m)':>16s} "
               f"{'clamped':>8s} {'foot slide (m)':>14s} {'balance shift (m)':>17s}")
-        for name in names:
-            path = find_motion(name, args.clips)
+        for name, path in paths.items():
             clip, rep = load_motion(path, model)
             row = {"path": str(path), "frames": len(clip.time), "seconds": clip.duration}
             if rep is not None:
@@ -2574,19 +2774,14 @@ def _learning_command(args: argparse.Namespace, argv: list[str],
         parser.error("give only one of --eval, --play and --resume")
     if args.eval:
         try:
-            targets = [t.strip() for t in args.motions.split(",")] if args.motions != "all" \
-                else list(MOTIONS)
             if args.episodes < 1:
                 raise ValueError(f"--episodes must be at least 1, got {args.episodes}")
             Config(**overrides)    # validate the overrides
         except ValueError as error:
             parser.error(str(error))
-        for t in targets:
-            if t not in MOTIONS and not Path(t).exists():
-                parser.error(f"--motions: {t!r} is neither a motion name ({', '.join(MOTIONS)}) "
-                             f"nor an existing clip path")
+        motion_paths(args.motions, args.clips)      # a clear error before loading anything
         checkpoint = None if args.eval.lower() == "none" else args.eval
-        evaluate(checkpoint, targets, args.clips, args.episodes, overrides, args.json)
+        evaluate(checkpoint, args.motions, args.clips, args.episodes, overrides, args.json)
         return 0
     if args.play:
         if not args.motion:
@@ -2602,8 +2797,10 @@ def _learning_command(args: argparse.Namespace, argv: list[str],
         cfg = config_from_args(args)
     except ValueError as error:
         parser.error(str(error))
-    run_dir = args.run_dir or str(HERE / "runs" / (cfg.motions.replace(",", "+") + "-"
-                                                   + time.strftime("%Y%m%d-%H%M%S")))
+    names = list(motion_paths(cfg.motions, cfg.clips))   # a clear error before training
+    label = "all" if cfg.motions == "all" else "+".join(names[:3]) + \
+        (f"+{len(names) - 3}" if len(names) > 3 else "")
+    run_dir = args.run_dir or str(HERE / "runs" / (label + "-" + time.strftime("%Y%m%d-%H%M%S")))
     print(f"training {cfg.motions} for {cfg.steps:,} steps with {cfg.num_envs} copies; "
           f"run folder {run_dir}")
     train(cfg, run_dir)
@@ -2654,8 +2851,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--clips", default=str(CLIPS_DIR), metavar="DIR",
                    help="folder of clips: AMASS .npz files, H2O folders or .clip.npz "
                         "(default: the project's clips/)")
-    p.add_argument("--motions", default="all", help="'all' or a comma-separated list of "
-                   + ", ".join(MOTIONS))
+    p.add_argument("--motions", default="all", help="as for training: 'all', motion names "
+                   "(" + ", ".join(MOTIONS) + "), clip paths and folders, comma-separated")
     p.add_argument("--json", metavar="PATH", help="also write the report as JSON to PATH")
 
     p = sub.add_parser("show", help="play a clip kinematically on H1 (no physics): GIF video, "
@@ -2748,8 +2945,7 @@ def main(argv: list[str] | None = None) -> int:
             if args.report_only:
                 ablation_report(args.run_dir)
             else:
-                ablation(cfg, parse_motions(cfg.motions), variants, seeds, cfg.steps,
-                         args.eval_every, args.run_dir)
+                ablation(cfg, variants, seeds, cfg.steps, args.eval_every, args.run_dir)
         except (FileNotFoundError, MotionFileError, CheckpointError) as error:
             print(f"error: {error}", file=sys.stderr)
             return 2

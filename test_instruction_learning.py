@@ -1,6 +1,7 @@
 """Behaviour tests for instruction_learning.py: each equation on known inputs, the robot model,
 the environment's bookkeeping, and the command line. Run: python -m pytest -q"""
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -327,7 +328,8 @@ def test_truncation_at_the_clip_end_bootstraps():
             pytest.fail("standing replay should not fall within 0.2 s")
     assert trunc[0] and not term[0]
     assert not np.allclose(info["final_obs"][0], obs[0])   # final_obs is the pre-reset state
-    np.testing.assert_allclose(obs[0], env.start_obs[0])   # and obs is the fresh start
+    fresh = small_env(num_envs=1, clips=clip, k_b=0.0).observation()
+    np.testing.assert_allclose(obs[0], fresh[0])            # and obs is the fresh start
     assert env.step_count[0] == 0
 
 
@@ -1304,3 +1306,156 @@ def test_training_on_a_folder_of_h2o_clips(tmp_path):
     result = run_cli("--motions", "golf", "--clips", str(folder), "--steps", "1000",
                      "--run-dir", str(tmp_path / "run2"))
     assert result.returncode == 2 and "no clip for motion 'golf'" in result.stderr
+
+
+# ============================================================================== any motion set
+
+def test_curriculum_pattern_generalises_the_papers_thirteen_slots():
+    # the rule, applied to the paper's seven with golf and tennis hard, is the paper's table
+    assert il.curriculum_pattern(list(il.MOTIONS), {"golf", "tennis"}) == il.CURRICULUM
+    assert il.curriculum_pattern(["golf", "guitar"], {"golf"}) == \
+        ("golf", "golf", "guitar", "golf", "golf")            # = the paper's, restricted
+    assert il.curriculum_pattern(["a", "b", "c"], set()) == ("a", "b", "c")
+    assert il.curriculum_pattern(["a", "b", "c"], {"c"}) == ("c", "c", "a", "c", "c", "b")
+    cur = il.make_curriculum(il.Config(motions="x,y", curriculum="x,x,y"))
+    assert cur.slots == ("x", "x", "y")
+
+
+def test_motion_paths_mixes_names_files_and_folders(tmp_path):
+    folder = tmp_path / "mine"
+    write_h2o(folder / "dance01", T=20)
+    il.save_clip(_waving_clip(), folder / "wave_mine.clip.npz")
+    (folder / "notes.txt").write_text("not a clip")
+    amass = il.find_motion("guitar")
+    paths = il.motion_paths(f"golf,{folder},{amass}")
+    assert list(paths) == ["golf", "dance01", "wave_mine", "guitar_right15_poses"]
+    assert paths["dance01"] == folder / "dance01"
+    assert list(il.motion_paths("all")) == list(il.MOTIONS)
+    assert list(il.motion_paths(f"{folder / 'dance01'},{folder}")) == ["dance01", "wave_mine"]
+    with pytest.raises(il.MotionFileError, match="neither 'all', a motion name"):
+        il.motion_paths("golf,dance")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(il.MotionFileError, match="no clips in this folder"):
+        il.motion_paths(str(tmp_path / "empty"))
+    write_h2o(tmp_path / "other" / "dance01", T=20)
+    with pytest.raises(il.MotionFileError, match="two clips are named 'dance01'"):
+        il.motion_paths(f"{folder},{tmp_path / 'other'}")
+    clips = il.load_motions(il.Config(motions=str(folder)))
+    assert [c.name for c in clips.values()] == ["dance01", "wave_mine"]
+
+
+def test_random_start_begins_episodes_mid_clip_with_the_clips_velocities():
+    clip = _waving_clip(seconds=2.0)
+    env = small_env(num_envs=16, clips=clip, random_start=1.0, k_b=0.0)
+    k = env.step_count.copy()
+    assert (k > 0).sum() >= 12 and k.max() < 100                 # mid-clip, never the end
+    assert (env.start_step == k).all() and (env.episode_steps == 100).all()
+    i = int(np.argmax(k))
+    ref = env.refs[0]
+    np.testing.assert_allclose(env.qpos[i, 7:], ref[k[i], :19])
+    np.testing.assert_allclose(env.qvel[i, 6:], (ref[k[i] + 1, :19] - ref[k[i] - 1, :19]) / 0.04)
+    _, _, _, _, info = env.step(np.zeros((16, 19)))
+    assert info["in_window"].all()               # the window counts from each episode's start
+    # evaluation always starts at the first frame
+    cfg = il.Config(k_b=0.0, threads=1)
+    assert il.evaluate_clip(dataclasses.replace(cfg, random_start=1.0), clip, episodes=2) == \
+        il.evaluate_clip(cfg, clip, episodes=2)
+
+
+def _com_ahead_of_the_feet(model, clip, t=0):
+    data = mujoco.MjData(model)
+    data.qpos[:3], data.qpos[3:7], data.qpos[7:] = clip.pelvis_pos[t], clip.pelvis_quat[t], \
+        clip.joints[t]
+    mujoco.mj_kinematics(model, data)
+    mujoco.mj_comPos(model, data)
+    feet = np.mean([data.site_xpos[model.site(f"{s}_foot").id] for s in ("left", "right")], 0)
+    tilt = [data.xmat[model.body(f"{s}_ankle_link").id][6] for s in ("left", "right")]
+    return data.subtree_com[1][0] - feet[0], np.abs(tilt).max()
+
+
+def test_prepare_clip_puts_the_soles_flat_on_the_floor_and_the_com_over_the_feet():
+    """A clip as the H2O data has it (soles above the floor, ankles never driven, the body
+    leaning so the centre of mass is off the middle of the feet), made playable. Even the
+    scene's own 'stand' keyframe falls when replayed (its centre of mass is 6-7 cm off the
+    middle of the feet) and stands once prepared."""
+    model = il.load_model()
+    stand = il.standing_clip(duration=4.0)
+    col = {n: i for i, n in enumerate(il.JOINT_NAMES)}
+    cfg = il.Config(k_b=0.0, threads=1)
+    for lean, lift in ((0.0, 0.0), (-0.15, 0.025), (0.1, 0.025)):
+        joints = stand.joints.copy()
+        if lean:
+            for side in ("left", "right"):
+                joints[:, col[f"{side}_ankle"]] = 0.0        # ankles not driven: feet tilt
+                joints[:, col[f"{side}_hip_pitch"]] += lean   # lean back or forward
+        raw = il.Clip("raw", stand.time, joints, stand.pelvis_pos + [0, 0, lift],
+                      stand.pelvis_quat)
+        prepared, shift = il.prepare_clip(raw, model)
+        _, lowest = il.h1_kinematics(prepared.joints, prepared.pelvis_pos,
+                                     prepared.pelvis_quat, model)
+        np.testing.assert_allclose(lowest, 0.0, atol=0.003)              # both soles down
+        before, _ = _com_ahead_of_the_feet(model, raw)
+        after, tilt = _com_ahead_of_the_feet(model, prepared)
+        assert tilt < 0.01 and abs(after) < 0.5 * abs(before)          # flat, CoM nearer
+        assert 0.0 < shift <= 0.15
+        assert il.evaluate_clip(cfg, raw, episodes=1)["mean_length"] < 100     # falls
+        assert il.evaluate_clip(cfg, prepared, episodes=1)["completed"] == 1   # stands 4 s
+
+
+@pytest.mark.skipif(not REAL_CLIPS.is_dir(), reason="../shared/real_clips is not here")
+def test_prepared_real_clips_stand_on_the_floor():
+    model = il.load_model()
+    for name in ("violin", "tennis"):
+        raw, _ = il.load_motion(il.find_motion(name, REAL_CLIPS))
+        clip, shift = il.prepare_clip(raw, model)
+        _, lowest = il.h1_kinematics(clip.joints, clip.pelvis_pos, clip.pelvis_quat, model)
+        np.testing.assert_allclose(lowest.min(axis=1), 0.0, atol=1e-9)
+        assert shift <= 0.15                                  # the leg IK did not run away
+        assert np.abs(np.diff(clip.pelvis_pos, axis=0)).max() < 0.2
+
+
+def test_auto_precision_needs_bf16_in_hardware(monkeypatch):
+    monkeypatch.setattr(il, "cpu_has_bf16", lambda: False)
+    assert not il.use_bf16(il.Config(precision="auto"))
+    assert il.use_bf16(il.Config(precision="bf16"))
+
+
+def test_training_on_a_mixed_motion_set_end_to_end(tmp_path):
+    """--motions with a name, a folder (an H2O clip and a .clip.npz) and an AMASS file: the
+    curriculum is built and printed, names come from the files, and train, resume, eval and
+    figures all work."""
+    folder = tmp_path / "mine"
+    write_h2o(folder / "dance01", T=40)
+    il.save_clip(_waving_clip(), folder / "wave_mine.clip.npz")
+    amass = il.find_motion("guitar")
+    run = tmp_path / "run"
+    spec = f"golf,{folder},{amass}"
+    proc = train_cli("--motions", spec, "--steps", "1500", "--run-dir", str(run),
+                     "--slot-seconds", "1", "--fast-slot-seconds", "1", *SMALL)
+    out, _ = proc.communicate(timeout=600)
+    assert proc.returncode == 0, out
+    assert "pure replay cannot play" in out and "curriculum (" in out
+    config = json.loads((run / "config.json").read_text())
+    slots = config["curriculum"].split(",")
+    assert set(slots) == {"golf", "dance01", "wave_mine", "guitar_right15_poses"}
+    assert slots.count("golf") == 4                        # replay cannot play golf
+    metrics = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert {m["motion"] for m in metrics} <= set(slots) and len({m["motion"] for m in metrics}) > 1
+    state = il.load_checkpoint(run / "checkpoint.pt", for_training=True)
+    state["config"]["steps"] = state["step"] + 1000
+    il.save_checkpoint(run / "checkpoint.pt", state)
+    proc = train_cli("--resume", str(run))
+    out, _ = proc.communicate(timeout=300)
+    assert proc.returncode == 0 and "resuming" in out, out
+    path = tmp_path / "eval.json"
+    result = run_cli("--eval", str(run), "--motions", spec, "--episodes", "1",
+                     "--json", str(path))
+    assert result.returncode == 0, result.stderr
+    assert list(json.loads(path.read_text())["motions"]) == \
+        ["golf", "dance01", "wave_mine", "guitar_right15_poses"]
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+    result = subprocess.run([sys.executable, "instruction_learning.py", "figures", str(run),
+                             "--out", str(tmp_path / "fig"), "--episodes", "1"],
+                            capture_output=True, text=True, timeout=600, env=env)
+    assert result.returncode == 0, result.stderr
+    assert (tmp_path / "fig" / "fig5_tracking_error.png").stat().st_size > 10_000
