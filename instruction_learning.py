@@ -1971,11 +1971,12 @@ def tracking_trace(cfg: Config, clip: Clip, agent=None, norm=None) -> dict[str, 
                          trace=True)["trace"]
 
 
-def evaluate(checkpoint: str | None, motions: str, clips_dir: str, episodes: int,
+def evaluate(checkpoint: str | None, motions: str | list[str], clips_dir: str, episodes: int,
              overrides: dict, json_path: str | None = None, log=print) -> dict:
     """Evaluate a checkpoint (None: no policy, u_nn = 0) on a motion set (as --motions: names,
-    clip paths, folders). overrides: config values to change for the evaluation (e.g.
-    k_b = 0 for pure replay)."""
+    clip paths, folders; a string or a list). overrides: config values to change for the
+    evaluation (e.g. k_b = 0 for pure replay)."""
+    motions = motions if isinstance(motions, str) else ",".join(map(str, motions))
     if checkpoint is None:
         agent = norm = None
         cfg = Config(**overrides)
@@ -2008,7 +2009,10 @@ def play(checkpoint: str, target: str, clips_dir: str, video: str | None, overri
     agent, norm, cfg = load_policy(checkpoint)
     cfg = dataclasses.replace(cfg, num_envs=1, threads=1, clips=clips_dir, random_start=0.0,
                               **overrides)
-    (name, path), = motion_paths(target, clips_dir).items()
+    paths = motion_paths(target, clips_dir)
+    if len(paths) != 1:
+        raise MotionFileError(f"--motion: {target!r} holds {len(paths)} clips; give one")
+    (name, path), = paths.items()
     clip = load_motions(cfg, target)[name]
     env = InstructionEnv(cfg, clip)
     obs = env.reset()
@@ -2713,14 +2717,21 @@ def _motion_command(args: argparse.Namespace, parser: argparse.ArgumentParser) -
             row = {"path": str(path), "frames": len(clip.time), "seconds": clip.duration}
             if rep is not None:
                 row.update(dataclasses.asdict(rep))
+                extra = f"{rep.mean_keypoint_error:16.3f} {rep.clamped_fraction:8.1%} " \
+                    f"{rep.foot_slide:14.3f} {rep.balance_shift_max:17.3f}"
+            else:     # an imported H1 clip: where its soles are, what prepare_clip moves
+                _, lowest = h1_kinematics(clip.joints, clip.pelvis_pos, clip.pelvis_quat, model)
+                row["lower_sole_min"], row["lower_sole_max"] = (
+                    float(f(lowest.min(axis=1))) for f in (np.min, np.max))
+                row["balance_shift_max"] = prepare_clip(clip, model, args.planted_tol)[1]
+                extra = f"{'(H1 clip)':>16s} {'':8s} {'':14s} {row['balance_shift_max']:17.3f}" \
+                    f"  lower sole {100 * row['lower_sole_min']:+.1f} to " \
+                    f"{100 * row['lower_sole_max']:+.1f} cm"
             report[name] = row
-            err = f"{rep.mean_keypoint_error:16.3f}" if rep else f"{'(H1 clip)':>16s}"
-            extra = f"{rep.clamped_fraction:8.1%} {rep.foot_slide:14.3f} " \
-                f"{rep.balance_shift_max:17.3f}" if rep else ""
-            print(f"{name:11s} {path.name:34s} {len(clip.time):6d} {clip.duration:5.1f} {err} "
-                  f"{extra}")
+            print(f"{name:11s} {path.name:34s} {len(clip.time):6d} {clip.duration:5.1f} {extra}")
         print("keypoint err: mean distance between H1's and the (scaled) human's knees, ankles, "
-              "elbows and hands, relative to the middle of the hips")
+              "elbows and hands, relative to the middle of the hips; H1 clips: the height of "
+              "the lower sole above the floor, and the pelvis shift of prepare_clip")
         if args.json:
             write_json_atomic(args.json, report)
         return 0
@@ -2853,6 +2864,8 @@ def main(argv: list[str] | None = None) -> int:
                         "(default: the project's clips/)")
     p.add_argument("--motions", default="all", help="as for training: 'all', motion names "
                    "(" + ", ".join(MOTIONS) + "), clip paths and folders, comma-separated")
+    p.add_argument("--planted-tol", type=float, default=Config.planted_tol,
+                   help="H1 clips: prepare_clip's planted-foot tolerance (m)")
     p.add_argument("--json", metavar="PATH", help="also write the report as JSON to PATH")
 
     p = sub.add_parser("show", help="play a clip kinematically on H1 (no physics): GIF video, "

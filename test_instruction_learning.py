@@ -424,6 +424,10 @@ def test_cli_rejects_a_wrong_flag_with_a_clear_message():
     result = run_cli("bench", "--physics-dt", "0.003")
     assert result.returncode == 2 and "whole multiple" in result.stderr
     assert "Traceback" not in result.stderr
+    for mode in ([], ["--eval", "none"]):        # training and evaluation, before any work
+        result = run_cli(*mode, "--motions", "golf,dance_that_is_not_here")
+        assert result.returncode == 2 and "Traceback" not in result.stderr
+        assert "'dance_that_is_not_here' is neither 'all', a motion name" in result.stderr
 
 
 def test_without_feedforward_the_target_is_the_feedback_alone():
