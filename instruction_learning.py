@@ -180,12 +180,44 @@ class Config:
                                 "k / K in [0, 1] to the observation (47 values): without the "
                                 "feedforward the policy needs it to know where in the motion "
                                 "it is"})
+    # --- robustness (not in the paper): what a stabiliser should withstand, to train and test
+    start_noise_deg: float = field(default=0.0, metadata={"help": "training: perturb the joint "
+                                   "angles at each episode start by up to this many degrees "
+                                   "(uniform)"})
+    ff_noise_deg: float = field(default=0.0, metadata={"help": "add Gaussian noise of this "
+                                "std (degrees) to the feedforward u_ff at every step"})
+    ff_shift: float = field(default=0.0, metadata={"help": "play each episode's feedforward "
+                            "shifted in time by up to this many seconds either way (uniform); "
+                            "the reference of Eqs. (5)-(6) is not shifted"})
+    push_impulse: float = field(default=0.0, metadata={"help": "push the pelvis horizontally, "
+                                "in a random direction, with this impulse (N s) spread over "
+                                "one control step"})
+    push_interval: float = field(default=2.0, metadata={"help": "seconds between two pushes "
+                                 "of a copy (the first at a random time in the first interval, "
+                                 "after the switching window)"})
+    mass_scale_min: float = field(default=1.0, metadata={"help": "scale each copy's body "
+                                  "masses and inertias by a factor uniform in [min, max], drawn "
+                                  "again at every PPO update"})
+    mass_scale_max: float = field(default=1.0, metadata={"help": "see mass_scale_min"})
+    friction_scale_min: float = field(default=1.0, metadata={"help": "scale each copy's "
+                                      "sliding friction by a factor uniform in [min, max], "
+                                      "drawn again at every PPO update"})
+    friction_scale_max: float = field(default=1.0, metadata={"help": "see friction_scale_min"})
 
     def __post_init__(self):
         substeps = self.control_dt / self.physics_dt
         if self.physics_dt <= 0 or abs(substeps - round(substeps)) > 1e-6 or round(substeps) < 1:
             raise ValueError(f"control_dt ({self.control_dt}) must be a whole multiple of "
                              f"physics_dt ({self.physics_dt})")
+        for name in ("start_noise_deg", "ff_noise_deg", "ff_shift", "push_impulse"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.push_interval <= 0:
+            raise ValueError(f"push_interval must be positive, got {self.push_interval}")
+        for name in ("mass_scale", "friction_scale"):
+            lo, hi = getattr(self, name + "_min"), getattr(self, name + "_max")
+            if not 0 < lo <= hi:
+                raise ValueError(f"{name}_min/max must satisfy 0 < min <= max, got {lo}, {hi}")
         if not 0.0 <= self.random_start <= 1.0:
             raise ValueError(f"random_start must be in [0, 1], got {self.random_start}")
         if self.planted_tol <= 0:
@@ -1236,7 +1268,30 @@ class InstructionEnv:
         # reference system), at a later one (random_start) with the clip's own velocities.
         # Build these states once per clip; a reset is then one copy of a state row.
         self.start_states = [self._start_states(ref) for ref in self.refs]
+        # Robustness perturbations (Config, "robustness"; all off by default).
+        self.ff_offset = np.zeros(self.n, dtype=np.int64)     # feedforward time shift, steps
+        self.push_step = np.zeros(self.n, dtype=np.int64)     # episode step of the next push
+        self.pelvis = self.model.body("pelvis").id
+        if cfg.push_impulse:
+            self.xfrc = self.batch.bind("xfrc_applied")       # (N, nbody, 6), part of the state
+        if (cfg.mass_scale_min, cfg.mass_scale_max, cfg.friction_scale_min,
+                cfg.friction_scale_max) != (1.0, 1.0, 1.0, 1.0):
+            self.sample_dynamics()
         self._reset()
+
+    def sample_dynamics(self) -> None:
+        """Draw each copy's mass and friction scale (Config mass_scale_*, friction_scale_*):
+        masses and inertias scaled together (the same shape, another density), sliding
+        friction of every geom."""
+        cfg = self.cfg
+        mass = self.rng.uniform(cfg.mass_scale_min, cfg.mass_scale_max, self.n)
+        friction = self.rng.uniform(cfg.friction_scale_min, cfg.friction_scale_max, self.n)
+        self.batch.expand("body_mass")[:] = mass[:, None] * self.model.body_mass
+        self.batch.expand("body_inertia")[:] = mass[:, None, None] * self.model.body_inertia
+        self.batch.expand("geom_friction")[:, :, 0] = friction[:, None] * \
+            self.model.geom_friction[:, 0]
+        self.batch.set_const()          # derived constants (subtree masses, ...) follow
+        self.mass_scale, self.friction_scale = mass, friction
 
     def _start_states(self, ref: np.ndarray) -> np.ndarray:
         """(K, nstate): the simulation state at each frame k of a clip (ref, per control step)."""
@@ -1308,12 +1363,27 @@ class InstructionEnv:
         self.u_fb[ids] = 0.0
         self.batch.state[ids] = self.start_states[c][start]
         self._one_clip = bool((self.clip_id == c).all())
+        cfg = self.cfg
+        if cfg.start_noise_deg:
+            self.qpos[ids, 7:] += np.radians(cfg.start_noise_deg) * \
+                self.rng.uniform(-1, 1, (len(ids), NUM_JOINTS))
+        if cfg.ff_shift:
+            most = int(round(cfg.ff_shift / cfg.control_dt))
+            self.ff_offset[ids] = self.rng.integers(-most, most + 1, len(ids))
+        if cfg.push_impulse:
+            every = max(1, int(round(cfg.push_interval / cfg.control_dt)))
+            self.push_step[ids] = cfg.switch_window + self.rng.integers(1, every + 1, len(ids))
 
     # ------------------------------------------------------------------ step
     def step(self, u_nn: np.ndarray):
         cfg = self.cfg
         k_next = self.step_count + 1
         u_ff, ref_pos, ref_quat = self.reference(k_next)
+        if cfg.ff_shift:      # robustness: the feedforward early or late, the reference not
+            last = np.array([len(r) - 1 for r in self.refs])[self.clip_id]
+            u_ff = self.reference(np.clip(k_next + self.ff_offset, 0, last))[0]
+        if cfg.ff_noise_deg:
+            u_ff = u_ff + np.radians(cfg.ff_noise_deg) * self.rng.standard_normal(u_ff.shape)
 
         self.u_fb = feedback_filter(self.u_fb, u_nn, cfg.k_k)             # Eq. (3)
         self.ctrl[:] = joint_targets(self.u_fb, u_ff if cfg.feedforward else 0.0, cfg.k_b)  # Eq. (4)
@@ -1324,6 +1394,16 @@ class InstructionEnv:
             self.eq_active[:, 0] = in_window           # weld the pelvis to the anchor ...
             self.mocap_pos[:, 0], self.mocap_quat[:, 0] = ref_pos, ref_quat  # ... at p_ref, q_ref
             self._holding = bool(in_window.any())
+
+        if cfg.push_impulse:  # robustness: F = J / control_dt over this step, horizontal
+            self.xfrc[:, self.pelvis, :] = 0.0
+            pushed = np.flatnonzero(k_next - self.start_step == self.push_step)
+            if len(pushed):
+                angle = self.rng.uniform(0, 2 * np.pi, len(pushed))
+                force = cfg.push_impulse / cfg.control_dt
+                self.xfrc[pushed, self.pelvis, 0] = force * np.cos(angle)
+                self.xfrc[pushed, self.pelvis, 1] = force * np.sin(angle)
+                self.push_step[pushed] += max(1, int(round(cfg.push_interval / cfg.control_dt)))
 
         fault = np.zeros(self.n, dtype=bool)
         tic = time.perf_counter()
@@ -1749,6 +1829,8 @@ def train(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
             # The actor that acts: in bf16 a bfloat16 copy of its weights, cast once here (the
             # update's autocast rounds them the same way), not at every step.
             acting = copy.deepcopy(agent["actor"]).to(act_dtype) if bf16 else agent["actor"]
+            if hasattr(env, "mass_scale"):     # robustness: new masses and frictions
+                env.sample_dynamics()
             log_std = agent.log_std.detach().numpy().copy()
             std = np.exp(log_std)
             for t in range(T):
@@ -1969,6 +2051,67 @@ def tracking_trace(cfg: Config, clip: Clip, agent=None, norm=None) -> dict[str, 
     and orientation error per step (for Fig. 6), and whether it completed."""
     return evaluate_clip(dataclasses.replace(cfg, threads=1), clip, agent, norm, episodes=1,
                          trace=True)["trace"]
+
+
+def robustness(checkpoint: str | None, motions: str, clips_dir: str, episodes: int,
+               pushes: list[float], masses: list[float], frictions: list[float],
+               min_completed: float = 0.9, overrides: dict | None = None,
+               json_path: str | None = None, log=print) -> dict:
+    """What each motion withstands, for a policy and for pure replay (k_b = 0): the largest
+    push (N s, every push_interval seconds, random horizontal directions) and the ranges of
+    body mass and friction scale (around 1, contiguous) in which at least min_completed of
+    `episodes` evaluation episodes play the clip to the end. Returns {motion: {who: row}}."""
+    players = {"replay": (None, None, Config(**{**(overrides or {}), "k_b": 0.0}))}
+    if checkpoint is not None:
+        agent, norm, cfg = load_policy(checkpoint)
+        players = {"policy": (agent, norm, dataclasses.replace(cfg, **(overrides or {}))),
+                   **players}
+    clips = load_motions(dataclasses.replace(players["replay"][2], clips=clips_dir), motions)
+    need = int(np.ceil(min_completed * episodes - 1e-9))
+
+    def completes(cfg, clip, agent, norm, **change) -> bool:
+        return evaluate_clip(dataclasses.replace(cfg, **change), clip, agent, norm,
+                             episodes)["completed"] >= need
+
+    def widest(values, ok) -> list:   # the contiguous run of passing values around 1.0
+        values = sorted(values)
+        passed = [ok(v) for v in values]
+        i = int(np.argmin(np.abs(np.array(values) - 1.0)))
+        if not passed[i]:
+            return [None, None]
+        lo = hi = i
+        while lo > 0 and passed[lo - 1]:
+            lo -= 1
+        while hi < len(values) - 1 and passed[hi + 1]:
+            hi += 1
+        return [values[lo], values[hi]]
+
+    report = {}
+    log(f"{'motion':28s} {'who':7s} {'largest push (N s)':>18s} {'mass scale':>12s} "
+        f"{'friction scale':>15s}")
+    for name, clip in clips.items():
+        report[name] = {}
+        for who, (agent, norm, cfg) in players.items():
+            largest = None     # the largest impulse below the first that fails
+            for j in sorted(pushes):
+                if not completes(cfg, clip, agent, norm, push_impulse=j):
+                    break
+                largest = j
+            row = {"largest_push_Ns": largest,
+                   "mass_scale": widest(masses, lambda v: completes(
+                       cfg, clip, agent, norm, mass_scale_min=v, mass_scale_max=v)),
+                   "friction_scale": widest(frictions, lambda v: completes(
+                       cfg, clip, agent, norm, friction_scale_min=v, friction_scale_max=v))}
+            report[name][who] = row
+            text = lambda r: "fails" if r[0] is None else f"{r[0]:g}-{r[1]:g}"  # noqa: E731
+            log(f"{name:28s} {who:7s} {'fails' if largest is None else f'{largest:g}':>18s} "
+                f"{text(row['mass_scale']):>12s} {text(row['friction_scale']):>15s}")
+    result = {"checkpoint": checkpoint, "episodes": episodes, "min_completed": min_completed,
+              "push_interval_s": players["replay"][2].push_interval, "pushes_Ns": pushes,
+              "mass_scales": masses, "friction_scales": frictions, "motions": report}
+    if json_path:
+        write_json_atomic(json_path, result)
+    return result
 
 
 def evaluate(checkpoint: str | None, motions: str | list[str], clips_dir: str, episodes: int,
@@ -2906,6 +3049,26 @@ def main(argv: list[str] | None = None) -> int:
     add_config_flags(p)
     p.set_defaults(motions="guitar,golf", steps=1_000_000)   # the budget of each run
 
+    p = sub.add_parser("robustness", help="what each motion withstands, with the policy and "
+                       "with pure replay: the largest push, the mass and friction ranges")
+    p.add_argument("checkpoint", help="a checkpoint .pt or a run folder ('none': replay only)")
+    p.add_argument("--motions", default="all", help="as for training: names, clip paths, "
+                   "folders")
+    p.add_argument("--clips", default=Config.clips, metavar="DIR",
+                   help="where motion names are looked up")
+    p.add_argument("--episodes", type=int, default=10, help="episodes per setting")
+    p.add_argument("--pushes", default="0,5,10,15,20,30,40,60",
+                   help="push impulses to try (N s), comma-separated")
+    p.add_argument("--push-interval", type=float, default=Config.push_interval,
+                   help="seconds between pushes")
+    p.add_argument("--masses", default="0.6,0.7,0.8,0.9,1.0,1.1,1.2,1.3,1.5",
+                   help="body mass scales to try")
+    p.add_argument("--frictions", default="0.1,0.2,0.3,0.5,0.7,1.0,1.5,2.0",
+                   help="friction scales to try")
+    p.add_argument("--min-completed", type=float, default=0.9,
+                   help="a setting passes when at least this share of episodes completes")
+    p.add_argument("--json", metavar="PATH", help="also write the table as JSON")
+
     p = sub.add_parser("export", help="write a checkpoint's policy alone (no optimiser), "
                        "for shipping")
     p.add_argument("checkpoint", help="a checkpoint .pt or a run folder")
@@ -2927,6 +3090,22 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "export":
             export_policy(args.checkpoint, args.output)
             print(f"wrote {args.output}")
+            return 0
+        if args.command == "robustness":
+            try:
+                values = {k: [float(x) for x in getattr(args, k).split(",")]
+                          for k in ("pushes", "masses", "frictions")}
+            except ValueError:
+                parser.error("--pushes, --masses, --frictions: expected comma-separated numbers")
+            if args.episodes < 1 or not 0 < args.min_completed <= 1:
+                parser.error("--episodes must be >= 1 and --min-completed in (0, 1]")
+            if min(values["pushes"]) < 0 or min(values["masses"] + values["frictions"]) <= 0:
+                parser.error("pushes must be >= 0, mass and friction scales > 0")
+            motion_paths(args.motions, args.clips)
+            checkpoint = None if args.checkpoint.lower() == "none" else args.checkpoint
+            robustness(checkpoint, args.motions, args.clips, args.episodes, values["pushes"],
+                       values["masses"], values["frictions"], args.min_completed,
+                       {"push_interval": args.push_interval}, args.json)
             return 0
         if args.command == "figures":
             if not (Path(args.run) / "metrics.jsonl").is_file():

@@ -1463,3 +1463,68 @@ def test_training_on_a_mixed_motion_set_end_to_end(tmp_path):
                             capture_output=True, text=True, timeout=600, env=env)
     assert result.returncode == 0, result.stderr
     assert (tmp_path / "fig" / "fig5_tracking_error.png").stat().st_size > 10_000
+
+
+# ============================================================================== robustness
+
+def _prepared_stand(seconds=2.0):
+    return il.prepare_clip(il.standing_clip(duration=seconds))[0]
+
+
+def test_a_push_changes_the_pelvis_velocity_by_impulse_over_mass():
+    env = small_env(num_envs=1, clips=_prepared_stand(), k_b=0.0, push_impulse=10.0,
+                    push_interval=0.5)
+    at = int(env.push_step[0])
+    assert 4 <= at <= 4 + 25                        # after the window, within the interval
+    velocity = []
+    for _ in range(at + 1):
+        env.step(np.zeros((1, 19)))
+        velocity.append(env.qvel[0, :2].copy())
+    change = np.linalg.norm(velocity[at - 1] - velocity[at - 2])
+    assert change == pytest.approx(10.0 / 51.44, rel=0.3)       # J / m
+    assert np.linalg.norm(velocity[at - 2] - velocity[at - 3]) < 0.02   # no push before
+    assert env.push_step[0] == at + 25                           # the next one, 0.5 s later
+
+
+def test_mass_and_friction_scales_are_per_copy():
+    env = small_env(num_envs=6, clips=_prepared_stand(), mass_scale_min=0.8,
+                    mass_scale_max=1.2, friction_scale_min=0.5, friction_scale_max=0.5)
+    masses = env.batch.expanded("body_mass").sum(axis=1)
+    np.testing.assert_allclose(masses, env.mass_scale * env.model.body_mass.sum())
+    assert 0.8 <= env.mass_scale.min() < env.mass_scale.max() <= 1.2
+    np.testing.assert_allclose(env.batch.expanded("geom_friction")[:, :, 0],
+                               0.5 * np.tile(env.model.geom_friction[:, 0], (6, 1)))
+    with pytest.raises(ValueError, match="0 < min <= max"):
+        il.Config(mass_scale_min=1.2, mass_scale_max=1.0)
+
+
+def test_feedforward_shift_noise_and_start_noise():
+    clip = _waving_clip(seconds=1.0)
+    env = small_env(num_envs=8, clips=clip, k_b=0.0, ff_shift=0.1, start_noise_deg=2.0)
+    offset = env.ff_offset.copy()
+    assert np.abs(offset).max() <= 5 and len(set(offset)) > 1     # up to 0.1 s = 5 steps
+    deviation = np.degrees(np.abs(env.qpos[:, 7:] - env.refs[0][0, :19]))
+    assert 0 < deviation.max() <= 2.0
+    env.step(np.zeros((8, 19)))
+    expected = env.refs[0][np.clip(1 + offset, 0, 50), :19]      # u_ff early or late
+    np.testing.assert_allclose(env.ctrl, np.clip(expected, *env.model.jnt_range[1:].T))
+    noisy = small_env(num_envs=8, clips=clip, k_b=0.0, ff_noise_deg=2.0)
+    noisy.step(np.zeros((8, 19)))
+    residual = np.degrees(noisy.ctrl - noisy.refs[0][1, :19])
+    assert 1.5 < residual[:, 11:].std() < 2.5                    # arm joints: not clamped
+
+
+def test_robustness_command_sweeps_and_reports(tmp_path):
+    path = tmp_path / "stand.clip.npz"
+    il.save_clip(_prepared_stand(seconds=1.0), path)
+    out = tmp_path / "robust.json"
+    result = run_cli("robustness", "none", "--motions", str(path), "--episodes", "2",
+                     "--pushes", "0,2,2000", "--push-interval", "0.2", "--masses", "0.9,1.0,1.1",
+                     "--frictions", "1.0",
+                     "--json", str(out))
+    assert result.returncode == 0, result.stderr
+    row = json.loads(out.read_text())["motions"]["stand"]["replay"]
+    assert row["largest_push_Ns"] == 2 and row["mass_scale"] == [0.9, 1.1]
+    assert row["friction_scale"] == [1.0, 1.0]
+    result = run_cli("robustness", "none", "--pushes", "a,b")
+    assert result.returncode == 2 and "comma-separated numbers" in result.stderr
