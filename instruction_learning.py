@@ -1976,10 +1976,19 @@ def _resolve(folder: str) -> Path:
 # 10. Evaluation (Sec. 3.2) and watching the policy
 # =============================================================================================
 
+# What a run may have trained with to make the policy robust; evaluation turns them off
+# (a flag such as --push-impulse turns one on again).
+TRAINING_PERTURBATIONS = {"random_start": 0.0, "start_noise_deg": 0.0, "ff_noise_deg": 0.0,
+                          "ff_shift": 0.0, "push_impulse": 0.0, "mass_scale_min": 1.0,
+                          "mass_scale_max": 1.0, "friction_scale_min": 1.0,
+                          "friction_scale_max": 1.0}
+
+
 def load_policy(checkpoint: str | os.PathLike):
-    """(agent, normaliser, config) of a checkpoint, ready to act."""
+    """(agent, normaliser, config) of a checkpoint, ready to act; the config is the run's,
+    without its training perturbations (TRAINING_PERTURBATIONS)."""
     state = load_checkpoint(checkpoint)
-    cfg = config_from_checkpoint(state)
+    cfg = config_from_checkpoint(state, **TRAINING_PERTURBATIONS)
     agent, norm = make_agent(cfg), RunningNorm(cfg.obs_size)
     _restore(agent, None, norm, state)
     agent.eval()
@@ -2150,8 +2159,7 @@ def play(checkpoint: str, target: str, clips_dir: str, video: str | None, overri
     """Run the policy on one clip with physics: the MuJoCo viewer where a display exists, or
     a GIF with --video (headless, MUJOCO_GL=egl)."""
     agent, norm, cfg = load_policy(checkpoint)
-    cfg = dataclasses.replace(cfg, num_envs=1, threads=1, clips=clips_dir, random_start=0.0,
-                              **overrides)
+    cfg = dataclasses.replace(cfg, num_envs=1, threads=1, clips=clips_dir, **overrides)
     paths = motion_paths(target, clips_dir)
     if len(paths) != 1:
         raise MotionFileError(f"--motion: {target!r} holds {len(paths)} clips; give one")
@@ -2351,7 +2359,8 @@ def ablation_run(cfg: Config, clip: Clip, run_dir: Path, eval_every: int, episod
         last = done[-1]["step"] if done else None
         if not (last is None or step >= last + eval_every or (step >= cfg.steps and step != last)):
             return
-        result = evaluate_clip(cfg, clip, agent, norm, episodes)
+        result = evaluate_clip(dataclasses.replace(cfg, **TRAINING_PERTURBATIONS), clip, agent,
+                               norm, episodes)
         row = {"step": step, **{k: result[k] for k in (
             "completed", "episodes", "mean_length", "clip_steps", "pos_err_mean",
             "rot_err_mean_deg", "joint_dev_mean_deg")}}
@@ -2525,6 +2534,70 @@ def ablation_report(run_dir: str | os.PathLike, completed: int = 9, pos_err: flo
     write_json_atomic(out_dir / "ablation.json", summary)
     log(f"wrote {out_dir / 'ablation.json'} and {out_dir / 'ablation.png'}")
     return summary
+
+
+# --- leave-out evaluation: does one policy stabilise motions it never trained on?
+# The feedforward carries the motion and the observation holds no reference, so the policy
+# could be a general stabiliser. Test it as a k-fold over motion families: train on every
+# family but one, then play the held-out family (and any extra clips, e.g. the real ones)
+# with the policy and with pure replay. Folds are families, not random motions, so the test
+# motions are really new (no near-copy of them was trained on).
+
+PAPER_FAMILIES = "golf,tennis;guitar,violin;wave_both,wave_left,wave_right"
+
+
+def leave_out(base: Config, folds: list[list[str]], run_dir: str | os.PathLike,
+              also: str = "", episodes: int = 10, log=print) -> dict | None:
+    """Train one run per fold on base.motions minus that fold (run_dir/fold<k>/, resumable:
+    finished runs are kept, unfinished ones resume), then evaluate its policy and pure replay
+    on the fold's motions and on `also` (a motion set never trained on). Writes and returns
+    run_dir/leaveout.json; None if training was interrupted (run the command again)."""
+    run_dir = Path(run_dir)
+    paths = motion_paths(base.motions, base.clips)
+    unknown = sorted({m for fold in folds for m in fold} - set(paths))
+    if unknown:
+        raise MotionFileError(f"--folds: {unknown} are not among the motions {list(paths)}")
+    spec = lambda names: ",".join(n if n in MOTIONS else str(paths[n]) for n in names)  # noqa
+    report = {"motions": list(paths), "also": also, "episodes": episodes, "folds": []}
+    for k, fold in enumerate(folds, start=1):
+        folder = run_dir / f"fold{k}"
+        cfg = dataclasses.replace(base, motions=spec([n for n in paths if n not in fold]),
+                                  curriculum="")
+        log(f"leave-out fold {k}/{len(folds)}: held out {', '.join(fold)}; "
+            f"training on {len(paths) - len(fold)} motions ({cfg.steps:,} steps)")
+        resume = (folder / "checkpoint.pt").is_file()
+        done = resume and load_checkpoint(folder)["step"] >= cfg.steps
+        if not done:
+            last = train(cfg, folder, resume=resume, log=lambda m: log(f"  [fold{k}] {m}"))
+            if last.get("step", 0) < cfg.steps:
+                log("leave-out interrupted: run the same command again to resume")
+                return None
+        tests = spec(fold) + ("," + also if also else "")
+        policy = evaluate(str(folder / "checkpoint.pt"), tests, base.clips, episodes, {},
+                          log=lambda m: None)
+        replay = evaluate(None, tests, base.clips, episodes,
+                          {"k_b": 0.0, "prepare_clips": base.prepare_clips}, log=lambda m: None)
+        rows = {name: {who: {key: r["motions"][name][key] for key in (
+            "completed", "episodes", "pos_err_mean", "rot_err_mean_deg")}
+            for who, r in (("policy", policy), ("replay", replay))}
+            for name in policy["motions"]}
+        report["folds"].append({"held_out": fold, "run": str(folder), "results": rows})
+    log(f"{'fold':5s} {'motion':28s} {'policy done':>11s} {'pos err':>8s} "
+        f"{'replay done':>11s} {'pos err':>8s}")
+    totals = {"policy": 0, "replay": 0}
+    for k, fold in enumerate(report["folds"], start=1):
+        for name, row in fold["results"].items():
+            p, r = row["policy"], row["replay"]
+            log(f"{k:<5d} {name:28s} {p['completed']:>6d}/{p['episodes']:<4d} "
+                f"{p['pos_err_mean']:8.3f} {r['completed']:>6d}/{r['episodes']:<4d} "
+                f"{r['pos_err_mean']:8.3f}")
+            for who in totals:
+                totals[who] += row[who]["completed"]
+    report["completed_total"] = totals
+    log(f"completed in all: policy {totals['policy']}, replay {totals['replay']}")
+    write_json_atomic(run_dir / "leaveout.json", report)
+    log(f"wrote {run_dir / 'leaveout.json'}")
+    return report
 
 
 # =============================================================================================
@@ -3049,6 +3122,18 @@ def main(argv: list[str] | None = None) -> int:
     add_config_flags(p)
     p.set_defaults(motions="guitar,golf", steps=1_000_000)   # the budget of each run
 
+    p = sub.add_parser("leaveout", help="k-fold over motion families: train on all but one "
+                       "family, play the held-out one (and --also) with the policy and replay")
+    p.add_argument("--folds", default=PAPER_FAMILIES, help="the held-out families: motion "
+                   "names separated by ',' within a family and ';' between families (default: "
+                   "the paper's seven as swings; instruments; waves)")
+    p.add_argument("--also", default="", help="a motion set never trained on, evaluated with "
+                   "every fold (e.g. the folder of the real clips)")
+    p.add_argument("--episodes", type=int, default=10, help="evaluation episodes per motion")
+    p.add_argument("--run-dir", default="runs/leaveout", help="where the runs and "
+                   "leaveout.json go")
+    add_config_flags(p)
+
     p = sub.add_parser("robustness", help="what each motion withstands, with the policy and "
                        "with pure replay: the largest push, the mass and friction ranges")
     p.add_argument("checkpoint", help="a checkpoint .pt or a run folder ('none': replay only)")
@@ -3121,6 +3206,17 @@ def main(argv: list[str] | None = None) -> int:
         cfg = config_from_args(args)
     except ValueError as error:
         parser.error(str(error))
+    if args.command == "leaveout":
+        folds = [[m.strip() for m in fold.split(",") if m.strip()]
+                 for fold in args.folds.split(";") if fold.strip()]
+        if not folds or args.episodes < 1:
+            parser.error("--folds needs at least one family and --episodes must be >= 1")
+        try:
+            leave_out(cfg, folds, args.run_dir, args.also, args.episodes)
+        except (MotionFileError, CheckpointError) as error:
+            print(f"error: {error}", file=sys.stderr)
+            return 2
+        return 0
     if args.command == "ablation":
         variants = [v.strip() for v in args.variants.split(",") if v.strip()]
         unknown = [v for v in variants if v not in ABLATION_VARIANTS]

@@ -1528,3 +1528,40 @@ def test_robustness_command_sweeps_and_reports(tmp_path):
     assert row["friction_scale"] == [1.0, 1.0]
     result = run_cli("robustness", "none", "--pushes", "a,b")
     assert result.returncode == 2 and "comma-separated numbers" in result.stderr
+
+
+def test_evaluation_turns_the_training_perturbations_off(tiny_run, tmp_path):
+    state = il.load_checkpoint(tiny_run / "checkpoint.pt")
+    state["config"].update(push_impulse=50.0, ff_noise_deg=5.0, random_start=1.0,
+                           mass_scale_min=0.5, mass_scale_max=0.5)
+    il.save_checkpoint(tmp_path / "perturbed.pt", state)
+    _, _, cfg = il.load_policy(tmp_path / "perturbed.pt")
+    assert (cfg.push_impulse, cfg.ff_noise_deg, cfg.random_start, cfg.mass_scale_min) == \
+        (0.0, 0.0, 0.0, 1.0)
+    assert cfg.k_b == state["config"]["k_b"]                     # the method's own settings stay
+
+
+def test_leaveout_trains_per_fold_and_evaluates_the_held_out_motions(tmp_path):
+    extra = tmp_path / "extra"
+    il.save_clip(_prepared_stand(seconds=1.0), extra / "stand.clip.npz")
+    run = tmp_path / "leaveout"
+    args = ["leaveout", "--motions", "guitar,wave_left", "--folds", "guitar;wave_left",
+            "--also", str(extra), "--steps", "1000", "--episodes", "1", "--run-dir", str(run),
+            *SMALL]
+    proc = train_cli(*args)
+    out, _ = proc.communicate(timeout=600)
+    assert proc.returncode == 0, out
+    report = json.loads((run / "leaveout.json").read_text())
+    first, second = report["folds"]
+    assert first["held_out"] == ["guitar"] and list(first["results"]) == ["guitar", "stand"]
+    assert json.loads((run / "fold1" / "config.json").read_text())["motions"] == "wave_left"
+    assert json.loads((run / "fold2" / "config.json").read_text())["motions"] == "guitar"
+    assert first["results"]["guitar"]["replay"]["completed"] == 1      # replay plays guitar
+    totals = report["completed_total"]
+    assert totals["replay"] == sum(r["replay"]["completed"] for f in report["folds"]
+                                   for r in f["results"].values())
+    proc = train_cli(*args)                      # again: finished folds are not retrained
+    out, _ = proc.communicate(timeout=600)
+    assert proc.returncode == 0 and "resuming" not in out and "step " not in out, out
+    result = run_cli("leaveout", "--motions", "guitar", "--folds", "golf")
+    assert result.returncode == 2 and "not among the motions" in result.stderr
