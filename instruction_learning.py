@@ -18,8 +18,10 @@ The file follows the paper's order:
   7. the curriculum (Sec. 2.5)
   8. PPO (Sec. 2.2)
   9. training
- 10. evaluation (Sec. 3.2), watching the policy, the paper's figures
- 11. the ablation: what instruction learning buys (a k_b sweep and pure RL; not in the paper)
+ 10. evaluation (Sec. 3.2), robustness to pushes, mass and friction, watching the policy,
+     the paper's figures
+ 11. the ablation: what instruction learning buys (a k_b sweep and pure RL; not in the paper),
+     and leave-out evaluation on motion families never trained on
  12. joint-drive check, benchmark, kinematic playback of a clip
  13. command line
 
@@ -1508,6 +1510,22 @@ def make_curriculum(cfg: Config) -> Curriculum:
     return Curriculum(slots, phase2_start, tuple(slot_steps), scaled)
 
 
+def plan_curriculum(cfg: Config, clips: dict[str, Clip], log=print) -> tuple:
+    """The slot pattern of a run: the paper's 13 slots for the paper's motions (a subset of
+    them keeps its order and repeats); for any other set, curriculum_pattern with the motions
+    that pure replay cannot play to the end as the hard ones (one replay from each clip's
+    start, k_b = 0), as the paper repeated the two motions that need the feedback most."""
+    if set(clips) <= set(MOTIONS):
+        return make_curriculum(dataclasses.replace(cfg, motions=",".join(clips))).slots
+    replay = dataclasses.replace(cfg, k_b=0.0, threads=1)
+    hard = {name for name, clip in clips.items()
+            if not evaluate_clip(replay, clip, episodes=1)["completed"]}
+    log(f"curriculum: pure replay cannot play {sorted(hard) or 'none'} to the end: "
+        f"{'they get' if hard else 'a hard motion would get'} two slots in a row, twice a "
+        f"cycle (as the paper's golf and tennis); the others one slot each")
+    return curriculum_pattern(list(clips), hard)
+
+
 def curriculum_slot(cur: Curriculum, step: int) -> tuple[int, str, int]:
     """(slot index, motion, phase) at a step count. As in the reference,
     slot = floor((t mod 13 T_slot) / T_slot), t the simulated time per copy."""
@@ -1948,22 +1966,6 @@ def train(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
             signal.signal(s, handler)
         checkpoint("interrupted by " + stop["signal"] if stop["signal"] else "end")
     return line
-
-
-def plan_curriculum(cfg: Config, clips: dict[str, Clip], log=print) -> tuple:
-    """The slot pattern of a run: the paper's 13 slots for the paper's motions (a subset of
-    them keeps its order and repeats); for any other set, curriculum_pattern with the motions
-    that pure replay cannot play to the end as the hard ones (one replay from each clip's
-    start, k_b = 0), as the paper repeated the two motions that need the feedback most."""
-    if set(clips) <= set(MOTIONS):
-        return make_curriculum(dataclasses.replace(cfg, motions=",".join(clips))).slots
-    replay = dataclasses.replace(cfg, k_b=0.0, threads=1)
-    hard = {name for name, clip in clips.items()
-            if not evaluate_clip(replay, clip, episodes=1)["completed"]}
-    log(f"curriculum: pure replay cannot play {sorted(hard) or 'none'} to the end: "
-        f"{'they get' if hard else 'a hard motion would get'} two slots in a row, twice a "
-        f"cycle (as the paper's golf and tennis); the others one slot each")
-    return curriculum_pattern(list(clips), hard)
 
 
 def _resolve(folder: str) -> Path:
