@@ -1246,6 +1246,7 @@ class InstructionEnv:
         self.rng = np.random.default_rng(cfg.seed)    # random start frames (random_start)
         # Per clip and control step: [feedforward joints (19) | p_ref (3) | q_ref (4)].
         self.refs = [np.hstack([c.joints, c.pelvis_pos, c.pelvis_quat]) for c in self.clips]
+        self.clip_last = np.array([len(r) - 1 for r in self.refs])   # last step of each clip
         self.model = load_model(cfg.physics_dt)
         self.n = cfg.num_envs
         self.batch = mujoco.batch.Batch(self.model, self.n, nthread=cfg.threads)
@@ -1276,8 +1277,9 @@ class InstructionEnv:
         self.pelvis = self.model.body("pelvis").id
         if cfg.push_impulse:
             self.xfrc = self.batch.bind("xfrc_applied")       # (N, nbody, 6), part of the state
-        if (cfg.mass_scale_min, cfg.mass_scale_max, cfg.friction_scale_min,
-                cfg.friction_scale_max) != (1.0, 1.0, 1.0, 1.0):
+        self.random_dynamics = (cfg.mass_scale_min, cfg.mass_scale_max, cfg.friction_scale_min,
+                                cfg.friction_scale_max) != (1.0, 1.0, 1.0, 1.0)
+        if self.random_dynamics:
             self.sample_dynamics()
         self._reset()
 
@@ -1347,13 +1349,12 @@ class InstructionEnv:
         """The observation, with the clip phase k / K appended if cfg.observe_phase."""
         if not self.cfg.observe_phase:
             return obs
-        clip_steps = np.array([len(r) - 1 for r in self.refs])[self.clip_id]
-        return np.hstack([obs, (self.step_count / clip_steps)[:, None]])
+        return np.hstack([obs, (self.step_count / self.clip_last[self.clip_id])[:, None]])
 
     def _reset(self, ids: np.ndarray | None = None) -> None:
         ids = self.all_ids if ids is None else np.asarray(ids)
         c = self.next_clip
-        last = len(self.refs[c]) - 1
+        last = self.clip_last[c]
         start = np.zeros(len(ids), dtype=np.int64)
         if self.cfg.random_start:       # some episodes start at a random frame (not the last)
             late = self.rng.random(len(ids)) < self.cfg.random_start
@@ -1382,7 +1383,7 @@ class InstructionEnv:
         k_next = self.step_count + 1
         u_ff, ref_pos, ref_quat = self.reference(k_next)
         if cfg.ff_shift:      # robustness: the feedforward early or late, the reference not
-            last = np.array([len(r) - 1 for r in self.refs])[self.clip_id]
+            last = self.clip_last[self.clip_id]
             u_ff = self.reference(np.clip(k_next + self.ff_offset, 0, last))[0]
         if cfg.ff_noise_deg:
             u_ff = u_ff + np.radians(cfg.ff_noise_deg) * self.rng.standard_normal(u_ff.shape)
@@ -1847,7 +1848,7 @@ def train(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
             # The actor that acts: in bf16 a bfloat16 copy of its weights, cast once here (the
             # update's autocast rounds them the same way), not at every step.
             acting = copy.deepcopy(agent["actor"]).to(act_dtype) if bf16 else agent["actor"]
-            if hasattr(env, "mass_scale"):     # robustness: new masses and frictions
+            if env.random_dynamics:            # robustness: new masses and frictions
                 env.sample_dynamics()
             log_std = agent.log_std.detach().numpy().copy()
             std = np.exp(log_std)
