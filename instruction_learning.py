@@ -131,6 +131,9 @@ class Config:
     planted_tol: float = field(default=0.05, metadata={"help": "prepare_clip: a foot counts as "
                                "planted when its lowest sole point is within this many metres "
                                "of the other foot's"})
+    anchor_feet: bool = field(default=True, metadata={"help": "prepare_clip: keep the standing "
+                              "feet from turning and sliding on the floor (the turn goes into "
+                              "the waist), as H1's loaded feet cannot swivel"})
     slot_seconds: float = field(default=300.0, metadata={"help": "phase 1: simulated seconds "
                                 "per curriculum slot (per copy)"})
     fast_slot_seconds: float = field(default=30.0, metadata={"help": "phase 2: simulated seconds "
@@ -783,8 +786,57 @@ def sole_heights(model: mujoco.MjModel, data: mujoco.MjData, geoms: np.ndarray) 
     return np.min(data.geom_xpos[geoms, 2] - np.abs(axis_z) - model.geom_size[geoms, 0], axis=1)
 
 
+def feet_yaw_and_position(clip: Clip, model: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray]:
+    """Per frame, each foot's heading (rad, unwrapped over time) and ankle position (x, y)."""
+    data = mujoco.MjData(model)
+    feet = [model.body(f"{side}_ankle_link").id for side in ("left", "right")]
+    yaw, xy = np.empty((len(clip.time), 2)), np.empty((len(clip.time), 2, 2))
+    for t in range(len(clip.time)):
+        data.qpos[:3], data.qpos[3:7], data.qpos[7:] = clip.pelvis_pos[t], clip.pelvis_quat[t], \
+            clip.joints[t]
+        mujoco.mj_kinematics(model, data)
+        yaw[t] = np.arctan2(data.xmat[feet, 3], data.xmat[feet, 0])
+        xy[t] = data.xpos[feet, :2]
+    return np.unwrap(yaw, axis=0), xy
+
+
+def anchor_planted_feet(clip: Clip, planted: np.ndarray, model: mujoco.MjModel):
+    """Keep the standing feet where they were put down. The H2O retargeter clips H1's hip yaw
+    at +-25 degrees, so where the person turns the pelvis over planted feet (golf, tennis) it
+    turns H1's feet on the floor instead, by up to 70 degrees, and lets them slide. A loaded
+    foot cannot swivel, so the pelvis falls behind its reference and Eq. (6) ends the episode
+    at the swing. Here, whenever a foot stands in two frames running, the turn and the slide
+    of the standing feet between those frames are taken out of the pelvis (turned back about
+    its own z axis, moved back), and the turn is put into the waist (torso joint) so the chest
+    keeps its orientation: the same idea as shift_yaw_to_torso in our own retargeting.
+    Returns the clip and the largest turn (deg) and slide (m) taken out."""
+    both = planted[1:] & planted[:-1]                    # (T-1, 2) standing in both frames
+    count = np.maximum(both.sum(axis=1), 1)
+
+    def standing_change(values):                         # per frame, mean over standing feet
+        step = np.where(both.reshape(both.shape + (1,) * (values.ndim - 2)),
+                        np.diff(values, axis=0), 0.0).sum(axis=1)
+        return np.concatenate([np.zeros((1,) + step.shape[1:]),
+                               np.cumsum(step / count.reshape((-1,) + (1,) * (step.ndim - 1)),
+                                         axis=0)])
+    yaw, _ = feet_yaw_and_position(clip, model)
+    turn = standing_change(yaw)                          # (T,) accumulated swivel, rad
+    joints = clip.joints.copy()
+    torso = JOINT_NAMES.index("torso")
+    joints[:, torso] = np.clip(joints[:, torso] + turn, *model.jnt_range[1 + torso])
+    back = np.stack([rot("z", -a) for a in turn])
+    quat = quat_from_matrix(back @ quat_to_matrix(clip.pelvis_quat))
+    turned = Clip(clip.name, clip.time, joints, clip.pelvis_pos, quat)
+    _, xy = feet_yaw_and_position(turned, model)
+    slide = standing_change(xy)                          # (T, 2) accumulated slide, m
+    pos = clip.pelvis_pos.copy()
+    pos[:, :2] -= slide
+    return (Clip(clip.name, clip.time, joints, pos, quat), float(np.degrees(np.abs(turn).max())),
+            float(np.linalg.norm(slide, axis=1).max()))
+
+
 def prepare_clip(clip: Clip, model: mujoco.MjModel | None = None,
-                 planted_tol: float = 0.05) -> tuple[Clip, float]:
+                 planted_tol: float = 0.05, anchor_feet: bool = True) -> tuple[Clip, float]:
     """An imported H1 clip (an H2O folder, a .clip.npz) made playable by H1's own body, with
     the same two corrections this project's retargeting applies to human motion: per frame,
     the feet that stand (lowest sole point within planted_tol of the other foot's) are put
@@ -794,10 +846,13 @@ def prepare_clip(clip: Clip, model: mujoco.MjModel | None = None,
     drive the ankles (so a standing foot is tilted by the leg's lean), and let the centre of
     mass wander towards a foot's edge; replayed, the robot drops, rocks on a heel or a toe
     and falls (violin), and the policy has to learn to undo the data before it can learn the
-    motion. Returns the clip and the largest fore-aft pelvis shift (m)."""
+    motion. anchor_feet: first keep the standing feet from turning and sliding on the floor
+    (anchor_planted_feet). Returns the clip and the largest fore-aft pelvis shift (m)."""
     model = model or load_model()
     _, lowest = h1_kinematics(clip.joints, clip.pelvis_pos, clip.pelvis_quat, model)
     planted = lowest < lowest.min(axis=1, keepdims=True) + planted_tol
+    if anchor_feet:
+        clip, _, _ = anchor_planted_feet(clip, planted, model)
     joints, pos, shift = balance_over_feet(clip.joints, clip.pelvis_pos, clip.pelvis_quat,
                                            planted, model)
     _, lowest = h1_kinematics(joints, pos, clip.pelvis_quat, model)
@@ -998,8 +1053,8 @@ def load_clip_file(path: str | os.PathLike) -> Clip:
 
 
 def load_motion(path: str | os.PathLike, model: mujoco.MjModel | None = None,
-                dt: float | None = None, prepare: bool = False,
-                planted_tol: float = 0.05) -> tuple[Clip, RetargetReport | None]:
+                dt: float | None = None, prepare: bool = False, planted_tol: float = 0.05,
+                anchor_feet: bool = True) -> tuple[Clip, RetargetReport | None]:
     """Any motion the project reads, as an H1 clip: an AMASS file (retargeted), an H2O clip
     folder, or a .clip.npz. prepare: pass an imported H1 clip (H2O, .clip.npz) through
     prepare_clip (AMASS files get the same corrections from retarget). Returns the clip and,
@@ -1008,7 +1063,7 @@ def load_motion(path: str | os.PathLike, model: mujoco.MjModel | None = None,
     if path.is_dir() or path.name.endswith(".clip.npz"):
         clip = load_h2o_folder(path) if path.is_dir() else load_clip_file(path)
         if prepare:
-            clip, _ = prepare_clip(clip, model, planted_tol)
+            clip, _ = prepare_clip(clip, model, planted_tol, anchor_feet)
         report = None
     elif path.suffix == ".npz":
         clip, report = retarget(load_amass(path), model, dt=None)
@@ -1111,7 +1166,7 @@ def load_motions(cfg: Config, spec: str | None = None, model: mujoco.MjModel | N
     clips = {}
     for name, path in motion_paths(spec or cfg.motions, cfg.clips).items():
         clip, _ = load_motion(path, model, prepare=cfg.prepare_clips,
-                              planted_tol=cfg.planted_tol)
+                              planted_tol=cfg.planted_tol, anchor_feet=cfg.anchor_feet)
         clip.name = name
         clips[name] = clip
     return clips
@@ -2942,15 +2997,20 @@ def _motion_command(args: argparse.Namespace, parser: argparse.ArgumentParser) -
                 _, lowest = h1_kinematics(clip.joints, clip.pelvis_pos, clip.pelvis_quat, model)
                 row["lower_sole_min"], row["lower_sole_max"] = (
                     float(f(lowest.min(axis=1))) for f in (np.min, np.max))
+                planted = lowest < lowest.min(axis=1, keepdims=True) + args.planted_tol
+                _, row["feet_turn_deg"], row["feet_slide_m"] = anchor_planted_feet(
+                    clip, planted, model)
                 row["balance_shift_max"] = prepare_clip(clip, model, args.planted_tol)[1]
-                extra = f"{'(H1 clip)':>16s} {'':8s} {'':14s} {row['balance_shift_max']:17.3f}" \
-                    f"  lower sole {100 * row['lower_sole_min']:+.1f} to " \
-                    f"{100 * row['lower_sole_max']:+.1f} cm"
+                extra = f"{'(H1 clip)':>16s} {'':8s} {row['feet_slide_m']:14.3f} " \
+                    f"{row['balance_shift_max']:17.3f}  lower sole " \
+                    f"{100 * row['lower_sole_min']:+.1f} to {100 * row['lower_sole_max']:+.1f} " \
+                    f"cm, standing feet turn {row['feet_turn_deg']:.0f} deg"
             report[name] = row
             print(f"{name:11s} {path.name:34s} {len(clip.time):6d} {clip.duration:5.1f} {extra}")
         print("keypoint err: mean distance between H1's and the (scaled) human's knees, ankles, "
-              "elbows and hands, relative to the middle of the hips; H1 clips: the height of "
-              "the lower sole above the floor, and the pelvis shift of prepare_clip")
+              "elbows and hands, relative to the middle of the hips; H1 clips: how far and "
+              "how much the standing feet slide and turn on the floor, the pelvis shift of "
+              "prepare_clip and the height of the lower sole above the floor")
         if args.json:
             write_json_atomic(args.json, report)
         return 0

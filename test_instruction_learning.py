@@ -1416,6 +1416,12 @@ def test_prepared_real_clips_stand_on_the_floor():
         np.testing.assert_allclose(lowest.min(axis=1), 0.0, atol=1e-9)
         assert shift <= 0.15                                  # the leg IK did not run away
         assert np.abs(np.diff(clip.pelvis_pos, axis=0)).max() < 0.2
+    # golf's standing feet swivel 49-71 degrees in the data; anchored, 33-39
+    raw, _ = il.load_motion(il.find_motion("golf", REAL_CLIPS))
+    swivel = {anchor: np.degrees(np.ptp(il.feet_yaw_and_position(
+        il.prepare_clip(raw, model, anchor_feet=anchor)[0], model)[0], axis=0)).max()
+        for anchor in (False, True)}
+    assert swivel[False] > 65 and swivel[True] < 45
 
 
 def test_auto_precision_needs_bf16_in_hardware(monkeypatch):
@@ -1565,3 +1571,31 @@ def test_leaveout_trains_per_fold_and_evaluates_the_held_out_motions(tmp_path):
     assert proc.returncode == 0 and "resuming" not in out and "step " not in out, out
     result = run_cli("leaveout", "--motions", "guitar", "--folds", "golf")
     assert result.returncode == 2 and "not among the motions" in result.stderr
+
+
+def test_anchor_planted_feet_takes_the_swivel_and_slide_out_of_standing_feet():
+    """The H2O data turns H1's standing feet on the floor (its hip yaw is clipped at 25 deg)
+    and lets them slide: a clip whose pelvis turns 40 deg and moves 0.2 m over standing feet
+    becomes one whose feet stay put, with the turn in the waist."""
+    model = il.load_model()
+    stand = il.prepare_clip(il.standing_clip(duration=1.0))[0]
+    T = 11
+    t = np.linspace(0.0, 1.0, T)
+    turn = np.radians(40.0) * t
+    R = np.einsum("tij,jk->tik", np.stack([il.rot("z", a) for a in turn]),
+                  il.quat_to_matrix(stand.pelvis_quat[:1])[0])
+    pos = np.tile(stand.pelvis_pos[0], (T, 1)) + np.outer(t, [0.2, 0.0, 0.0])
+    moving = il.Clip("swivel", t, np.tile(stand.joints[0], (T, 1)), pos, il.quat_from_matrix(R))
+    yaw, xy = il.feet_yaw_and_position(moving, model)
+    assert np.degrees(np.ptp(yaw, axis=0)).min() > 39                # the feet swivel ...
+    anchored, most_turn, most_slide = il.anchor_planted_feet(moving, np.ones((T, 2), bool), model)
+    yaw, xy = il.feet_yaw_and_position(anchored, model)
+    assert np.degrees(np.ptp(yaw, axis=0)).max() < 0.5               # ... no longer
+    assert np.linalg.norm(xy - xy[0], axis=-1).max() < 0.005
+    assert most_turn == pytest.approx(40.0, abs=0.5) and most_slide > 0.15
+    torso = il.JOINT_NAMES.index("torso")                             # the chest still turns
+    np.testing.assert_allclose(anchored.joints[:, torso] - moving.joints[:, torso], turn,
+                               atol=0.01)
+    # a foot in the air may turn: nothing is taken out while neither foot stands
+    free, most_turn, _ = il.anchor_planted_feet(moving, np.zeros((T, 2), bool), model)
+    assert most_turn == 0.0 and np.allclose(free.pelvis_quat, moving.pelvis_quat)
