@@ -1404,7 +1404,7 @@ class InstructionEnv:
         """The observation, with the clip phase k / K appended if cfg.observe_phase."""
         if not self.cfg.observe_phase:
             return obs
-        return np.hstack([obs, (self.step_count / self.clip_last[self.clip_id])[:, None]])
+        return np.hstack([obs, (self.step_count / self.episode_steps)[:, None]])
 
     def _reset(self, ids: np.ndarray | None = None) -> None:
         ids = self.all_ids if ids is None else np.asarray(ids)
