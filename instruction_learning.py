@@ -800,6 +800,12 @@ def feet_yaw_and_position(clip: Clip, model: mujoco.MjModel) -> tuple[np.ndarray
     return np.unwrap(yaw, axis=0), xy
 
 
+def standing_feet(lowest: np.ndarray, planted_tol: float) -> np.ndarray:
+    """(T, 2) which feet stand: lowest sole point (lowest, (T, 2)) within planted_tol of the
+    lower foot's."""
+    return lowest < lowest.min(axis=1, keepdims=True) + planted_tol
+
+
 def anchor_planted_feet(clip: Clip, planted: np.ndarray, model: mujoco.MjModel):
     """Keep the standing feet where they were put down. The H2O retargeter clips H1's hip yaw
     at +-25 degrees, so where the person turns the pelvis over planted feet (golf, tennis) it
@@ -850,7 +856,7 @@ def prepare_clip(clip: Clip, model: mujoco.MjModel | None = None,
     (anchor_planted_feet). Returns the clip and the largest fore-aft pelvis shift (m)."""
     model = model or load_model()
     _, lowest = h1_kinematics(clip.joints, clip.pelvis_pos, clip.pelvis_quat, model)
-    planted = lowest < lowest.min(axis=1, keepdims=True) + planted_tol
+    planted = standing_feet(lowest, planted_tol)
     if anchor_feet:
         clip, _, _ = anchor_planted_feet(clip, planted, model)
     joints, pos, shift = balance_over_feet(clip.joints, clip.pelvis_pos, clip.pelvis_quat,
@@ -2634,7 +2640,9 @@ def leave_out(base: Config, folds: list[list[str]], run_dir: str | os.PathLike,
         policy = evaluate(str(folder / "checkpoint.pt"), tests, base.clips, episodes, {},
                           log=lambda m: None)
         replay = evaluate(None, tests, base.clips, episodes,
-                          {"k_b": 0.0, "prepare_clips": base.prepare_clips}, log=lambda m: None)
+                          {"k_b": 0.0, **{k: getattr(base, k) for k in (
+                              "prepare_clips", "planted_tol", "anchor_feet")}},
+                          log=lambda m: None)
         rows = {name: {who: {key: r["motions"][name][key] for key in (
             "completed", "episodes", "pos_err_mean", "rot_err_mean_deg")}
             for who, r in (("policy", policy), ("replay", replay))}
@@ -2997,9 +3005,8 @@ def _motion_command(args: argparse.Namespace, parser: argparse.ArgumentParser) -
                 _, lowest = h1_kinematics(clip.joints, clip.pelvis_pos, clip.pelvis_quat, model)
                 row["lower_sole_min"], row["lower_sole_max"] = (
                     float(f(lowest.min(axis=1))) for f in (np.min, np.max))
-                planted = lowest < lowest.min(axis=1, keepdims=True) + args.planted_tol
                 _, row["feet_turn_deg"], row["feet_slide_m"] = anchor_planted_feet(
-                    clip, planted, model)
+                    clip, standing_feet(lowest, args.planted_tol), model)
                 row["balance_shift_max"] = prepare_clip(clip, model, args.planted_tol)[1]
                 extra = f"{'(H1 clip)':>16s} {'':8s} {row['feet_slide_m']:14.3f} " \
                     f"{row['balance_shift_max']:17.3f}  lower sole " \
