@@ -680,7 +680,7 @@ def shift_yaw_to_torso(joints: np.ndarray, pelvis_rot: np.ndarray,
 
 def balance_over_feet(joints: np.ndarray, pelvis_pos: np.ndarray, pelvis_quat: np.ndarray,
                       planted: np.ndarray, model: mujoco.MjModel | None = None,
-                      iterations: int = 3, max_shift: float = 0.15):
+                      iterations: int = 3, max_shift: float = 0.15, smooth: int = 0):
     """Make each frame statically balanced fore and aft, with the planted feet flat on the
     floor. A person's mass is spread differently from H1's (H1 carries 18 kg of torso over a
     short foot), so a human pose copied joint by joint can put H1's centre of mass behind its
@@ -692,10 +692,17 @@ def balance_over_feet(joints: np.ndarray, pelvis_pos: np.ndarray, pelvis_quat: n
     Jacobian of each ankle), and the ankles level the planted feet. The upper body's pose and
     orientation do not change. The shift is limited to max_shift (m): where the feet cannot
     carry the centre of mass (a pose the legs cannot reach), the frame stays nearer the
-    person's instead of the inverse kinematics running away. Returns joints, pelvis positions
-    and the shift per frame (m)."""
+    person's instead of the inverse kinematics running away.
+    smooth (frames, 0: off): the frame-by-frame shift jumps where a foot is put down or lifted
+    (the middle of the feet moves at once by half a stance), and a leg asked to reach past its
+    length can flip to another solution (a straight knee and the thigh swung up). With smooth,
+    the shifts are averaged over that many frames (the weight moves over the stance foot
+    before the other lifts, as a person's does), then every frame is solved again for its
+    averaged shift with the pelvis height free as well, so the planted legs bend instead of
+    over-reaching. Returns joints, pelvis positions and the shift per frame (m)."""
     model = model or load_model()
     data = mujoco.MjData(model)
+    original_joints, original_pos = joints, pelvis_pos
     joints, pelvis_pos = joints.copy(), pelvis_pos.copy()
     col = {name: i for i, name in enumerate(JOINT_NAMES)}
     geoms = np.array([model.geom(name).id for name in SOLE_GEOMS]).reshape(2, 3)
@@ -712,41 +719,105 @@ def balance_over_feet(joints: np.ndarray, pelvis_pos: np.ndarray, pelvis_quat: n
         mujoco.mj_kinematics(model, data)
         mujoco.mj_comPos(model, data)
 
-    for t in range(len(joints)):
-        if not planted[t].any():
-            continue
+    def reach_each_leg(t, targets):      # each leg's ankle onto its target, the pelvis fixed
+        for i, (ankle_site, _, _, dofs, _) in enumerate(legs):
+            for _ in range(8):
+                pose(t)
+                residual = targets[i] - data.site_xpos[ankle_site]
+                if residual @ residual < 1e-10:
+                    break
+                mujoco.mj_jacSite(model, data, jac, None, ankle_site)
+                A = jac[:, [6 + d for d in dofs]]
+                step = A.T @ np.linalg.solve(A @ A.T + 1e-4 * np.eye(3), residual)
+                step *= min(1.0, 0.2 / max(np.abs(step).max(), 1e-12))   # small steps
+                joints[t, dofs] = np.clip(joints[t, dofs] + step, lo[dofs], hi[dofs])
+
+    def reach_with_height(t, targets):   # the planted ankles and the pelvis height together
+        on = [i for i in range(2) if planted[t, i]]
+        dofs = [d for i in on for d in legs[i][3]]
+        for _ in range(20):
+            pose(t)
+            residual = np.concatenate([targets[i] - data.site_xpos[legs[i][0]] for i in on])
+            if residual @ residual < 1e-8:
+                break
+            rows = []
+            for i in on:
+                mujoco.mj_jacSite(model, data, jac, None, legs[i][0])
+                rows.append(jac[:, [2] + [6 + d for d in dofs]].copy())
+            A = np.concatenate(rows)
+            for _ in range(2):            # a joint at its limit (a straight knee) is left out
+                step = A.T @ np.linalg.solve(A @ A.T + 1e-4 * np.eye(len(A)), residual)
+                q = joints[t, dofs]
+                stuck = ((q <= lo[dofs] + 1e-6) & (step[1:] < 0)) | \
+                    ((q >= hi[dofs] - 1e-6) & (step[1:] > 0))
+                if not stuck.any():
+                    break
+                A[:, 1:][:, stuck] = 0.0
+            step *= min(1.0, 0.1 / max(np.abs(step).max(), 1e-12))
+            pelvis_pos[t, 2] += step[0]
+            joints[t, dofs] = np.clip(joints[t, dofs] + step[1:], lo[dofs], hi[dofs])
+
+    data.qpos[:] = model.qpos0                       # all joints 0: the feet flat
+    mujoco.mj_kinematics(model, data)
+    ankle_over_sole = data.site_xpos[[leg[0] for leg in legs], 2] - \
+        sole_heights(model, data, geoms)         # (2,) ankle height over a flat sole
+
+    def solve(t, fixed_shift=None):
         pose(t)
         floor = sole_heights(model, data, geoms).min()
         heights = sole_heights(model, data, geoms) - floor
         targets = [data.site_xpos[leg[0]] - [0, 0, heights[i] if planted[t, i] else 0.0]
                    for i, leg in enumerate(legs)]
+        if fixed_shift is not None:   # a planted ankle at its height over the floor when flat
+            for i, leg in enumerate(legs):
+                if planted[t, i]:
+                    targets[i][2] = floor + ankle_over_sole[i]
         # a planted foot ends level (the z of its x axis 0), a lifted one keeps its pitch
         flat = [0.0 if planted[t, i] else data.xmat[leg[2]][6] for i, leg in enumerate(legs)]
         R = quat_to_matrix(pelvis_quat[t:t + 1])[0]
         heading = np.array([R[0, 0], R[1, 0], 0.0]) / max(np.hypot(R[0, 0], R[1, 0]), 1e-9)
-        for _ in range(iterations):
-            centre = np.mean([data.site_xpos[legs[i][1]] for i in range(2) if planted[t, i]],
-                             axis=0)
-            error = float((data.subtree_com[1] - centre) @ heading)
-            error = shift[t] - np.clip(shift[t] - error, -max_shift, max_shift)
+        for _ in range(iterations if fixed_shift is None else 1):
+            if fixed_shift is None:
+                centre = np.mean([data.site_xpos[legs[i][1]] for i in range(2)
+                                  if planted[t, i]], axis=0)
+                error = float((data.subtree_com[1] - centre) @ heading)
+                error = shift[t] - np.clip(shift[t] - error, -max_shift, max_shift)
+            else:
+                error = shift[t] - fixed_shift
             pelvis_pos[t] -= error * heading
             shift[t] -= error
-            for i, (ankle_site, _, foot_body, dofs, ankle_joint) in enumerate(legs):
-                for _ in range(8):        # move this leg's ankle onto its target
-                    pose(t)
-                    residual = targets[i] - data.site_xpos[ankle_site]
-                    if residual @ residual < 1e-10:
-                        break
-                    mujoco.mj_jacSite(model, data, jac, None, ankle_site)
-                    A = jac[:, [6 + d for d in dofs]]
-                    step = A.T @ np.linalg.solve(A @ A.T + 1e-4 * np.eye(3), residual)
-                    step *= min(1.0, 0.2 / max(np.abs(step).max(), 1e-12))   # small steps
-                    joints[t, dofs] = np.clip(joints[t, dofs] + step, lo[dofs], hi[dofs])
-                pose(t)                   # level the foot again with the ankle
+            if fixed_shift is None:
+                reach_each_leg(t, targets)
+            else:
+                reach_with_height(t, targets)
+            pose(t)                       # level the planted feet again with the ankles
+            for i, (_, _, foot_body, _, ankle_joint) in enumerate(legs):
                 joints[t, ankle_joint] = np.clip(
                     joints[t, ankle_joint] + np.arcsin(np.clip(data.xmat[foot_body][6], -1, 1))
                     - np.arcsin(np.clip(flat[i], -1, 1)), lo[ankle_joint], hi[ankle_joint])
             pose(t)
+
+    for t in range(len(joints)):
+        if planted[t].any():
+            solve(t)
+    if smooth > 1:
+        pad = np.pad(shift, (smooth // 2, smooth - 1 - smooth // 2), mode="edge")
+        averaged = np.convolve(pad, np.ones(smooth) / smooth, mode="valid")
+        joints, pelvis_pos, shift = original_joints.copy(), original_pos.copy(), np.zeros_like(shift)
+        for t in range(len(joints)):
+            if planted[t].any():
+                solve(t, fixed_shift=averaged[t])
+            else:                          # no foot down: the pelvis moves, the legs keep
+                R = quat_to_matrix(pelvis_quat[t:t + 1])[0]
+                heading = np.array([R[0, 0], R[1, 0], 0.0]) / max(np.hypot(R[0, 0], R[1, 0]),
+                                                                  1e-9)
+                pelvis_pos[t] += averaged[t] * heading
+                shift[t] = averaged[t]
+        # the legs' corrections averaged the same way: a leg at its knee limit can take one
+        # solution in a frame and another in the next (a knee snapping by 0.7 rad)
+        average = lambda x: np.stack([np.convolve(np.pad(x[:, k], (smooth // 2, smooth - 1 - smooth // 2), mode="edge"), np.ones(smooth) / smooth, mode="valid") for k in range(x.shape[1])], axis=1)
+        joints = np.clip(original_joints + average(joints - original_joints), lo, hi)
+        pelvis_pos[:, 2] = original_pos[:, 2] + average(pelvis_pos[:, 2:] - original_pos[:, 2:])[:, 0]
     return joints, pelvis_pos, shift
 
 
@@ -842,7 +913,8 @@ def anchor_planted_feet(clip: Clip, planted: np.ndarray, model: mujoco.MjModel):
 
 
 def prepare_clip(clip: Clip, model: mujoco.MjModel | None = None,
-                 planted_tol: float = 0.05, anchor_feet: bool = True) -> tuple[Clip, float]:
+                 planted_tol: float = 0.05, anchor_feet: bool = True,
+                 smooth_s: float = 0.3) -> tuple[Clip, float]:
     """An imported H1 clip (an H2O folder, a .clip.npz) made playable by H1's own body, with
     the same two corrections this project's retargeting applies to human motion: per frame,
     the feet that stand (lowest sole point within planted_tol of the other foot's) are put
@@ -853,14 +925,17 @@ def prepare_clip(clip: Clip, model: mujoco.MjModel | None = None,
     mass wander towards a foot's edge; replayed, the robot drops, rocks on a heel or a toe
     and falls (violin), and the policy has to learn to undo the data before it can learn the
     motion. anchor_feet: first keep the standing feet from turning and sliding on the floor
-    (anchor_planted_feet). Returns the clip and the largest fore-aft pelvis shift (m)."""
+    (anchor_planted_feet). smooth_s: the balance shift is averaged over this many seconds
+    (balance_over_feet's smooth; 0: frame by frame, which flips a leg in the real tennis
+    clip). Returns the clip and the largest fore-aft pelvis shift (m)."""
     model = model or load_model()
     _, lowest = h1_kinematics(clip.joints, clip.pelvis_pos, clip.pelvis_quat, model)
     planted = standing_feet(lowest, planted_tol)
     if anchor_feet:
         clip, _, _ = anchor_planted_feet(clip, planted, model)
+    fps = 1.0 / np.diff(clip.time).mean() if len(clip.time) > 1 else 30.0
     joints, pos, shift = balance_over_feet(clip.joints, clip.pelvis_pos, clip.pelvis_quat,
-                                           planted, model)
+                                           planted, model, smooth=int(round(smooth_s * fps)))
     _, lowest = h1_kinematics(joints, pos, clip.pelvis_quat, model)
     pos[:, 2] -= lowest.min(axis=1)
     return Clip(clip.name, clip.time, joints, pos, clip.pelvis_quat), float(np.abs(shift).max())

@@ -1408,6 +1408,42 @@ def test_prepare_clip_puts_the_soles_flat_on_the_floor_and_the_com_over_the_feet
         assert il.evaluate_clip(cfg, prepared, episodes=1)["completed"] == 1   # stands 4 s
 
 
+def test_balance_moves_the_weight_smoothly_when_a_foot_lifts():
+    """One foot steps forward, the other lifts for a third of a second. Frame by frame, the
+    centre of mass jumps from the middle of the feet to over the standing foot the frame the
+    other lifts (a pelvis step of 7.5 cm in 1/30 s); with smooth, the weight moves over
+    several frames, and the planted feet still end flat on the floor."""
+    model = il.load_model()
+    stand = il.standing_clip()
+    T = 60
+    col = {n: i for i, n in enumerate(il.JOINT_NAMES)}
+    joints = np.tile(stand.joints[0], (T, 1))
+    for side, sign in (("left", -1.0), ("right", 1.0)):       # left foot ahead, both flat
+        joints[:, col[f"{side}_hip_pitch"]] += sign * 0.25
+        joints[:, col[f"{side}_ankle"]] -= sign * 0.25
+    lift = np.clip(np.minimum(np.arange(T) - T // 3, 2 * T // 3 - np.arange(T)) / 4.0, 0, 1)
+    joints[:, col["right_knee"]] += 0.8 * lift
+    joints[:, col["right_hip_pitch"]] -= 0.4 * lift
+    clip = il.Clip("step", np.arange(T) / 30.0, joints, np.tile(stand.pelvis_pos[0], (T, 1)),
+                   np.tile(stand.pelvis_quat[0], (T, 1)))
+    _, lowest = il.h1_kinematics(clip.joints, clip.pelvis_pos, clip.pelvis_quat, model)
+    planted = il.standing_feet(lowest, 0.05)
+    assert planted[:, 0].all() and not planted[T // 2, 1]
+    steps = {}
+    for smooth in (0, 9):
+        j, pos, shift = il.balance_over_feet(clip.joints, clip.pelvis_pos, clip.pelvis_quat,
+                                             planted, model, smooth=smooth)
+        steps[smooth] = np.abs(np.diff(pos[:, :2], axis=0)).max()
+        _, low = il.h1_kinematics(j, pos, clip.pelvis_quat, model)
+        height = low - low.min(axis=1, keepdims=True)
+        # planted feet on the floor, away from a lift (next to one, the corrections are
+        # averaged with the lifted frames', and a lifting foot is still 'planted' at 3 cm)
+        steady = np.array([(planted[max(t - 8, 0):t + 9] == planted[t]).all() for t in range(T)])
+        assert height[steady[:, None] & planted].max() < 0.005
+        assert np.abs(np.diff(j, axis=0)).max() < 0.35          # no leg snaps to a new pose
+    assert steps[0] > 0.05 and steps[9] < 0.3 * steps[0]
+
+
 @pytest.mark.skipif(not REAL_CLIPS.is_dir(), reason="../shared/real_clips is not here")
 def test_prepared_real_clips_stand_on_the_floor():
     model = il.load_model()
@@ -1417,7 +1453,10 @@ def test_prepared_real_clips_stand_on_the_floor():
         _, lowest = il.h1_kinematics(clip.joints, clip.pelvis_pos, clip.pelvis_quat, model)
         np.testing.assert_allclose(lowest.min(axis=1), 0.0, atol=1e-9)
         assert shift <= 0.15                                  # the leg IK did not run away
-        assert np.abs(np.diff(clip.pelvis_pos, axis=0)).max() < 0.2
+        # and no frame jumps: frame by frame, tennis's pelvis stepped 14.7 cm in 1/30 s and
+        # its right hip pitch 2.2 rad (the thigh swung up) where the left foot lifted
+        assert np.abs(np.diff(clip.pelvis_pos, axis=0)).max() < 0.05
+        assert np.abs(np.diff(clip.joints - raw.joints, axis=0)).max() < 0.35
     # golf's standing feet swivel 49-71 degrees in the data; anchored, 33-39
     raw, _ = il.load_motion(il.find_motion("golf", REAL_CLIPS))
     swivel = {anchor: np.degrees(np.ptp(il.feet_yaw_and_position(
