@@ -984,7 +984,11 @@ def retarget(motion: HumanMotion, model: mujoco.MjModel | None = None,
         # the person's planted feet: ankles within 3 cm of the lower one
         ankle_z = human_pos[:, [J["left_ankle"], J["right_ankle"]], 2]
         planted = ankle_z < ankle_z.min(axis=1, keepdims=True) + 0.03
-        joints, pos, balance_shift = balance_over_feet(joints, pos, quat, planted, model)
+        # where a foot is lifted and put down (a step), the weight moves over several frames
+        # (balance_over_feet's smooth, 0.3 s); with both feet down throughout, frame by frame
+        steps = bool((planted != planted[:1]).any())
+        joints, pos, balance_shift = balance_over_feet(
+            joints, pos, quat, planted, model, smooth=int(round(0.3 * motion.fps)) if steps else 0)
         _, lowest = h1_kinematics(joints, pos, quat, model)
         pos[:, 2] -= lowest.min(axis=1)
 

@@ -877,13 +877,17 @@ def shipped():
 
 
 def test_shipped_clips_regenerate_identically_from_their_keyframes():
+    """The seven and the motion library: every file is exactly what its keyframes give."""
     sys.path.insert(0, str(Path(il.__file__).parent / "clips"))
     import make_clips
     specs = make_clips.load_specs()
     assert set(specs) == {il.find_motion(n).name.removesuffix(".npz") for n in il.MOTIONS}
-    for name, spec in specs.items():
+    everything = make_clips.all_specs()
+    assert set(p.name for _, p in everything.values() if p.parent.name == "library") == \
+        set(p.name for p in LIBRARY.glob("*.npz"))                 # no stray library files
+    for name, (spec, path) in everything.items():
         arrays = make_clips.author(name, spec)
-        with np.load(make_clips.HERE / f"{name}.npz", allow_pickle=False) as npz:
+        with np.load(path, allow_pickle=False) as npz:
             for key, value in arrays.items():
                 np.testing.assert_array_equal(npz[key], value, err_msg=f"{name}: {key}")
 
@@ -1004,6 +1008,158 @@ def test_waves_raise_the_named_arms_and_wave_at_one_to_three_hertz(shipped, name
             assert np.ptp(hand[:, 1]) > 0.1
         else:
             assert np.all(hand[:, 2] < shoulder[:, 2] - 0.2)   # the other arm hangs
+
+
+# ------------------------------------------------------------------------------ the library
+
+LIBRARY = Path(il.__file__).parent / "clips" / "library"
+
+
+@pytest.fixture(scope="module")
+def library():
+    """Each library motion: the human motion, its joint positions and world rotations, and
+    its family (from the file's note)."""
+    out = {}
+    for path in sorted(LIBRARY.glob("*.npz")):
+        m = il.load_amass(path)
+        p, G = il.smpl_forward_kinematics(m)
+        out[m.name] = (m, p, G, m.source.split("Family: ")[1].split(".")[0])
+    return out
+
+
+def test_the_library_has_twenty_motions_in_families_all_marked_synthetic(library):
+    assert len(library) >= 20
+    families = {family for *_, family in library.values()}
+    assert len(families) >= 7 and all(
+        sum(f == family for *_, f in library.values()) >= 2 for family in families)
+    for name, (m, *_ ) in library.items():
+        assert m.source.startswith("SYNTHETIC, not motion capture") and m.fps == 100.0, name
+    assert not set(library) & {il.find_motion(n).name.removesuffix(".npz") for n in il.MOTIONS}
+
+
+def test_library_feet_stand_still_on_the_floor_and_the_body_stays_clear_of_itself(library):
+    """A foot moves only while lifted; joints stay in a human range; no jumps; the hands never
+    pass through each other or into the trunk."""
+    J = il.SMPL_JOINTS.index
+    limits = {"knee": 140, "elbow": 150, "spine": 30, "neck": 35, "head": 35, "hip": 120,
+              "ankle": 45, "collar": 1, "wrist": 1, "foot": 1, "shoulder": 180}
+    for name, (m, p, G, _) in library.items():
+        ankles = p[:, [J("left_ankle"), J("right_ankle")]]
+        lift = ankles[:, :, 2] - ankles[:, :, 2].min()
+        down = (lift[1:] < 0.002) & (lift[:-1] < 0.002)
+        speed = np.linalg.norm(np.diff(ankles[:, :, :2], axis=0), axis=-1) * m.fps
+        assert speed[down].max(initial=0) < 0.01, name                  # no sliding
+        assert (lift < 0.002).any(axis=1).all(), name                   # never both up
+        R = il.axis_angle_to_matrix(np.concatenate([m.root_orient[:, None], m.body_pose], 1))
+        step = np.arccos(np.clip((np.trace(np.swapaxes(R[:-1], -1, -2) @ R[1:], axis1=-2,
+                                           axis2=-1) - 1) / 2, -1, 1))
+        assert step.max() < 0.3, name
+        angle = np.degrees(np.arccos(np.clip((np.trace(R, axis1=-2, axis2=-1) - 1) / 2, -1, 1)))
+        for j, joint in enumerate(il.SMPL_JOINTS[1:], start=1):
+            limit = next(v for k, v in limits.items() if k in joint)
+            assert angle[:, j].max() <= limit, (name, joint, angle[:, j].max())
+        wrists = p[:, [J("left_wrist"), J("right_wrist")]]
+        assert np.linalg.norm(wrists[:, 0] - wrists[:, 1], axis=1).min() > 0.05, name
+        base, top = p[:, 0], p[:, J("neck")]                            # the trunk's axis
+        axis = top - base
+        for w in (wrists[:, 0], wrists[:, 1]):
+            s = np.clip(np.sum((w - base) * axis, 1) / np.sum(axis * axis, 1), 0, 1)
+            assert np.linalg.norm(w - base - s[:, None] * axis, axis=1).min() > 0.10, name
+        pelvis_axes = G[:, 0] @ il.SMPL_TO_H1.T         # legs never cross: the left ankle
+        left = np.sum((ankles[:, 0] - ankles[:, 1]) * pelvis_axes[:, :, 1], axis=1)
+        assert left.min() > 0.1, name                   # stays left of the right one
+
+
+def _yaw(G, joint):
+    R = G[:, il.SMPL_JOINTS.index(joint)] @ il.SMPL_TO_H1.T
+    return np.degrees(np.unwrap(np.arctan2(R[:, 1, 0], R[:, 0, 0])))
+
+
+def _trunk_lean(p):
+    """Forward (+) and sideways (+ left) lean of the pelvis-to-neck line, degrees."""
+    trunk = p[:, il.SMPL_JOINTS.index("neck")] - p[:, 0]
+    return (np.degrees(np.arctan2(trunk[:, 0], trunk[:, 2])),
+            np.degrees(np.arctan2(trunk[:, 1], trunk[:, 2])))
+
+
+def _peaks(signal, above):
+    """How many separate times signal rises above `above`."""
+    high = signal > above
+    return int(np.sum(high[1:] & ~high[:-1]) + high[0])
+
+
+def _lifted_seconds(lift, fps, height):
+    """The longest time (s) lift stays above height."""
+    best = run = 0
+    for up in lift > height:
+        run = run + 1 if up else 0
+        best = max(best, run)
+    return best / fps
+
+
+def _library_property(name, m, p, G):
+    """The property that makes each library motion what it is (True when it holds)."""
+    J = il.SMPL_JOINTS.index
+    lw, rw = p[:, J("left_wrist")], p[:, J("right_wrist")]
+    pelvis, head = p[:, 0], p[:, J("head")]
+    forward, side = _trunk_lean(p)
+    ankles = p[:, [J("left_ankle"), J("right_ankle")]]
+    lift = ankles[:, :, 2] - ankles[:, :, 2].min()
+    drop = pelvis[0, 2] - pelvis[:, 2]
+    fps = m.fps
+    checks = {
+        "reach_high": lambda: _peaks(np.minimum(lw[:, 2], rw[:, 2]) - head[:, 2], 0.2) == 3,
+        "reach_low": lambda: _peaks(p[:, J("left_knee"), 2] - lw[:, 2], 0.0) == 2 and
+        drop.max() > 0.25,                               # the hands below the knees, twice
+        "reach_side": lambda: (lw - pelvis)[:, 1].max() > 0.6 and (rw - pelvis)[:, 1].min() < -0.6
+        and side.max() > 8 and side.min() < -8,
+        "reach_forward": lambda: _peaks(np.minimum((lw - pelvis)[:, 0], (rw - pelvis)[:, 0]),
+                                        0.5) == 3,
+        "bend_forward": lambda: _peaks(forward, 35) == 2,
+        "bend_side": lambda: _peaks(side, 10) == 2 and _peaks(-side, 10) == 2,
+        "lean_back": lambda: _peaks(-forward, 18) == 2,
+        "knee_bends": lambda: _peaks(drop, 0.25) == 3,
+        "squat_hold": lambda: _lifted_seconds(drop, fps, 0.18) > 2.5,
+        "squat_reach": lambda: _peaks(drop, 0.15) == 2 and
+        _peaks(np.minimum(lw[:, 2], rw[:, 2]) - head[:, 2], 0.2) == 2,
+        "trunk_turns": lambda: _peaks(_yaw(G, "spine3"), 50) == 2 and
+        _peaks(-_yaw(G, "spine3"), 50) == 2,
+        "twist_arms_out": lambda: np.ptp(_yaw(G, "spine3") - _yaw(G, "pelvis")) > 80 and
+        np.ptp(_yaw(G, "pelvis")) < 1 and np.linalg.norm(lw - rw, axis=1).max() > 1.2,
+        "look_around": lambda: np.ptp(_yaw(G, "head")) > 150,
+        "weight_shift": lambda: _peaks(pelvis[:, 1], 0.1) == 2 and _peaks(-pelvis[:, 1], 0.1) == 2
+        and lift.max() < 0.002,
+        "step_side": lambda: np.ptp(ankles[:, 0, 1]) > 0.15 and lift[:, 0].max() > 0.05 and
+        _peaks(lift[:, 0], 0.03) == 2 and lift[:, 1].max() < 0.002,
+        "step_forward": lambda: np.ptp(ankles[:, 1, 0]) > 0.2 and _peaks(lift[:, 1], 0.05) == 2
+        and lift[:, 0].max() < 0.002,
+        "march": lambda: _peaks(lift[:, 0], 0.08) == 2 and _peaks(lift[:, 1], 0.08) == 2,
+        "stand_left_leg": lambda: _lifted_seconds(lift[:, 1], fps, 0.12) > 2.5 and
+        lift[:, 0].max() < 0.002,
+        "stand_right_leg": lambda: _lifted_seconds(lift[:, 0], fps, 0.12) > 2.5 and
+        lift[:, 1].max() < 0.002,
+        "knee_raises": lambda: all(_peaks(p[:, J(f"{s}_knee"), 2] - p[:, J(f"{s}_hip"), 2],
+                                          -0.15) == 2 for s in ("left", "right")),
+        "punches": lambda: all(_peaks(w[:, 0] - pelvis[:, 0], 0.3) >= 8 for w in (lw, rw)) and
+        1.8 <= _dominant_frequency((lw - pelvis)[150:550, 0], fps) <= 2.5,
+        "arm_circles": lambda: all(np.ptp(w[150:550, a]) > 0.25 for w in (lw, rw) for a in (0, 2))
+        and 1.2 <= _dominant_frequency(lw[150:550, 2], fps) <= 1.8,
+        "overhead_claps": lambda: _peaks((np.linalg.norm(lw - rw, axis=1) < 0.12) &
+                                         (lw[:, 2] > head[:, 2] + 0.2), 0.5) == 3,
+        "throw": lambda: (np.linalg.norm(np.diff(rw, axis=0), axis=1) * fps).max() > 3.0 and
+        np.ptp(_yaw(G, "spine3")) > 80 and np.ptp(pelvis[:, 0]) > 0.1,
+        "twist_punch": lambda: np.ptp(_yaw(G, "spine3")) > 90 and
+        _peaks(np.maximum((lw - pelvis)[:, 0], (rw - pelvis)[:, 0]), 0.35) >= 6,
+        "lunge_reach": lambda: np.ptp(ankles[:, 0, 0]) > 0.25 and drop.max() > 0.08 and
+        np.minimum(lw[:, 2], rw[:, 2]).max() > p[:, J("left_shoulder"), 2].max(),
+    }
+    assert name in checks, f"{name}: the library motion has no property test"
+    return checks[name]()
+
+
+def test_each_library_motion_does_what_its_name_says(library):
+    failed = [name for name, (m, p, G, _) in library.items() if not _library_property(name, m, p, G)]
+    assert not failed
 
 
 # ------------------------------------------------------------------------------ commands

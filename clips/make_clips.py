@@ -1,6 +1,7 @@
-"""Author the seven motion clips as AMASS-format SMPL+H files from readable keyframes.
+"""Author the motion clips as AMASS-format SMPL+H files from readable keyframes.
 
-    python clips/make_clips.py            # writes clips/<name>_poses.npz for every motion
+    python clips/make_clips.py            # writes clips/<name>_poses.npz (the paper's seven)
+                                          # and clips/library/<name>.npz (the motion library)
     python clips/make_clips.py --check    # regenerate in memory and compare with the files
 
 The paper's motions come from AMASS (KIT, subject 572), which needs a registration we do not
@@ -13,9 +14,11 @@ it with --clips.
 How a motion is described (see keyframes.toml): keyframes give, at chosen times, the pelvis
 pose, the bend and twist of the spine, the head, and where the hands are (in the chest frame:
 x forward, y left, z up, metres; both hands together for a golf club). The feet stay planted
-where the motion puts them. Between keys every value is interpolated smoothly (cubic Hermite
-with Catmull-Rom tangents); oscillations (strumming, bowing, waving) are added on top with a
-smooth start and end. Each frame, the legs and arms are posed by two-bone inverse kinematics so
+where the motion puts them; a foot can be lifted (left_foot_lift, right_foot_lift) and put
+down elsewhere (a step). Between keys every value is interpolated smoothly (cubic Hermite
+with Catmull-Rom tangents), except the feet's, which ease from key to key and stand still at
+every key (a Catmull-Rom foot would slide on the floor before and after a step);
+oscillations (strumming, bowing, waving) are added on top with a smooth start and end. Each frame, the legs and arms are posed by two-bone inverse kinematics so
 that the feet stay on their marks and the hands reach their targets, the elbows and knees
 bending only about their hinge axes, and the result is written as SMPL joint rotations
 (axis-angle, each joint in its parent's frame), exactly as AMASS stores them.
@@ -37,11 +40,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import instruction_learning as il  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
-KEYFRAMES = HERE / "keyframes.toml"
+KEYFRAMES = HERE / "keyframes.toml"      # the paper's seven motions -> clips/
+LIBRARY = HERE / "library.toml"          # the motion library -> clips/library/
+SETS = ((KEYFRAMES, HERE), (LIBRARY, HERE / "library"))
 FPS = 100.0
 C = il.SMPL_TO_H1
 J = {name: i for i, name in enumerate(il.SMPL_JOINTS)}
 OFF = il.SMPL_REST_OFFSETS @ C.T            # rest offsets in H1 axes
+LIBRARY_NOTE = ("SYNTHETIC, not motion capture: authored from keyframes by clips/make_clips.py "
+                "(clips/library.toml) for the instruction-learning project's motion library, "
+                "in the AMASS SMPL+H layout.")
 STAND_IN_NOTE = ("SYNTHETIC STAND-IN, not motion capture: authored from keyframes by "
                  "clips/make_clips.py (clips/keyframes.toml) for the instruction-learning "
                  "project, in the AMASS SMPL+H layout of the KIT file of the same name.")
@@ -65,7 +73,10 @@ DEFAULTS = {
     "right_elbow_pole": [-0.2, -0.6, -1.0],
     "left_foot": [0.0, 0.12, 5.0],  # ankle x, y (m) and foot yaw (deg), world
     "right_foot": [0.0, -0.12, -5.0],
+    "left_foot_lift": 0.0,          # m, the ankle raised above its standing height
+    "right_foot_lift": 0.0,
 }
+EASED = ("left_foot", "right_foot", "left_foot_lift", "right_foot_lift")
 ANKLE_HEIGHT = 0.08   # m, SMPL ankle joint above the floor with the foot flat
 
 
@@ -87,6 +98,16 @@ def hermite(times: np.ndarray, values: np.ndarray, t: np.ndarray) -> np.ndarray:
         + h11 * h[:, None] * slopes[i + 1]
 
 
+def ease(times: np.ndarray, values: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """From key to key with a smoothstep, still at every key (the feet: planted between
+    steps). values (K, D) -> (len(t), D)."""
+    if len(times) == 1:
+        return np.repeat(values[:1], len(t), axis=0)
+    i = np.clip(np.searchsorted(times, t, side="right") - 1, 0, len(times) - 2)
+    s = np.clip((t - times[i]) / (times[i + 1] - times[i]), 0.0, 1.0)[:, None]
+    return values[i] + (3 * s**2 - 2 * s**3) * (values[i + 1] - values[i])
+
+
 def envelope(t: np.ndarray, start: float, end: float, ramp: float = 0.4) -> np.ndarray:
     """0 outside [start, end], 1 inside, with smooth (cosine) ramps of `ramp` seconds."""
     up = np.clip((t - start) / ramp, 0, 1)
@@ -105,7 +126,7 @@ def build_tracks(spec: dict, t: np.ndarray) -> dict[str, np.ndarray]:
             pts.insert(0, (0.0, default))
         times = np.array([p[0] for p in pts], dtype=float)
         values = np.array([np.atleast_1d(p[1]) for p in pts], dtype=float)
-        tracks[name] = hermite(times, values, t)
+        tracks[name] = (ease if name in EASED else hermite)(times, values, t)
     # Golf: both hands on one club. "hands" moves their midpoint; "grip" (chest frame, m) is
     # the fixed offset from the right hand to the left hand along the grip.
     if any("hands" in k for k in keys):
@@ -209,7 +230,7 @@ def solve_pose(tr: dict[str, np.ndarray], T: int):
         hip, knee, ankle, foot = (J[f"{side}_{n}"] for n in ("hip", "knee", "ankle", "foot"))
         p[:, hip] = pos(hip, 0)
         x, y, yaw = tr[f"{side}_foot"].T
-        target = np.stack([x, y, np.full(T, ANKLE_HEIGHT)], axis=1)
+        target = np.stack([x, y, ANKLE_HEIGHT + tr[f"{side}_foot_lift"][:, 0]], axis=1)
         facing = np.stack([np.cos(deg(yaw)), np.sin(deg(yaw)), np.zeros(T)], axis=1)
         a, b = np.linalg.norm(OFF[knee]), np.linalg.norm(OFF[ankle])
         knee_pos, reached, u = two_bone_ik(p[:, hip], target, a, b, facing)
@@ -254,7 +275,9 @@ def author(name: str, spec: dict) -> dict[str, np.ndarray]:
     trans = pelvis - il.SMPL_REST_OFFSETS[0]      # pelvis = trans + J0 (J0 not rotated)
     return {"poses": poses, "trans": trans, "betas": np.zeros(16), "dmpls": np.zeros((T, 8)),
             "gender": np.array("neutral"), "mocap_framerate": np.array(FPS),
-            "stand_in_note": np.array(STAND_IN_NOTE + " " + spec.get("description", ""))}
+            "stand_in_note": np.array(
+                (LIBRARY_NOTE + f" Family: {spec['family']}." if "family" in spec
+                 else STAND_IN_NOTE) + " " + spec.get("description", ""))}
 
 
 def load_specs(path: Path = KEYFRAMES) -> dict[str, dict]:
@@ -262,9 +285,21 @@ def load_specs(path: Path = KEYFRAMES) -> dict[str, dict]:
         return tomllib.load(f)
 
 
+def all_specs() -> dict[str, tuple[dict, Path]]:
+    """Every motion of both sets: {name: (spec, file it is written to)}."""
+    out = {}
+    for keyframes, folder in SETS:
+        for name, spec in load_specs(keyframes).items():
+            if name in out:
+                raise ValueError(f"{name} is in both {KEYFRAMES.name} and {LIBRARY.name}")
+            out[name] = (spec, folder / f"{name}.npz")
+    return out
+
+
 def write(arrays: dict, path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez_compressed(tmp, **arrays)
+    tmp = path.with_name(path.name + ".partial")   # not *.npz: never taken for a clip
+    with open(tmp, "wb") as f:
+        np.savez_compressed(f, **arrays)
     tmp.replace(path)
 
 
@@ -274,15 +309,16 @@ def main(argv=None) -> int:
                         help="regenerate in memory and compare with the files in clips/")
     parser.add_argument("--only", help="comma-separated motion names (default: all)")
     args = parser.parse_args(argv)
-    specs = load_specs()
+    specs = all_specs()
     names = args.only.split(",") if args.only else list(specs)
     unknown = [n for n in names if n not in specs]
     if unknown:
-        parser.error(f"unknown motion(s) {unknown}; keyframes.toml has {list(specs)}")
+        parser.error(f"unknown motion(s) {unknown}; the keyframe files have {list(specs)}")
     bad = 0
     for name in names:
-        arrays = author(name, specs[name])
-        path = HERE / f"{name}.npz"
+        spec, path = specs[name]
+        arrays = author(name, spec)
+        path.parent.mkdir(exist_ok=True)
         if args.check:
             if not path.exists():
                 print(f"{path.name}: missing")
