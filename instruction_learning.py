@@ -143,6 +143,10 @@ class Config:
     curriculum: str = field(default="", metadata={"help": "the slot pattern, comma-separated "
                             "motion names (empty: the paper's 13 slots for its motions, else "
                             "built from the motions by curriculum_pattern)"})
+    mix_motions: bool = field(default=False, metadata={"help": "instead of all copies playing "
+                              "one slot's motion, each copy draws its motion at every episode "
+                              "start, a motion with k slots per cycle k times as likely: the "
+                              "curriculum for many motions (the generalist)"})
     # --- PPO, Sec. 2.2 ---
     steps: int = field(default=12_000_000, metadata={"help": "total environment steps (summed "
                        "over the copies; paper: 12 M)"})
@@ -1395,6 +1399,7 @@ class InstructionEnv:
         self.eq_active, self.mocap_pos = self.batch.eq_active, self.batch.mocap_pos
         self.mocap_quat = self.batch.mocap_quat
         self.next_clip = 0
+        self.motion_weights = None    # mix_motions: each episode's clip drawn with these
         self.clip_id = np.zeros(self.n, dtype=np.int64)
         self.step_count = np.zeros(self.n, dtype=np.int64)
         self.start_step = np.zeros(self.n, dtype=np.int64)     # the frame each episode began at
@@ -1493,19 +1498,24 @@ class InstructionEnv:
 
     def _reset(self, ids: np.ndarray | None = None) -> None:
         ids = self.all_ids if ids is None else np.asarray(ids)
-        c = self.next_clip
+        if self.motion_weights is None:             # every copy: the curriculum's clip
+            c = np.full(len(ids), self.next_clip)
+        else:                                       # mix_motions: each copy draws its own
+            c = self.rng.choice(len(self.clips), size=len(ids), p=self.motion_weights)
         last = self.clip_last[c]
         start = np.zeros(len(ids), dtype=np.int64)
         if self.cfg.random_start:       # some episodes start at a random frame (not the last)
             late = self.rng.random(len(ids)) < self.cfg.random_start
-            start[late] = self.rng.integers(0, last, late.sum())
+            start[late] = self.rng.integers(0, last[late])
         self.clip_id[ids] = c
         self.step_count[ids] = self.start_step[ids] = start
         # The last step of a clip ends on its last frame; the step cap may come first.
         self.episode_steps[ids] = np.minimum(last, start + self.cfg.max_episode_steps)
         self.u_fb[ids] = 0.0
-        self.batch.state[ids] = self.start_states[c][start]
-        self._one_clip = bool((self.clip_id == c).all())
+        for clip in np.unique(c):
+            mine = c == clip
+            self.batch.state[ids[mine]] = self.start_states[clip][start[mine]]
+        self._one_clip = bool((self.clip_id == self.clip_id[0]).all())
         cfg = self.cfg
         if cfg.start_noise_deg:
             self.qpos[ids, 7:] += np.radians(cfg.start_noise_deg) * \
@@ -1923,6 +1933,12 @@ def train(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
     env = InstructionEnv(cfg, list(clips.values()))
     cur = make_curriculum(cfg)
     log(f"curriculum ({len(cur.slots)} slots per cycle): {', '.join(cur.slots)}")
+    if cfg.mix_motions:     # the slots become weights: each episode draws its motion
+        counts = np.array([cur.slots.count(m) for m in motions], dtype=float)
+        env.motion_weights = counts / counts.sum()
+        log(f"mix_motions: each copy draws its motion at every episode start, "
+            f"{len(cur.slots)} slots -> weights " +
+            ", ".join(f"{m} {int(c)}/{len(cur.slots)}" for m, c in zip(motions, counts)))
     agent = make_agent(cfg)
     optimizer = torch.optim.Adam(agent.parameters(), lr=cfg.learning_rate, eps=1e-5)
     norm = RunningNorm(cfg.obs_size)
@@ -1994,7 +2010,10 @@ def train(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
             std = np.exp(log_std)
             for t in range(T):
                 slot, motion, phase = curriculum_slot(cur, step)
-                env.set_clip(motions.index(motion))    # takes effect at each next episode
+                if cfg.mix_motions:
+                    slot, motion = 0, "mixed"
+                else:
+                    env.set_clip(motions.index(motion))    # takes effect at each next episode
                 norm.update(obs)
                 o = norm(obs).astype(np.float32)
                 tic = time.perf_counter()

@@ -1320,6 +1320,31 @@ def train_cli(*args, **kw):
 SMALL = ["--buffer-size", "960", "--minibatch-size", "480", "--num-envs", "8"]
 
 
+def test_mix_motions_gives_each_copy_its_own_motion_by_the_curriculum_weights(tmp_path):
+    """With mix_motions, every episode start draws a clip with the slot weights, and the
+    feedforward and the reference each copy gets are its own clip's."""
+    stand = il.standing_clip(duration=3.0)
+    crouch = il.Clip("crouch", stand.time, stand.joints + 0.05, stand.pelvis_pos - [0, 0, 0.02],
+                     stand.pelvis_quat)
+    env = small_env([stand, crouch], num_envs=400)
+    env.motion_weights = np.array([0.25, 0.75])
+    env.reset()
+    assert abs((env.clip_id == 1).mean() - 0.75) < 0.08 and not env._one_clip
+    ff, p_ref, _ = env.reference(np.zeros(400, dtype=np.int64))
+    np.testing.assert_allclose(p_ref[:, 2], np.where(env.clip_id == 1, crouch.pelvis_pos[0, 2],
+                                                     stand.pelvis_pos[0, 2]))
+    np.testing.assert_allclose(env.qpos[:, 7:], ff, atol=1e-12)     # each starts on its own
+    # train: the weights come from the curriculum, the log says so, metrics say 'mixed'
+    lines = []
+    cfg = il.Config(motions="wave_left,guitar", curriculum="wave_left,guitar,guitar",
+                    mix_motions=True, steps=4096, buffer_size=2048, minibatch_size=512,
+                    num_envs=8, threads=1, checkpoint_every=10**9)
+    il.train(cfg, tmp_path / "run", log=lines.append)
+    assert any("wave_left 1/3, guitar 2/3" in line for line in lines)
+    metrics = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert {m["motion"] for m in metrics} == {"mixed"}
+
+
 def test_interrupt_saves_a_checkpoint_and_resume_continues(tmp_path):
     run = tmp_path / "run"
     proc = train_cli("--motions", "wave_left", "--steps", "200000", "--run-dir", str(run),
