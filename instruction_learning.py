@@ -2705,7 +2705,31 @@ def ablation_report(run_dir: str | os.PathLike, completed: int = 9, pos_err: flo
 # with the policy and with pure replay. Folds are families, not random motions, so the test
 # motions are really new (no near-copy of them was trained on).
 
-PAPER_FAMILIES = "golf,tennis;guitar,violin;wave_both,wave_left,wave_right"
+PAPER_FAMILY = {"golf": "swing", "tennis": "swing", "guitar": "instrument",
+                "violin": "instrument", "wave_both": "wave", "wave_left": "wave",
+                "wave_right": "wave"}
+
+
+def motion_family(name: str, path: Path) -> str:
+    """What kind of motion a clip is: the paper's seven by name (swing, instrument, wave),
+    a library clip by the 'Family: X.' of its note (clips/library.toml), any other clip is a
+    family of its own (its name)."""
+    if name in PAPER_FAMILY:
+        return PAPER_FAMILY[name]
+    if path.is_file() and path.suffix == ".npz" and not path.name.endswith(".clip.npz"):
+        with np.load(path, allow_pickle=False) as npz:
+            note = str(npz["stand_in_note"]) if "stand_in_note" in npz.files else ""
+        if "Family: " in note:
+            return note.split("Family: ", 1)[1].split(".", 1)[0]
+    return name
+
+
+def family_folds(motions: str, clips_dir: str | os.PathLike) -> list[list[str]]:
+    """One leave-out fold per motion family of a motion set, in order of first appearance."""
+    folds: dict[str, list[str]] = {}
+    for name, path in motion_paths(motions, clips_dir).items():
+        folds.setdefault(motion_family(name, path), []).append(name)
+    return list(folds.values())
 
 
 def leave_out(base: Config, folds: list[list[str]], run_dir: str | os.PathLike,
@@ -3292,9 +3316,10 @@ def main(argv: list[str] | None = None) -> int:
 
     p = sub.add_parser("leaveout", help="k-fold over motion families: train on all but one "
                        "family, play the held-out one (and --also) with the policy and replay")
-    p.add_argument("--folds", default=PAPER_FAMILIES, help="the held-out families: motion "
-                   "names separated by ',' within a family and ';' between families (default: "
-                   "the paper's seven as swings; instruments; waves)")
+    p.add_argument("--folds", default="families", help="the held-out families: 'families' "
+                   "(one fold per family of the motions: the paper's seven as swings, "
+                   "instruments, waves; library clips by their family), or motion names "
+                   "separated by ',' within a fold and ';' between folds")
     p.add_argument("--also", default="", help="a motion set never trained on, evaluated with "
                    "every fold (e.g. the folder of the real clips)")
     p.add_argument("--episodes", type=int, default=10, help="evaluation episodes per motion")
@@ -3380,6 +3405,9 @@ def main(argv: list[str] | None = None) -> int:
         if not folds or args.episodes < 1:
             parser.error("--folds needs at least one family and --episodes must be >= 1")
         try:
+            if args.folds.strip() == "families":
+                folds = family_folds(cfg.motions, cfg.clips)
+                print("folds by family: " + "; ".join(",".join(f) for f in folds))
             leave_out(cfg, folds, args.run_dir, args.also, args.episodes)
         except (MotionFileError, CheckpointError) as error:
             print(f"error: {error}", file=sys.stderr)

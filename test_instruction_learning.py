@@ -1769,6 +1769,25 @@ def test_evaluation_turns_the_training_perturbations_off(tiny_run, tmp_path):
     assert cfg.k_b == state["config"]["k_b"]                     # the method's own settings stay
 
 
+def test_leaveout_folds_by_family_hold_out_whole_kinds_of_motion(tmp_path):
+    assert il.family_folds("all", il.CLIPS_DIR) == [
+        ["golf", "tennis"], ["guitar", "violin"], ["wave_both", "wave_left", "wave_right"]]
+    folds = il.family_folds(f"all,{LIBRARY}", il.CLIPS_DIR)
+    assert sorted(len(f) for f in folds) == sorted(
+        [2, 2, 3] + [len(v) for v in _families_of_library().values()])
+    assert ["knee_raises", "stand_left_leg", "stand_right_leg"] in folds
+    own = tmp_path / "dance.clip.npz"                 # a clip without a family: its own
+    il.save_clip(il.standing_clip(duration=1.0), own)
+    assert il.family_folds(f"golf,{own}", il.CLIPS_DIR) == [["golf"], ["dance"]]
+
+
+def _families_of_library():
+    out = {}
+    for path in sorted(LIBRARY.glob("*.npz")):
+        out.setdefault(il.motion_family(path.stem, path), []).append(path.stem)
+    return out
+
+
 def test_leaveout_trains_per_fold_and_evaluates_the_held_out_motions(tmp_path):
     extra = tmp_path / "extra"
     il.save_clip(_prepared_stand(seconds=1.0), extra / "stand.clip.npz")
