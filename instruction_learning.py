@@ -134,6 +134,10 @@ class Config:
     anchor_feet: bool = field(default=True, metadata={"help": "prepare_clip: keep the standing "
                               "feet from turning and sliding on the floor (the turn goes into "
                               "the waist), as H1's loaded feet cannot swivel"})
+    hold_feet: bool = field(default=False, metadata={"help": "prepare_clip: also hold each "
+                            "standing foot where it was put down, one by one (the leg reaches "
+                            "for it, the hip yaw turns it back), where anchor_feet takes out "
+                            "only their common turn and slide"})
     slot_seconds: float = field(default=300.0, metadata={"help": "phase 1: simulated seconds "
                                 "per curriculum slot (per copy)"})
     fast_slot_seconds: float = field(default=30.0, metadata={"help": "phase 2: simulated seconds "
@@ -684,7 +688,8 @@ def shift_yaw_to_torso(joints: np.ndarray, pelvis_rot: np.ndarray,
 
 def balance_over_feet(joints: np.ndarray, pelvis_pos: np.ndarray, pelvis_quat: np.ndarray,
                       planted: np.ndarray, model: mujoco.MjModel | None = None,
-                      iterations: int = 3, max_shift: float = 0.15, smooth: int = 0):
+                      iterations: int = 3, max_shift: float = 0.15, smooth: int = 0,
+                      hold_feet: bool = False):
     """Make each frame statically balanced fore and aft, with the planted feet flat on the
     floor. A person's mass is spread differently from H1's (H1 carries 18 kg of torso over a
     short foot), so a human pose copied joint by joint can put H1's centre of mass behind its
@@ -703,7 +708,11 @@ def balance_over_feet(joints: np.ndarray, pelvis_pos: np.ndarray, pelvis_quat: n
     the shifts are averaged over that many frames (the weight moves over the stance foot
     before the other lifts, as a person's does), then every frame is solved again for its
     averaged shift with the pelvis height free as well, so the planted legs bend instead of
-    over-reaching. Returns joints, pelvis positions and the shift per frame (m)."""
+    over-reaching. hold_feet (with smooth): each planted foot is also held where it was put
+    down, its ankle at the place and its heading at the turn it had in the first frame of
+    its time on the floor (the legs reach for it, the hip yaw turns it back), so a foot the
+    data lets slide or swivel under load stays put. Returns joints, pelvis positions and the
+    shift per frame (m)."""
     model = model or load_model()
     data = mujoco.MjData(model)
     original_joints, original_pos = joints, pelvis_pos
@@ -761,6 +770,19 @@ def balance_over_feet(joints: np.ndarray, pelvis_pos: np.ndarray, pelvis_quat: n
             pelvis_pos[t, 2] += step[0]
             joints[t, dofs] = np.clip(joints[t, dofs] + step[1:], lo[dofs], hi[dofs])
 
+    hip_yaw = [col[f"{side}_hip_yaw"] for side in ("left", "right")]
+    # hold_feet: where each foot was put down (its ankle x, y and heading at the first frame
+    # of each stretch on the floor), frame by frame
+    put_down = np.zeros((len(joints), 2), dtype=np.int64)
+    for t in range(len(joints)):
+        put_down[t] = np.where(planted[t] & ((t == 0) | ~planted[max(t - 1, 0)]), t,
+                               put_down[max(t - 1, 0)])
+    ankle_xy, heading_of_foot = np.zeros((len(joints), 2, 2)), np.zeros((len(joints), 2))
+    for t in range(len(joints)):
+        pose(t)
+        for i, leg in enumerate(legs):
+            ankle_xy[t, i] = data.site_xpos[leg[0], :2]
+            heading_of_foot[t, i] = np.arctan2(data.xmat[leg[2], 3], data.xmat[leg[2], 0])
     data.qpos[:] = model.qpos0                       # all joints 0: the feet flat
     mujoco.mj_kinematics(model, data)
     ankle_over_sole = data.site_xpos[[leg[0] for leg in legs], 2] - \
@@ -776,6 +798,8 @@ def balance_over_feet(joints: np.ndarray, pelvis_pos: np.ndarray, pelvis_quat: n
             for i, leg in enumerate(legs):
                 if planted[t, i]:
                     targets[i][2] = floor + ankle_over_sole[i]
+                    if hold_feet:         # ... and where it was put down
+                        targets[i][:2] = ankle_xy[put_down[t, i], i]
         # a planted foot ends level (the z of its x axis 0), a lifted one keeps its pitch
         flat = [0.0 if planted[t, i] else data.xmat[leg[2]][6] for i, leg in enumerate(legs)]
         R = quat_to_matrix(pelvis_quat[t:t + 1])[0]
@@ -793,6 +817,15 @@ def balance_over_feet(joints: np.ndarray, pelvis_pos: np.ndarray, pelvis_quat: n
             if fixed_shift is None:
                 reach_each_leg(t, targets)
             else:
+                if hold_feet:             # turn each planted foot back to where it pointed
+                    pose(t)
+                    for i, leg in enumerate(legs):
+                        if planted[t, i]:
+                            now = np.arctan2(data.xmat[leg[2], 3], data.xmat[leg[2], 0])
+                            turn = np.angle(np.exp(1j * (heading_of_foot[put_down[t, i], i]
+                                                         - now)))
+                            j = hip_yaw[i]
+                            joints[t, j] = np.clip(joints[t, j] + turn, lo[j], hi[j])
                 reach_with_height(t, targets)
             pose(t)                       # level the planted feet again with the ankles
             for i, (_, _, foot_body, _, ankle_joint) in enumerate(legs):
@@ -918,7 +951,7 @@ def anchor_planted_feet(clip: Clip, planted: np.ndarray, model: mujoco.MjModel):
 
 def prepare_clip(clip: Clip, model: mujoco.MjModel | None = None,
                  planted_tol: float = 0.05, anchor_feet: bool = True,
-                 smooth_s: float = 0.3) -> tuple[Clip, float]:
+                 smooth_s: float = 0.3, hold_feet: bool = False) -> tuple[Clip, float]:
     """An imported H1 clip (an H2O folder, a .clip.npz) made playable by H1's own body, with
     the same two corrections this project's retargeting applies to human motion: per frame,
     the feet that stand (lowest sole point within planted_tol of the other foot's) are put
@@ -929,7 +962,8 @@ def prepare_clip(clip: Clip, model: mujoco.MjModel | None = None,
     mass wander towards a foot's edge; replayed, the robot drops, rocks on a heel or a toe
     and falls (violin), and the policy has to learn to undo the data before it can learn the
     motion. anchor_feet: first keep the standing feet from turning and sliding on the floor
-    (anchor_planted_feet). smooth_s: the balance shift is averaged over this many seconds
+    (anchor_planted_feet); hold_feet: then hold each standing foot where it was put down
+    (balance_over_feet's hold_feet). smooth_s: the balance shift is averaged over this many seconds
     (balance_over_feet's smooth; 0: frame by frame, which flips a leg in the real tennis
     clip). Returns the clip and the largest fore-aft pelvis shift (m)."""
     model = model or load_model()
@@ -939,7 +973,8 @@ def prepare_clip(clip: Clip, model: mujoco.MjModel | None = None,
         clip, _, _ = anchor_planted_feet(clip, planted, model)
     fps = 1.0 / np.diff(clip.time).mean() if len(clip.time) > 1 else 30.0
     joints, pos, shift = balance_over_feet(clip.joints, clip.pelvis_pos, clip.pelvis_quat,
-                                           planted, model, smooth=int(round(smooth_s * fps)))
+                                           planted, model, smooth=int(round(smooth_s * fps)),
+                                           hold_feet=hold_feet)
     _, lowest = h1_kinematics(joints, pos, clip.pelvis_quat, model)
     pos[:, 2] -= lowest.min(axis=1)
     return Clip(clip.name, clip.time, joints, pos, clip.pelvis_quat), float(np.abs(shift).max())
@@ -1143,7 +1178,8 @@ def load_clip_file(path: str | os.PathLike) -> Clip:
 
 def load_motion(path: str | os.PathLike, model: mujoco.MjModel | None = None,
                 dt: float | None = None, prepare: bool = False, planted_tol: float = 0.05,
-                anchor_feet: bool = True) -> tuple[Clip, RetargetReport | None]:
+                anchor_feet: bool = True, hold_feet: bool = False
+                ) -> tuple[Clip, RetargetReport | None]:
     """Any motion the project reads, as an H1 clip: an AMASS file (retargeted), an H2O clip
     folder, or a .clip.npz. prepare: pass an imported H1 clip (H2O, .clip.npz) through
     prepare_clip (AMASS files get the same corrections from retarget). Returns the clip and,
@@ -1152,7 +1188,7 @@ def load_motion(path: str | os.PathLike, model: mujoco.MjModel | None = None,
     if path.is_dir() or path.name.endswith(".clip.npz"):
         clip = load_h2o_folder(path) if path.is_dir() else load_clip_file(path)
         if prepare:
-            clip, _ = prepare_clip(clip, model, planted_tol, anchor_feet)
+            clip, _ = prepare_clip(clip, model, planted_tol, anchor_feet, hold_feet=hold_feet)
         report = None
     elif path.suffix == ".npz":
         clip, report = retarget(load_amass(path), model, dt=None)
@@ -1255,7 +1291,8 @@ def load_motions(cfg: Config, spec: str | None = None, model: mujoco.MjModel | N
     clips = {}
     for name, path in motion_paths(spec or cfg.motions, cfg.clips).items():
         clip, _ = load_motion(path, model, prepare=cfg.prepare_clips,
-                              planted_tol=cfg.planted_tol, anchor_feet=cfg.anchor_feet)
+                              planted_tol=cfg.planted_tol, anchor_feet=cfg.anchor_feet,
+                              hold_feet=cfg.hold_feet)
         clip.name = name
         clips[name] = clip
     return clips
@@ -2763,7 +2800,7 @@ def leave_out(base: Config, folds: list[list[str]], run_dir: str | os.PathLike,
                           log=lambda m: None)
         replay = evaluate(None, tests, base.clips, episodes,
                           {"k_b": 0.0, **{k: getattr(base, k) for k in (
-                              "prepare_clips", "planted_tol", "anchor_feet")}},
+                              "prepare_clips", "planted_tol", "anchor_feet", "hold_feet")}},
                           log=lambda m: None)
         rows = {name: {who: {key: r["motions"][name][key] for key in (
             "completed", "episodes", "pos_err_mean", "rot_err_mean_deg")}

@@ -1625,6 +1625,32 @@ def test_balance_moves_the_weight_smoothly_when_a_foot_lifts():
     assert steps[0] > 0.05 and steps[9] < 0.3 * steps[0]
 
 
+def test_hold_feet_keeps_each_standing_foot_where_it_was_put_down():
+    """The left leg swings its foot 6 cm sideways and turns it 15 degrees while both feet
+    stand (as the H2O data lets H1's feet slide and swivel); held, it stays put."""
+    model = il.load_model()
+    stand = il.standing_clip()
+    T = 45
+    col = {n: i for i, n in enumerate(il.JOINT_NAMES)}
+    joints = np.tile(stand.joints[0], (T, 1))
+    wobble = np.sin(np.linspace(0, np.pi, T))
+    joints[:, col["left_hip_roll"]] += 0.08 * wobble
+    joints[:, col["left_hip_yaw"]] += np.radians(15) * wobble
+    clip = il.Clip("slide", np.arange(T) / 30.0, joints, np.tile(stand.pelvis_pos[0], (T, 1)),
+                   np.tile(stand.pelvis_quat[0], (T, 1)))
+    planted = np.ones((T, 2), bool)
+    moved = {}
+    for hold in (False, True):
+        j, pos, _ = il.balance_over_feet(clip.joints, clip.pelvis_pos, clip.pelvis_quat,
+                                         planted, model, smooth=9, hold_feet=hold)
+        yaw, xy = il.feet_yaw_and_position(il.Clip("x", clip.time, j, pos, clip.pelvis_quat),
+                                           model)
+        moved[hold] = (np.linalg.norm(xy[:, 0] - xy[0, 0], axis=-1).max(),
+                       np.degrees(np.ptp(yaw[:, 0])))
+    assert moved[False][0] > 0.05 and moved[False][1] > 12          # it slides and swivels
+    assert moved[True][0] < 0.2 * moved[False][0] and moved[True][1] < 0.2 * moved[False][1]
+
+
 @pytest.mark.skipif(not REAL_CLIPS.is_dir(), reason="../shared/real_clips is not here")
 def test_prepared_real_clips_stand_on_the_floor():
     model = il.load_model()
