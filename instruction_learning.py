@@ -2151,8 +2151,9 @@ def train(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
                 eta = (cfg.steps - step) / max(rate, 1e-9)
                 log(f"step {step:>11,}/{cfg.steps:,}  {rate:6.0f} steps/s  ETA {eta / 60:6.1f} min  "
                     f"reward {line['episode_reward'] or 0:7.2f}  length "
-                    f"{line['episode_length'] or 0:6.1f}  motion {motion} (slot {slot + 1}/"
-                    f"{len(cur.slots)}, phase {phase})")
+                    f"{line['episode_length'] or 0:6.1f}  " +
+                    (f"motions mixed ({len(motions)})" if cfg.mix_motions else
+                     f"motion {motion} (slot {slot + 1}/{len(cur.slots)}, phase {phase})"))
             if step - last_checkpoint >= cfg.checkpoint_every:
                 checkpoint()
                 last_checkpoint = step
