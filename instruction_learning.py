@@ -686,6 +686,13 @@ def shift_yaw_to_torso(joints: np.ndarray, pelvis_rot: np.ndarray,
     return joints, pelvis_rot @ rot("z", -e)
 
 
+def moving_average(x: np.ndarray, n: int) -> np.ndarray:
+    """The centred mean over n frames along axis 0, the first and last frames held."""
+    pad = np.pad(x, [(n // 2, n - 1 - n // 2)] + [(0, 0)] * (x.ndim - 1), mode="edge")
+    kernel = np.ones(n) / n
+    return np.apply_along_axis(lambda column: np.convolve(column, kernel, mode="valid"), 0, pad)
+
+
 def balance_over_feet(joints: np.ndarray, pelvis_pos: np.ndarray, pelvis_quat: np.ndarray,
                       planted: np.ndarray, model: mujoco.MjModel | None = None,
                       iterations: int = 3, max_shift: float = 0.15, smooth: int = 0,
@@ -771,22 +778,25 @@ def balance_over_feet(joints: np.ndarray, pelvis_pos: np.ndarray, pelvis_quat: n
             joints[t, dofs] = np.clip(joints[t, dofs] + step[1:], lo[dofs], hi[dofs])
 
     hip_yaw = [col[f"{side}_hip_yaw"] for side in ("left", "right")]
-    # hold_feet: where each foot was put down (its ankle x, y and heading at the first frame
-    # of each stretch on the floor), frame by frame
-    put_down = np.zeros((len(joints), 2), dtype=np.int64)
-    for t in range(len(joints)):
-        put_down[t] = np.where(planted[t] & ((t == 0) | ~planted[max(t - 1, 0)]), t,
-                               put_down[max(t - 1, 0)])
-    ankle_xy, heading_of_foot = np.zeros((len(joints), 2, 2)), np.zeros((len(joints), 2))
-    for t in range(len(joints)):
-        pose(t)
-        for i, leg in enumerate(legs):
-            ankle_xy[t, i] = data.site_xpos[leg[0], :2]
-            heading_of_foot[t, i] = np.arctan2(data.xmat[leg[2], 3], data.xmat[leg[2], 0])
+    if hold_feet:   # where each foot was put down: its ankle x, y and heading at the first
+        put_down = np.zeros((len(joints), 2), dtype=np.int64)   # frame of each stretch on
+        for t in range(len(joints)):                             # the floor, frame by frame
+            put_down[t] = np.where(planted[t] & ((t == 0) | ~planted[max(t - 1, 0)]), t,
+                                   put_down[max(t - 1, 0)])
+        ankle_xy, heading_of_foot = np.zeros((len(joints), 2, 2)), np.zeros((len(joints), 2))
+        for t in range(len(joints)):
+            pose(t)
+            for i, leg in enumerate(legs):
+                ankle_xy[t, i] = data.site_xpos[leg[0], :2]
+                heading_of_foot[t, i] = np.arctan2(data.xmat[leg[2], 3], data.xmat[leg[2], 0])
     data.qpos[:] = model.qpos0                       # all joints 0: the feet flat
     mujoco.mj_kinematics(model, data)
     ankle_over_sole = data.site_xpos[[leg[0] for leg in legs], 2] - \
         sole_heights(model, data, geoms)         # (2,) ankle height over a flat sole
+
+    def heading_of(t):                  # the pelvis's heading, horizontal unit vector
+        R = quat_to_matrix(pelvis_quat[t:t + 1])[0]
+        return np.array([R[0, 0], R[1, 0], 0.0]) / max(np.hypot(R[0, 0], R[1, 0]), 1e-9)
 
     def solve(t, fixed_shift=None):
         pose(t)
@@ -802,8 +812,7 @@ def balance_over_feet(joints: np.ndarray, pelvis_pos: np.ndarray, pelvis_quat: n
                         targets[i][:2] = ankle_xy[put_down[t, i], i]
         # a planted foot ends level (the z of its x axis 0), a lifted one keeps its pitch
         flat = [0.0 if planted[t, i] else data.xmat[leg[2]][6] for i, leg in enumerate(legs)]
-        R = quat_to_matrix(pelvis_quat[t:t + 1])[0]
-        heading = np.array([R[0, 0], R[1, 0], 0.0]) / max(np.hypot(R[0, 0], R[1, 0]), 1e-9)
+        heading = heading_of(t)
         for _ in range(iterations if fixed_shift is None else 1):
             if fixed_shift is None:
                 centre = np.mean([data.site_xpos[legs[i][1]] for i in range(2)
@@ -838,23 +847,20 @@ def balance_over_feet(joints: np.ndarray, pelvis_pos: np.ndarray, pelvis_quat: n
         if planted[t].any():
             solve(t)
     if smooth > 1:
-        pad = np.pad(shift, (smooth // 2, smooth - 1 - smooth // 2), mode="edge")
-        averaged = np.convolve(pad, np.ones(smooth) / smooth, mode="valid")
+        averaged = moving_average(shift, smooth)
         joints, pelvis_pos, shift = original_joints.copy(), original_pos.copy(), np.zeros_like(shift)
         for t in range(len(joints)):
             if planted[t].any():
                 solve(t, fixed_shift=averaged[t])
             else:                          # no foot down: the pelvis moves, the legs keep
-                R = quat_to_matrix(pelvis_quat[t:t + 1])[0]
-                heading = np.array([R[0, 0], R[1, 0], 0.0]) / max(np.hypot(R[0, 0], R[1, 0]),
-                                                                  1e-9)
-                pelvis_pos[t] += averaged[t] * heading
+                pelvis_pos[t] += averaged[t] * heading_of(t)
                 shift[t] = averaged[t]
         # the legs' corrections averaged the same way: a leg at its knee limit can take one
         # solution in a frame and another in the next (a knee snapping by 0.7 rad)
-        average = lambda x: np.stack([np.convolve(np.pad(x[:, k], (smooth // 2, smooth - 1 - smooth // 2), mode="edge"), np.ones(smooth) / smooth, mode="valid") for k in range(x.shape[1])], axis=1)
-        joints = np.clip(original_joints + average(joints - original_joints), lo, hi)
-        pelvis_pos[:, 2] = original_pos[:, 2] + average(pelvis_pos[:, 2:] - original_pos[:, 2:])[:, 0]
+        joints = np.clip(original_joints + moving_average(joints - original_joints, smooth),
+                         lo, hi)
+        pelvis_pos[:, 2] = original_pos[:, 2] + moving_average(
+            pelvis_pos[:, 2] - original_pos[:, 2], smooth)
     return joints, pelvis_pos, shift
 
 
