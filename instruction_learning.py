@@ -1946,11 +1946,16 @@ def config_from_checkpoint(state: dict, **overrides) -> Config:
     return Config(**values)
 
 
+# What may change when a run is resumed: how it uses the machine, not what it learns.
+RESUME_OVERRIDES = ("threads", "torch_threads", "checkpoint_every")
+
+
 def train(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
-          log=print, on_update=None) -> dict:
+          log=print, on_update=None, resume_overrides: dict | None = None) -> dict:
     """PPO with the curriculum. Writes run_dir/config.json, metrics.jsonl (one line per
     update) and checkpoint.pt (periodically, at the end, and on Ctrl-C / SIGTERM).
-    resume=True continues from run_dir/checkpoint.pt (its config wins). on_update(step,
+    resume=True continues from run_dir/checkpoint.pt (its config wins, except the
+    RESUME_OVERRIDES given in resume_overrides). on_update(step,
     agent, norm), if given, is called before the first update and after each one (the
     ablation evaluates there). Returns the last metrics line."""
     import signal
@@ -1959,7 +1964,7 @@ def train(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
     state = None
     if resume:
         state = load_checkpoint(run_dir / "checkpoint.pt", for_training=True)
-        cfg = config_from_checkpoint(state)
+        cfg = config_from_checkpoint(state, **(resume_overrides or {}))
     torch_threads = cfg.torch_threads or os.cpu_count()
     bf16 = use_bf16(cfg)
     act_dtype = torch.bfloat16 if bf16 else torch.float32
@@ -2776,6 +2781,16 @@ def family_folds(motions: str, clips_dir: str | os.PathLike) -> list[list[str]]:
     return list(folds.values())
 
 
+def expand_folds(folds: list[list[str]], motions: str,
+                 clips_dir: str | os.PathLike) -> list[list[str]]:
+    """Folds given by motion names or family names (a family stands for all its motions in
+    the set): "reach,twist;bend,squat" -> two folds of the library's motions."""
+    families: dict[str, list[str]] = {}
+    for name, path in motion_paths(motions, clips_dir).items():
+        families.setdefault(motion_family(name, path), []).append(name)
+    return [[m for entry in fold for m in families.get(entry, [entry])] for fold in folds]
+
+
 def leave_out(base: Config, folds: list[list[str]], run_dir: str | os.PathLike,
               also: str = "", episodes: int = 10, log=print) -> dict | None:
     """Train one run per fold on base.motions minus that fold (run_dir/fold<k>/, resumable:
@@ -3254,7 +3269,12 @@ def _learning_command(args: argparse.Namespace, argv: list[str],
         play(args.play, args.motion, args.clips, args.video, overrides)
         return 0
     if args.resume:
-        train(Config(), args.resume, resume=True)
+        other = sorted(set(overrides) - set(RESUME_OVERRIDES))
+        if other:
+            flags = lambda names: ", ".join("--" + k.replace("_", "-") for k in names)  # noqa
+            parser.error(f"--resume continues the run with its own config; only "
+                         f"{flags(RESUME_OVERRIDES)} may be given with it, not {flags(other)}")
+        train(Config(), args.resume, resume=True, resume_overrides=overrides)
         return 0
     try:
         cfg = config_from_args(args)
@@ -3362,8 +3382,9 @@ def main(argv: list[str] | None = None) -> int:
                        "family, play the held-out one (and --also) with the policy and replay")
     p.add_argument("--folds", default="families", help="the held-out families: 'families' "
                    "(one fold per family of the motions: the paper's seven as swings, "
-                   "instruments, waves; library clips by their family), or motion names "
-                   "separated by ',' within a fold and ';' between folds")
+                   "instruments, waves; library clips by their family), or motion or family "
+                   "names separated by ',' within a fold and ';' between folds "
+                   "(e.g. 'reach,twist;bend,squat')")
     p.add_argument("--also", default="", help="a motion set never trained on, evaluated with "
                    "every fold (e.g. the folder of the real clips)")
     p.add_argument("--episodes", type=int, default=10, help="evaluation episodes per motion")
@@ -3452,6 +3473,8 @@ def main(argv: list[str] | None = None) -> int:
             if args.folds.strip() == "families":
                 folds = family_folds(cfg.motions, cfg.clips)
                 print("folds by family: " + "; ".join(",".join(f) for f in folds))
+            else:
+                folds = expand_folds(folds, cfg.motions, cfg.clips)
             leave_out(cfg, folds, args.run_dir, args.also, args.episodes)
         except (MotionFileError, CheckpointError) as error:
             print(f"error: {error}", file=sys.stderr)

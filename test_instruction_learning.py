@@ -1369,10 +1369,15 @@ def test_interrupt_saves_a_checkpoint_and_resume_continues(tmp_path):
     # an update logged after the last checkpoint (a run killed between the two) is redone
     with open(run / "metrics.jsonl", "a") as f:
         f.write(json.dumps({**metrics[-1], "step": stopped_at + 1}) + "\n")
-    proc = train_cli("--resume", str(run))
+    # only how it uses the machine may change on resume, not what it learns
+    refused = run_cli("--resume", str(run), "--k-b", "10")
+    assert refused.returncode == 2 and "--resume continues the run with its own config" in \
+        refused.stderr and "--k-b" in refused.stderr
+    proc = train_cli("--resume", str(run), "--threads", "1", "--torch-threads", "1")
     out, _ = proc.communicate(timeout=300)
     assert proc.returncode == 0, out
     assert f"resuming {run} at step {stopped_at:,}" in out
+    assert il.load_checkpoint(run)["config"]["torch_threads"] == 1
     metrics = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     assert metrics[-1]["step"] > stopped_at
     steps = [m["step"] for m in metrics]
@@ -1805,6 +1810,10 @@ def test_leaveout_folds_by_family_hold_out_whole_kinds_of_motion(tmp_path):
     own = tmp_path / "dance.clip.npz"                 # a clip without a family: its own
     il.save_clip(il.standing_clip(duration=1.0), own)
     assert il.family_folds(f"golf,{own}", il.CLIPS_DIR) == [["golf"], ["dance"]]
+    # folds named by family (and motion) names, as --folds takes them
+    assert il.expand_folds([["one_leg", "golf"], ["wave"]], f"all,{LIBRARY}", il.CLIPS_DIR) == [
+        ["knee_raises", "stand_left_leg", "stand_right_leg", "golf"],
+        ["wave_both", "wave_left", "wave_right"]]
 
 
 def _families_of_library():
