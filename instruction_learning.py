@@ -3188,17 +3188,25 @@ def _motion_command(args: argparse.Namespace, parser: argparse.ArgumentParser) -
                     float(f(lowest.min(axis=1))) for f in (np.min, np.max))
                 _, row["feet_turn_deg"], row["feet_slide_m"] = anchor_planted_feet(
                     clip, standing_feet(lowest, args.planted_tol), model)
-                row["balance_shift_max"] = prepare_clip(clip, model, args.planted_tol)[1]
+                prepared, row["balance_shift_max"] = prepare_clip(clip, model, args.planted_tol)
+                for key, c in (("", prepared), ("_data", clip)):   # the largest step per frame
+                    row["pelvis_step_max" + key] = float(np.linalg.norm(
+                        np.diff(c.pelvis_pos, axis=0), axis=1).max())
+                    row["joint_step_max" + key] = float(np.abs(np.diff(c.joints, axis=0)).max())
                 extra = f"{'(H1 clip)':>16s} {'':8s} {row['feet_slide_m']:14.3f} " \
                     f"{row['balance_shift_max']:17.3f}  lower sole " \
                     f"{100 * row['lower_sole_min']:+.1f} to {100 * row['lower_sole_max']:+.1f} " \
-                    f"cm, standing feet turn {row['feet_turn_deg']:.0f} deg"
+                    f"cm, standing feet turn {row['feet_turn_deg']:.0f} deg; largest step per " \
+                    f"frame prepared (data): pelvis {100 * row['pelvis_step_max']:.1f} " \
+                    f"({100 * row['pelvis_step_max_data']:.1f}) cm, joint " \
+                    f"{row['joint_step_max']:.2f} ({row['joint_step_max_data']:.2f}) rad"
             report[name] = row
             print(f"{name:11s} {path.name:34s} {len(clip.time):6d} {clip.duration:5.1f} {extra}")
         print("keypoint err: mean distance between H1's and the (scaled) human's knees, ankles, "
               "elbows and hands, relative to the middle of the hips; H1 clips: how far and "
               "how much the standing feet slide and turn on the floor, the pelvis shift of "
-              "prepare_clip and the height of the lower sole above the floor")
+              "prepare_clip, the height of the lower sole above the floor, and the largest "
+              "pelvis and joint step from one frame to the next, prepared and in the data")
         if args.json:
             write_json_atomic(args.json, report)
         return 0

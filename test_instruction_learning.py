@@ -1170,6 +1170,19 @@ def test_clips_command_reports_every_motion(tmp_path):
     report = json.loads((tmp_path / "clips.json").read_text())
     assert list(report) == list(il.MOTIONS)
     assert all(0 < r["mean_keypoint_error"] < 0.2 for r in report.values())
+    # an H1 clip: where its soles are and its largest steps per frame, data and prepared
+    clip = il.load_motion(il.find_motion("wave_left"), dt=None)[0]
+    clip = il.Clip("w", clip.time[:60], clip.joints[:60], clip.pelvis_pos[:60],
+                   clip.pelvis_quat[:60])
+    clip.pelvis_pos[30:, 0] += 0.05                      # a 5 cm jump of the pelvis at frame 30
+    il.save_clip(clip, tmp_path / "w.clip.npz")
+    result = run_cli("clips", "--motions", str(tmp_path / "w.clip.npz"),
+                     "--json", str(tmp_path / "h1.json"))
+    assert result.returncode == 0, result.stderr
+    row = json.loads((tmp_path / "h1.json").read_text())["w"]
+    assert row["pelvis_step_max_data"] == pytest.approx(0.05, abs=0.005)
+    assert row["joint_step_max_data"] == pytest.approx(np.abs(np.diff(clip.joints, axis=0)).max())
+    assert 0 < row["pelvis_step_max"] and "largest step per frame" in result.stdout
 
 
 def test_show_command_writes_a_gif_and_a_plot(tmp_path):
