@@ -920,6 +920,33 @@ def standing_feet(lowest: np.ndarray, planted_tol: float) -> np.ndarray:
     return lowest < lowest.min(axis=1, keepdims=True) + planted_tol
 
 
+def one_foot_support(clip: Clip, model: mujoco.MjModel,
+                     planted_tol: float = 0.05) -> tuple[float, float]:
+    """Where a clip stands on one foot (standing_feet), how far beside that foot's centre
+    line its centre of mass is, sideways. H1 has no ankle roll, and its foot touches the
+    floor on the centre line at the heel and on a toe bar 8.8 cm wide (h1/h1.xml), so
+    sideways it can carry the weight only within about 2 cm of that line: a clip that asks
+    for more falls sideways whatever the joints do, unless the policy moves the weight.
+    Returns the share of frames on one foot and the largest sideways offset (m)."""
+    _, lowest = h1_kinematics(clip.joints, clip.pelvis_pos, clip.pelvis_quat, model)
+    planted = standing_feet(lowest, planted_tol)
+    one = np.flatnonzero(planted.sum(axis=1) == 1)
+    data = mujoco.MjData(model)
+    feet = [(model.body(f"{side}_ankle_link").id, model.site(f"{side}_foot").id)
+            for side in ("left", "right")]
+    beside = 0.0
+    for t in one:
+        data.qpos[:3], data.qpos[3:7], data.qpos[7:] = clip.pelvis_pos[t], clip.pelvis_quat[t], \
+            clip.joints[t]
+        mujoco.mj_kinematics(model, data)
+        mujoco.mj_comPos(model, data)
+        body, site = feet[int(np.argmax(planted[t]))]
+        sideways = data.xmat[body].reshape(3, 3)[:, 1]            # the foot's y axis
+        beside = max(beside, abs((data.subtree_com[1] - data.site_xpos[site])[:2]
+                                 @ sideways[:2]) / max(np.hypot(*sideways[:2]), 1e-9))
+    return len(one) / max(len(clip.time), 1), float(beside)
+
+
 def anchor_planted_feet(clip: Clip, planted: np.ndarray, model: mujoco.MjModel):
     """Keep the standing feet where they were put down. The H2O retargeter clips H1's hip yaw
     at +-25 degrees, so where the person turns the pelvis over planted feet (golf, tennis) it
@@ -3174,13 +3201,15 @@ def _motion_command(args: argparse.Namespace, parser: argparse.ArgumentParser) -
         paths = motion_paths(args.motions, args.clips)
         report = {}
         print(f"{'motion':11s} {'clip':34s} {'frames':>6s} {'s':>5s} {'keypoint err (m)':>16s} "
-              f"{'clamped':>8s} {'foot slide (m)':>14s} {'balance shift (m)':>17s}")
+              f"{'clamped':>8s} {'foot slide (m)':>14s} {'balance shift (m)':>17s} "
+              f"{'one foot':>8s} {'CoM beside it':>13s}")
         for name, path in paths.items():
             clip, rep = load_motion(path, model)
             row = {"path": str(path), "frames": len(clip.time), "seconds": clip.duration}
+            notes, played = "", clip                     # played: as the environment plays it
             if rep is not None:
                 row.update(dataclasses.asdict(rep))
-                extra = f"{rep.mean_keypoint_error:16.3f} {rep.clamped_fraction:8.1%} " \
+                columns = f"{rep.mean_keypoint_error:16.3f} {rep.clamped_fraction:8.1%} " \
                     f"{rep.foot_slide:14.3f} {rep.balance_shift_max:17.3f}"
             else:     # an imported H1 clip: where its soles are, what prepare_clip moves
                 _, lowest = h1_kinematics(clip.joints, clip.pelvis_pos, clip.pelvis_quat, model)
@@ -3188,25 +3217,33 @@ def _motion_command(args: argparse.Namespace, parser: argparse.ArgumentParser) -
                     float(f(lowest.min(axis=1))) for f in (np.min, np.max))
                 _, row["feet_turn_deg"], row["feet_slide_m"] = anchor_planted_feet(
                     clip, standing_feet(lowest, args.planted_tol), model)
-                prepared, row["balance_shift_max"] = prepare_clip(clip, model, args.planted_tol)
-                for key, c in (("", prepared), ("_data", clip)):   # the largest step per frame
+                played, row["balance_shift_max"] = prepare_clip(clip, model, args.planted_tol)
+                for key, c in (("", played), ("_data", clip)):     # the largest step per frame
                     row["pelvis_step_max" + key] = float(np.linalg.norm(
                         np.diff(c.pelvis_pos, axis=0), axis=1).max())
                     row["joint_step_max" + key] = float(np.abs(np.diff(c.joints, axis=0)).max())
-                extra = f"{'(H1 clip)':>16s} {'':8s} {row['feet_slide_m']:14.3f} " \
-                    f"{row['balance_shift_max']:17.3f}  lower sole " \
-                    f"{100 * row['lower_sole_min']:+.1f} to {100 * row['lower_sole_max']:+.1f} " \
-                    f"cm, standing feet turn {row['feet_turn_deg']:.0f} deg; largest step per " \
-                    f"frame prepared (data): pelvis {100 * row['pelvis_step_max']:.1f} " \
+                columns = f"{'(H1 clip)':>16s} {'':8s} {row['feet_slide_m']:14.3f} " \
+                    f"{row['balance_shift_max']:17.3f}"
+                notes = f"  lower sole {100 * row['lower_sole_min']:+.1f} to " \
+                    f"{100 * row['lower_sole_max']:+.1f} cm, standing feet turn " \
+                    f"{row['feet_turn_deg']:.0f} deg; largest step per frame prepared (data): " \
+                    f"pelvis {100 * row['pelvis_step_max']:.1f} " \
                     f"({100 * row['pelvis_step_max_data']:.1f}) cm, joint " \
                     f"{row['joint_step_max']:.2f} ({row['joint_step_max_data']:.2f}) rad"
+            row["one_foot_share"], row["one_foot_com_beside_max"] = one_foot_support(
+                played, model, args.planted_tol)
             report[name] = row
-            print(f"{name:11s} {path.name:34s} {len(clip.time):6d} {clip.duration:5.1f} {extra}")
+            print(f"{name:11s} {path.name:34s} {len(clip.time):6d} {clip.duration:5.1f} "
+                  f"{columns} {row['one_foot_share']:8.0%} "
+                  f"{100 * row['one_foot_com_beside_max']:10.1f} cm{notes}")
         print("keypoint err: mean distance between H1's and the (scaled) human's knees, ankles, "
               "elbows and hands, relative to the middle of the hips; H1 clips: how far and "
               "how much the standing feet slide and turn on the floor, the pelvis shift of "
               "prepare_clip, the height of the lower sole above the floor, and the largest "
-              "pelvis and joint step from one frame to the next, prepared and in the data")
+              "pelvis and joint step from one frame to the next, prepared and in the data; "
+              "one foot: the share of frames on one foot, and how far beside that foot's "
+              "centre line the centre of mass is there, sideways, at most (H1's foot carries "
+              "it within ~2 cm: one_foot_support)")
         if args.json:
             write_json_atomic(args.json, report)
         return 0

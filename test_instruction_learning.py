@@ -1643,6 +1643,27 @@ def test_balance_moves_the_weight_smoothly_when_a_foot_lifts():
     assert steps[0] > 0.05 and steps[9] < 0.3 * steps[0]
 
 
+def test_one_foot_support_measures_the_weight_beside_the_standing_foot():
+    """A third of the clip on the left foot with the pelvis left in the middle of the feet:
+    the centre of mass is half the stance width (20 cm) beside the standing foot,
+    which H1's foot (no ankle roll) cannot carry; standing on both feet, no frame counts."""
+    model = il.load_model()
+    stand = il.standing_clip(duration=3.0)
+    T = len(stand.time)
+    col = {n: i for i, n in enumerate(il.JOINT_NAMES)}
+    joints = stand.joints.copy()
+    up = (np.arange(T) >= T // 3) & (np.arange(T) < 2 * T // 3)
+    joints[up, col["right_knee"]] += 0.8
+    joints[up, col["right_hip_pitch"]] -= 0.4
+    lift = il.Clip("lift", stand.time, joints, stand.pelvis_pos, stand.pelvis_quat)
+    share, beside = il.one_foot_support(lift, model)
+    assert share == pytest.approx(up.mean(), abs=0.02)
+    _, feet_xy = il.feet_yaw_and_position(stand, model)
+    half_stance = np.linalg.norm(feet_xy[0, 0] - feet_xy[0, 1]) / 2
+    assert 0.6 * half_stance < beside < 1.2 * half_stance
+    assert il.one_foot_support(stand, model) == (0.0, 0.0)
+
+
 def test_hold_feet_keeps_each_standing_foot_where_it_was_put_down():
     """The left leg swings its foot 6 cm sideways and turns it 15 degrees while both feet
     stand (as the H2O data lets H1's feet slide and swivel); held, it stays put."""
