@@ -2869,6 +2869,21 @@ def leave_out(base: Config, folds: list[list[str]], run_dir: str | os.PathLike,
                 totals[who] += row[who]["completed"]
     report["completed_total"] = totals
     log(f"completed in all: policy {totals['policy']}, replay {totals['replay']}")
+    # By family: the held-out motions, and (apart) the `also` set, once per fold's policy.
+    where = {**paths, **(motion_paths(also, base.clips) if also else {})}
+    families: dict[str, dict] = {}
+    for fold in report["folds"]:
+        for name, row in fold["results"].items():
+            key = motion_family(name, where[name]) + ("" if name in fold["held_out"]
+                                                     else " (also)")
+            entry = families.setdefault(key, {"episodes": 0, "policy": 0, "replay": 0})
+            entry["episodes"] += row["policy"]["episodes"]
+            for who in ("policy", "replay"):
+                entry[who] += row[who]["completed"]
+    report["families"] = families
+    log(f"{'family':24s} {'episodes':>8s} {'policy done':>11s} {'replay done':>11s}")
+    for key, entry in families.items():
+        log(f"{key:24s} {entry['episodes']:8d} {entry['policy']:11d} {entry['replay']:11d}")
     write_json_atomic(run_dir / "leaveout.json", report)
     log(f"wrote {run_dir / 'leaveout.json'}")
     return report

@@ -1876,6 +1876,10 @@ def test_leaveout_trains_per_fold_and_evaluates_the_held_out_motions(tmp_path):
     totals = report["completed_total"]
     assert totals["replay"] == sum(r["replay"]["completed"] for f in report["folds"]
                                    for r in f["results"].values())
+    # by family: each held-out motion once, the `also` clip once per fold
+    assert report["families"]["instrument"]["episodes"] == 1
+    assert report["families"]["stand (also)"]["episodes"] == 2
+    assert report["families"]["instrument"]["replay"] == 1
     proc = train_cli(*args)                      # again: finished folds are not retrained
     out, _ = proc.communicate(timeout=600)
     assert proc.returncode == 0 and "resuming" not in out and "step " not in out, out
