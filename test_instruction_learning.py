@@ -892,6 +892,23 @@ def test_shipped_clips_regenerate_identically_from_their_keyframes():
                 np.testing.assert_array_equal(npz[key], value, err_msg=f"{name}: {key}")
 
 
+def test_raise_pelvis_writes_a_straighter_legged_variant(tmp_path):
+    """make_clips --raise-pelvis 0.05: the same motion with the pelvis 5 cm higher at every
+    key, so H1's knees bend less (the real H2O clips stand straight-legged); clips/ is left
+    alone and the variant goes where --out says."""
+    sys.path.insert(0, str(Path(il.__file__).parent / "clips"))
+    import make_clips
+    with pytest.raises(SystemExit):                       # a variant needs --out
+        make_clips.main(["--only", "punches", "--raise-pelvis", "0.05"])
+    assert make_clips.main(["--only", "punches", "--raise-pelvis", "0.05",
+                            "--out", str(tmp_path)]) == 0
+    knee = il.JOINT_NAMES.index("left_knee")
+    low, _ = il.load_motion(LIBRARY / "punches.npz")
+    high, _ = il.load_motion(tmp_path / "punches_up5cm.npz")
+    assert high.pelvis_pos[:, 2].mean() > low.pelvis_pos[:, 2].mean() + 0.02
+    assert np.degrees(low.joints[:, knee].mean()) > 25 > np.degrees(high.joints[:, knee].mean())
+
+
 def test_shipped_clips_are_marked_as_synthetic_and_have_the_right_durations(shipped):
     for name, (m, p, clip, report) in shipped.items():
         assert "SYNTHETIC STAND-IN" in m.source

@@ -280,6 +280,16 @@ def author(name: str, spec: dict) -> dict[str, np.ndarray]:
                  else STAND_IN_NOTE) + " " + spec.get("description", ""))}
 
 
+def raise_pelvis(spec: dict, metres: float) -> dict:
+    """The same motion with the pelvis `metres` higher throughout (at every key and in the
+    motion's default): straighter legs, as real people stand (the neutral 0.90 m bends
+    H1's knees about 35 degrees; the real H2O clips stand with the knees straight)."""
+    spec = {**spec, "pelvis_height": spec.get("pelvis_height", DEFAULTS["pelvis_height"]) + metres}
+    spec["key"] = [{**k, "pelvis_height": k["pelvis_height"] + metres} if "pelvis_height" in k
+                   else dict(k) for k in spec.get("key", [])]
+    return spec
+
+
 def load_specs(path: Path = KEYFRAMES) -> dict[str, dict]:
     with open(path, "rb") as f:
         return tomllib.load(f)
@@ -308,7 +318,13 @@ def main(argv=None) -> int:
     parser.add_argument("--check", action="store_true",
                         help="regenerate in memory and compare with the files in clips/")
     parser.add_argument("--only", help="comma-separated motion names (default: all)")
+    parser.add_argument("--raise-pelvis", type=float, default=0.0, metavar="M",
+                        help="write variants with the pelvis M metres higher throughout "
+                        "(straighter legs), named NAME_up<cm>cm, into --out")
+    parser.add_argument("--out", metavar="DIR", help="folder for the --raise-pelvis variants")
     args = parser.parse_args(argv)
+    if args.raise_pelvis and not args.out:
+        parser.error("--raise-pelvis writes variants: give --out DIR (clips/ keeps the originals)")
     specs = all_specs()
     names = args.only.split(",") if args.only else list(specs)
     unknown = [n for n in names if n not in specs]
@@ -317,8 +333,11 @@ def main(argv=None) -> int:
     bad = 0
     for name in names:
         spec, path = specs[name]
+        if args.raise_pelvis:
+            spec = raise_pelvis(spec, args.raise_pelvis)
+            path = Path(args.out) / f"{name}_up{100 * args.raise_pelvis:.0f}cm.npz"
         arrays = author(name, spec)
-        path.parent.mkdir(exist_ok=True)
+        path.parent.mkdir(parents=True, exist_ok=True)
         if args.check:
             if not path.exists():
                 print(f"{path.name}: missing")
