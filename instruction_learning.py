@@ -2800,21 +2800,24 @@ def motion_family(name: str, path: Path) -> str:
     return name
 
 
+def motion_families(motions: str, clips_dir: str | os.PathLike) -> dict[str, list[str]]:
+    """{family: its motions} of a motion set, in order of first appearance."""
+    families: dict[str, list[str]] = {}
+    for name, path in motion_paths(motions, clips_dir).items():
+        families.setdefault(motion_family(name, path), []).append(name)
+    return families
+
+
 def family_folds(motions: str, clips_dir: str | os.PathLike) -> list[list[str]]:
     """One leave-out fold per motion family of a motion set, in order of first appearance."""
-    folds: dict[str, list[str]] = {}
-    for name, path in motion_paths(motions, clips_dir).items():
-        folds.setdefault(motion_family(name, path), []).append(name)
-    return list(folds.values())
+    return list(motion_families(motions, clips_dir).values())
 
 
 def expand_folds(folds: list[list[str]], motions: str,
                  clips_dir: str | os.PathLike) -> list[list[str]]:
     """Folds given by motion names or family names (a family stands for all its motions in
     the set): "reach,twist;bend,squat" -> two folds of the library's motions."""
-    families: dict[str, list[str]] = {}
-    for name, path in motion_paths(motions, clips_dir).items():
-        families.setdefault(motion_family(name, path), []).append(name)
+    families = motion_families(motions, clips_dir)
     return [[m for entry in fold for m in families.get(entry, [entry])] for fold in folds]
 
 
