@@ -202,6 +202,11 @@ class Config:
     ff_shift: float = field(default=0.0, metadata={"help": "play each episode's feedforward "
                             "shifted in time by up to this many seconds either way (uniform); "
                             "the reference of Eqs. (5)-(6) is not shifted"})
+    ff_posture_deg: float = field(default=0.0, metadata={"help": "training: at each episode "
+                                  "start draw d uniform in [-x, x] degrees and stand the whole "
+                                  "feedforward straighter or more bent: d added to both knees, "
+                                  "-d/2 to both hip and ankle pitches (the feet stay flat, under "
+                                  "the hips); one policy then meets postures its clips lack"})
     push_impulse: float = field(default=0.0, metadata={"help": "push the pelvis horizontally, "
                                 "in a random direction, with this impulse (N s) spread over "
                                 "one control step"})
@@ -222,7 +227,8 @@ class Config:
         if self.physics_dt <= 0 or abs(substeps - round(substeps)) > 1e-6 or round(substeps) < 1:
             raise ValueError(f"control_dt ({self.control_dt}) must be a whole multiple of "
                              f"physics_dt ({self.physics_dt})")
-        for name in ("start_noise_deg", "ff_noise_deg", "ff_shift", "push_impulse"):
+        for name in ("start_noise_deg", "ff_noise_deg", "ff_shift", "ff_posture_deg",
+                     "push_impulse"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.push_interval <= 0:
@@ -1433,6 +1439,13 @@ def load_model(physics_dt: float | None = None) -> mujoco.MjModel:
     return model
 
 
+# ff_posture_deg: one degree of "stand more bent" -- knees +1, hip and ankle pitches -1/2 each.
+# H1's hip, knee and ankle pitch about parallel axes, so the foot's pitch (their sum plus the
+# pelvis's) is unchanged and, with thigh and shank of equal length, the ankle stays under the hip.
+POSTURE_DIRECTION = np.array([{"hip_pitch": -0.5, "knee": 1.0, "ankle": -0.5}.get(
+    name.removeprefix("left_").removeprefix("right_"), 0.0) for name in JOINT_NAMES])
+
+
 class InstructionEnv:
     """N copies of H1 playing clips, with the paper's observation, action, reward and
     termination. All copies are stepped together by mujoco.batch.Batch on a thread pool, so
@@ -1488,6 +1501,7 @@ class InstructionEnv:
         self.start_states = [self._start_states(ref) for ref in self.refs]
         # Robustness perturbations (Config, "robustness"; all off by default).
         self.ff_offset = np.zeros(self.n, dtype=np.int64)     # feedforward time shift, steps
+        self.ff_posture = np.zeros((self.n, NUM_JOINTS))      # feedforward posture offset, rad
         self.push_step = np.zeros(self.n, dtype=np.int64)     # episode step of the next push
         self.pelvis = self.model.body("pelvis").id
         if cfg.push_impulse:
@@ -1593,6 +1607,9 @@ class InstructionEnv:
         if cfg.ff_shift:
             most = int(round(cfg.ff_shift / cfg.control_dt))
             self.ff_offset[ids] = self.rng.integers(-most, most + 1, len(ids))
+        if cfg.ff_posture_deg:    # knees d, hips and ankles -d/2: pitches still sum to 0
+            d = np.radians(cfg.ff_posture_deg) * self.rng.uniform(-1, 1, len(ids))
+            self.ff_posture[ids] = d[:, None] * POSTURE_DIRECTION
         if cfg.push_impulse:
             every = max(1, int(round(cfg.push_interval / cfg.control_dt)))
             self.push_step[ids] = cfg.switch_window + self.rng.integers(1, every + 1, len(ids))
@@ -1607,6 +1624,8 @@ class InstructionEnv:
             u_ff = self.reference(np.clip(k_next + self.ff_offset, 0, last))[0]
         if cfg.ff_noise_deg:
             u_ff = u_ff + np.radians(cfg.ff_noise_deg) * self.rng.standard_normal(u_ff.shape)
+        if cfg.ff_posture_deg:
+            u_ff = u_ff + self.ff_posture
 
         self.u_fb = feedback_filter(self.u_fb, u_nn, cfg.k_k)             # Eq. (3)
         self.ctrl[:] = joint_targets(self.u_fb, u_ff if cfg.feedforward else 0.0, cfg.k_b)  # Eq. (4)
@@ -2217,7 +2236,7 @@ def _resolve(folder: str) -> Path:
 # What a run may have trained with to make the policy robust; evaluation turns them off
 # (a flag such as --push-impulse turns one on again).
 TRAINING_PERTURBATIONS = {"random_start": 0.0, "start_noise_deg": 0.0, "ff_noise_deg": 0.0,
-                          "ff_shift": 0.0, "push_impulse": 0.0, "mass_scale_min": 1.0,
+                          "ff_shift": 0.0, "ff_posture_deg": 0.0, "push_impulse": 0.0, "mass_scale_min": 1.0,
                           "mass_scale_max": 1.0, "friction_scale_min": 1.0,
                           "friction_scale_max": 1.0}
 

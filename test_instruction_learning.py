@@ -883,10 +883,11 @@ def test_shipped_clips_regenerate_identically_from_their_keyframes():
     specs = make_clips.load_specs()
     assert set(specs) == {il.find_motion(n).name.removesuffix(".npz") for n in il.MOTIONS}
     everything = make_clips.all_specs()
-    assert set(p.name for _, p in everything.values() if p.parent.name == "library") == \
-        set(p.name for p in LIBRARY.glob("*.npz"))                 # no stray library files
-    for name, (spec, path) in everything.items():
-        arrays = make_clips.author(name, spec)
+    for folder in (LIBRARY, STRAIGHT):                             # no stray files
+        assert set(p.name for _, p, _ in everything.values() if p.parent == folder) == \
+            set(p.name for p in folder.glob("*.npz"))
+    for name, (spec, path, note) in everything.items():
+        arrays = make_clips.author(name, spec, note)
         with np.load(path, allow_pickle=False) as npz:
             for key, value in arrays.items():
                 np.testing.assert_array_equal(npz[key], value, err_msg=f"{name}: {key}")
@@ -907,6 +908,33 @@ def test_raise_pelvis_writes_a_straighter_legged_variant(tmp_path):
     high, _ = il.load_motion(tmp_path / "punches_up5cm.npz")
     assert high.pelvis_pos[:, 2].mean() > low.pelvis_pos[:, 2].mean() + 0.02
     assert np.degrees(low.joints[:, knee].mean()) > 25 > np.degrees(high.joints[:, knee].mean())
+
+
+def test_straight_set_stands_every_motion_straighter_with_the_feet_where_they_were():
+    """clips/straight/NAME_up4cm: each of the seven and of the library once more, the pelvis
+    up to 4 cm higher (no higher than the legs reach), so H1's knees bend less; the ankles
+    take exactly the original's path (planted feet stay on the floor) and the family is kept."""
+    sys.path.insert(0, str(Path(il.__file__).parent / "clips"))
+    import make_clips
+    J = il.SMPL_JOINTS.index
+    knees = [J("left_knee") - 1, J("right_knee") - 1]              # body_pose has no pelvis
+    everything = make_clips.all_specs()
+    originals = {n: p for n, (_, p, _) in everything.items() if p.parent != STRAIGHT}
+    assert {f"{n}_up4cm.npz" for n in originals} == {p.name for p in STRAIGHT.glob("*.npz")}
+    for name, path in originals.items():
+        variant = STRAIGHT / f"{name}_up4cm.npz"
+        ankles = [J("left_ankle"), J("right_ankle")]
+        low, high = (il.smpl_forward_kinematics(il.load_amass(f))[0] for f in (path, variant))
+        np.testing.assert_allclose(high[:, ankles], low[:, ankles], atol=1e-6, err_msg=name)
+        up = high[:, 0, 2] - low[:, 0, 2]
+        assert up.min() > -1e-9 and up.max() < 0.04 + 1e-9 and up.mean() > 0.01, name
+        bent, straight = (np.linalg.norm(il.load_amass(f).body_pose[:, knees], axis=-1).mean()
+                          for f in (path, variant))        # the SMPL knees' bend, rad
+        assert np.degrees(bent - straight) > 5, name
+        assert "SYNTHETIC" in il.load_amass(variant).source
+        assert il.motion_family(name, path) == il.motion_family(variant.stem, variant) or \
+            il.motion_family(variant.stem, variant) == il.PAPER_FAMILY[
+                next(k for k, v in il.MOTIONS.items() if name.startswith(v))]
 
 
 def test_shipped_clips_are_marked_as_synthetic_and_have_the_right_durations(shipped):
@@ -1030,6 +1058,7 @@ def test_waves_raise_the_named_arms_and_wave_at_one_to_three_hertz(shipped, name
 # ------------------------------------------------------------------------------ the library
 
 LIBRARY = Path(il.__file__).parent / "clips" / "library"
+STRAIGHT = Path(il.__file__).parent / "clips" / "straight"
 
 
 @pytest.fixture(scope="module")
@@ -1822,6 +1851,33 @@ def test_feedforward_shift_noise_and_start_noise():
     noisy.step(np.zeros((8, 19)))
     residual = np.degrees(noisy.ctrl - noisy.refs[0][1, :19])
     assert 1.5 < residual[:, 11:].std() < 2.5                    # arm joints: not clamped
+
+
+def test_feedforward_posture_offset_bends_knees_hips_and_ankles_together():
+    """ff_posture_deg: per episode, d on both knees and -d/2 on hip and ankle pitches, the same
+    at every step of the episode; the feet stay flat (H1's pitch axes are parallel)."""
+    clip = _waving_clip(seconds=1.0)
+    env = small_env(num_envs=8, clips=clip, k_b=0.0, ff_posture_deg=20.0)
+    d = np.degrees(env.ff_posture[:, il.JOINT_NAMES.index("left_knee")])
+    assert np.abs(d).max() <= 20 and d.std() > 3                  # drawn per copy
+    for _ in range(2):
+        env.step(np.zeros((8, 19)))
+        offset = np.degrees(env.ctrl - env.refs[0][env.step_count[0], :19])
+        for side in ("left", "right"):
+            J = lambda n: il.JOINT_NAMES.index(f"{side}_{n}")  # noqa: E731
+            np.testing.assert_allclose(offset[:, J("knee")], d, atol=1e-6)
+            np.testing.assert_allclose(offset[:, J("hip_pitch")], -d / 2, atol=1e-6)
+            np.testing.assert_allclose(offset[:, J("ankle")], -d / 2, atol=1e-6)
+        assert np.abs(offset[:, 10:]).max() < 1e-9                 # torso and arms untouched
+    model, data = env.model, mujoco.MjData(env.model)
+    pitch = []
+    for deg in (0.0, 15.0, -15.0):
+        data.qpos[3:7], data.qpos[7:] = [1, 0, 0, 0], np.radians(deg) * il.POSTURE_DIRECTION
+        mujoco.mj_kinematics(model, data)
+        R = data.body("left_ankle_link").xmat.reshape(3, 3)
+        pitch.append(np.degrees(np.arctan2(-R[2, 0], R[2, 2])))
+    np.testing.assert_allclose(pitch, 0.0, atol=1e-6)
+    assert il.TRAINING_PERTURBATIONS["ff_posture_deg"] == 0.0     # evaluation turns it off
 
 
 def test_robustness_command_sweeps_and_reports(tmp_path):

@@ -1,7 +1,9 @@
 """Author the motion clips as AMASS-format SMPL+H files from readable keyframes.
 
-    python clips/make_clips.py            # writes clips/<name>_poses.npz (the paper's seven)
-                                          # and clips/library/<name>.npz (the motion library)
+    python clips/make_clips.py            # writes clips/<name>_poses.npz (the paper's seven),
+                                          # clips/library/<name>.npz (the motion library) and
+                                          # clips/straight/<name>_up4cm.npz (all of them
+                                          # standing straighter-legged)
     python clips/make_clips.py --check    # regenerate in memory and compare with the files
 
 The paper's motions come from AMASS (KIT, subject 572), which needs a registration we do not
@@ -43,6 +45,14 @@ HERE = Path(__file__).resolve().parent
 KEYFRAMES = HERE / "keyframes.toml"      # the paper's seven motions -> clips/
 LIBRARY = HERE / "library.toml"          # the motion library -> clips/library/
 SETS = ((KEYFRAMES, HERE), (LIBRARY, HERE / "library"))
+# Every motion of both sets once more, standing straighter: the pelvis STRAIGHT_RAISE higher at
+# every key (NAME_up4cm.npz in clips/straight/). Our neutral pelvis height bends H1's knees
+# about 35 degrees; real people (and the real H2O clips) stand with the knees nearly straight.
+# 4 cm is as far as the legs reach with the feet still flat on the floor in every motion.
+STRAIGHT_RAISE, STRAIGHT = 0.04, HERE / "straight"
+# The family of each paper stand-in, for the notes of its variants (leave-out folds by family).
+STAND_IN_FAMILY = {"golf": "swing", "tennis": "swing", "guitar": "instrument",
+                   "violin": "instrument", "wave": "wave"}
 FPS = 100.0
 C = il.SMPL_TO_H1
 J = {name: i for i, name in enumerate(il.SMPL_JOINTS)}
@@ -192,6 +202,19 @@ def solve_pose(tr: dict[str, np.ndarray], T: int):
         @ il.rot("x", deg(tr["pelvis_roll"][:, 0]))
     p[:, 0] = np.concatenate([tr["pelvis_shift"], tr["pelvis_height"]], axis=1)
     pos = lambda j, parent: p[:, parent] + (W[:, parent] @ OFF[j])  # noqa: E731
+    # The pelvis no higher than both legs reach: where a leg would have to stretch past
+    # straight to its ankle target, lower the pelvis until it just reaches (a raised variant
+    # would otherwise lift a planted foot off the floor).
+    for side in ("left", "right"):
+        hip, knee, ankle = (J[f"{side}_{n}"] for n in ("hip", "knee", "ankle"))
+        reach = 0.995 * (np.linalg.norm(OFF[knee]) + np.linalg.norm(OFF[ankle]))
+        target = np.concatenate([tr[f"{side}_foot"][:, :2],
+                                 ANKLE_HEIGHT + tr[f"{side}_foot_lift"]], axis=1)
+        d = pos(hip, 0) - target
+        over = np.linalg.norm(d, axis=1) > reach
+        if over.any():
+            highest = target[over, 2] + np.sqrt(np.maximum(reach**2 - np.sum(d[over, :2]**2, 1), 0))
+            p[over, 0, 2] -= d[over, 2] + target[over, 2] - highest
 
     # spine: the total bend/twist split evenly over spine1-3; neck and head share the head's
     spine = il.rot("z", deg(tr["spine_twist"][:, 0])) @ il.rot("y", deg(tr["spine_flex"][:, 0])) \
@@ -264,8 +287,8 @@ def continuous(aa: np.ndarray) -> np.ndarray:
     return out
 
 
-def author(name: str, spec: dict) -> dict[str, np.ndarray]:
-    """The AMASS SMPL+H arrays of one motion."""
+def author(name: str, spec: dict, note: str | None = None) -> dict[str, np.ndarray]:
+    """The AMASS SMPL+H arrays of one motion (note: its stand_in_note, default by its set)."""
     T = int(round(spec["duration"] * FPS)) + 1
     t = np.arange(T) / FPS
     local, pelvis = solve_pose(build_tracks(spec, t), T)
@@ -275,9 +298,9 @@ def author(name: str, spec: dict) -> dict[str, np.ndarray]:
     trans = pelvis - il.SMPL_REST_OFFSETS[0]      # pelvis = trans + J0 (J0 not rotated)
     return {"poses": poses, "trans": trans, "betas": np.zeros(16), "dmpls": np.zeros((T, 8)),
             "gender": np.array("neutral"), "mocap_framerate": np.array(FPS),
-            "stand_in_note": np.array(
+            "stand_in_note": np.array(note or (
                 (LIBRARY_NOTE + f" Family: {spec['family']}." if "family" in spec
-                 else STAND_IN_NOTE) + " " + spec.get("description", ""))}
+                 else STAND_IN_NOTE) + " " + spec.get("description", "")))}
 
 
 def raise_pelvis(spec: dict, metres: float) -> dict:
@@ -290,19 +313,37 @@ def raise_pelvis(spec: dict, metres: float) -> dict:
     return spec
 
 
+def variant_name(name: str, metres: float) -> str:
+    return f"{name}_up{100 * metres:.0f}cm"
+
+
+def variant_note(name: str, spec: dict, metres: float) -> str:
+    """The note of a raised-pelvis variant: synthetic, what it is a variant of, its family."""
+    family = spec.get("family") or next(f for prefix, f in STAND_IN_FAMILY.items()
+                                        if name.startswith(prefix))
+    return (f"SYNTHETIC, not motion capture: {name} (clips/make_clips.py) with the pelvis "
+            f"{100 * metres:.0f} cm higher at every key, standing straighter-legged. "
+            f"Family: {family}. " + spec.get("description", ""))
+
+
 def load_specs(path: Path = KEYFRAMES) -> dict[str, dict]:
     with open(path, "rb") as f:
         return tomllib.load(f)
 
 
-def all_specs() -> dict[str, tuple[dict, Path]]:
-    """Every motion of both sets: {name: (spec, file it is written to)}."""
+def all_specs() -> dict[str, tuple[dict, Path, str | None]]:
+    """Every motion of both sets and its straighter-legged variant:
+    {name: (spec, file it is written to, note or None for its set's)}."""
     out = {}
     for keyframes, folder in SETS:
         for name, spec in load_specs(keyframes).items():
             if name in out:
                 raise ValueError(f"{name} is in both {KEYFRAMES.name} and {LIBRARY.name}")
-            out[name] = (spec, folder / f"{name}.npz")
+            out[name] = (spec, folder / f"{name}.npz", None)
+    for name, (spec, _, _) in list(out.items()):
+        variant = variant_name(name, STRAIGHT_RAISE)
+        out[variant] = (raise_pelvis(spec, STRAIGHT_RAISE), STRAIGHT / f"{variant}.npz",
+                        variant_note(name, spec, STRAIGHT_RAISE))
     return out
 
 
@@ -332,11 +373,12 @@ def main(argv=None) -> int:
         parser.error(f"unknown motion(s) {unknown}; the keyframe files have {list(specs)}")
     bad = 0
     for name in names:
-        spec, path = specs[name]
+        spec, path, note = specs[name]
         if args.raise_pelvis:
+            note = variant_note(name, spec, args.raise_pelvis)
             spec = raise_pelvis(spec, args.raise_pelvis)
-            path = Path(args.out) / f"{name}_up{100 * args.raise_pelvis:.0f}cm.npz"
-        arrays = author(name, spec)
+            path = Path(args.out) / f"{variant_name(name, args.raise_pelvis)}.npz"
+        arrays = author(name, spec, note)
         path.parent.mkdir(parents=True, exist_ok=True)
         if args.check:
             if not path.exists():
