@@ -1757,7 +1757,7 @@ def plan_curriculum(cfg: Config, clips: dict[str, Clip], log=print) -> tuple:
     start, k_b = 0), as the paper repeated the two motions that need the feedback most."""
     if set(clips) <= set(MOTIONS):
         return make_curriculum(dataclasses.replace(cfg, motions=",".join(clips))).slots
-    replay = dataclasses.replace(cfg, k_b=0.0, threads=1)
+    replay = dataclasses.replace(cfg, k_b=0.0, threads=1, **TRAINING_PERTURBATIONS)
     hard = {name for name, clip in clips.items()
             if not evaluate_clip(replay, clip, episodes=1)["completed"]}
     log(f"curriculum: pure replay cannot play {sorted(hard) or 'none'} to the end: "
