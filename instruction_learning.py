@@ -699,6 +699,17 @@ def moving_average(x: np.ndarray, n: int) -> np.ndarray:
     return np.apply_along_axis(lambda column: np.convolve(column, kernel, mode="valid"), 0, pad)
 
 
+def pose_h1(model: mujoco.MjModel, data: mujoco.MjData, pelvis_pos, pelvis_quat, joints,
+            com: bool = False) -> None:
+    """Put H1 in a pose without physics: set the pelvis pose and the 19 joint angles, then
+    run forward kinematics (body, site and geom poses in data; com: also subtree centres of
+    mass)."""
+    data.qpos[:3], data.qpos[3:7], data.qpos[7:] = pelvis_pos, pelvis_quat, joints
+    mujoco.mj_kinematics(model, data)
+    if com:
+        mujoco.mj_comPos(model, data)
+
+
 def balance_over_feet(joints: np.ndarray, pelvis_pos: np.ndarray, pelvis_quat: np.ndarray,
                       planted: np.ndarray, model: mujoco.MjModel | None = None,
                       iterations: int = 3, max_shift: float = 0.15, smooth: int = 0,
@@ -741,9 +752,7 @@ def balance_over_feet(joints: np.ndarray, pelvis_pos: np.ndarray, pelvis_quat: n
     shift = np.zeros(len(joints))
 
     def pose(t):
-        data.qpos[:3], data.qpos[3:7], data.qpos[7:] = pelvis_pos[t], pelvis_quat[t], joints[t]
-        mujoco.mj_kinematics(model, data)
-        mujoco.mj_comPos(model, data)
+        pose_h1(model, data, pelvis_pos[t], pelvis_quat[t], joints[t], com=True)
 
     def reach_each_leg(t, targets):      # each leg's ankle onto its target, the pelvis fixed
         for i, (ankle_site, _, _, dofs, _) in enumerate(legs):
@@ -891,8 +900,7 @@ def h1_kinematics(joints: np.ndarray, pelvis_pos: np.ndarray, pelvis_quat: np.nd
     T = len(joints)
     keypoints, lowest, hips = np.empty((T, len(sites), 3)), np.empty((T, 2)), np.empty((T, 3))
     for t in range(T):
-        data.qpos[:3], data.qpos[3:7], data.qpos[7:] = pelvis_pos[t], pelvis_quat[t], joints[t]
-        mujoco.mj_kinematics(model, data)
+        pose_h1(model, data, pelvis_pos[t], pelvis_quat[t], joints[t])
         keypoints[t] = data.site_xpos[sites]
         hips[t] = data.xpos[hip_bodies].mean(axis=0)
         lowest[t] = sole_heights(model, data, geoms)
@@ -912,9 +920,7 @@ def feet_yaw_and_position(clip: Clip, model: mujoco.MjModel) -> tuple[np.ndarray
     feet = [model.body(f"{side}_ankle_link").id for side in ("left", "right")]
     yaw, xy = np.empty((len(clip.time), 2)), np.empty((len(clip.time), 2, 2))
     for t in range(len(clip.time)):
-        data.qpos[:3], data.qpos[3:7], data.qpos[7:] = clip.pelvis_pos[t], clip.pelvis_quat[t], \
-            clip.joints[t]
-        mujoco.mj_kinematics(model, data)
+        pose_h1(model, data, clip.pelvis_pos[t], clip.pelvis_quat[t], clip.joints[t])
         yaw[t] = np.arctan2(data.xmat[feet, 3], data.xmat[feet, 0])
         xy[t] = data.xpos[feet, :2]
     return np.unwrap(yaw, axis=0), xy
@@ -942,10 +948,7 @@ def one_foot_support(clip: Clip, model: mujoco.MjModel,
             for side in ("left", "right")]
     beside = 0.0
     for t in one:
-        data.qpos[:3], data.qpos[3:7], data.qpos[7:] = clip.pelvis_pos[t], clip.pelvis_quat[t], \
-            clip.joints[t]
-        mujoco.mj_kinematics(model, data)
-        mujoco.mj_comPos(model, data)
+        pose_h1(model, data, clip.pelvis_pos[t], clip.pelvis_quat[t], clip.joints[t], com=True)
         body, site = feet[int(np.argmax(planted[t]))]
         sideways = data.xmat[body].reshape(3, 3)[:, 1]            # the foot's y axis
         beside = max(beside, abs((data.subtree_com[1] - data.site_xpos[site])[:2]
@@ -3140,8 +3143,7 @@ def render_clip(clip: Clip, path: str | os.PathLike | None = None, fps: float = 
     frames = []
     with mujoco.Renderer(model, height, width) as renderer:
         for k in range(len(times)):
-            data.qpos[:3], data.qpos[3:7], data.qpos[7:] = pos[k], quat[k], joints[k]
-            mujoco.mj_kinematics(model, data)
+            pose_h1(model, data, pos[k], quat[k], joints[k])
             camera.lookat[:] = [pos[k, 0], pos[k, 1], 0.85]
             renderer.update_scene(data, camera)
             frames.append(renderer.render().copy())
