@@ -2419,7 +2419,8 @@ def play(checkpoint: str, target: str, clips_dir: str, video: str | None, overri
     """Run the policy on one clip with physics: the MuJoCo viewer where a display exists, or
     a GIF with --video (headless, MUJOCO_GL=egl)."""
     agent, norm, cfg = load_policy(checkpoint)
-    cfg = dataclasses.replace(cfg, num_envs=1, threads=1, clips=clips_dir, **overrides)
+    cfg = dataclasses.replace(cfg, **{"threads": 1, **overrides, "num_envs": 1,
+                                       "clips": clips_dir})      # one copy, whatever was given
     paths = motion_paths(target, clips_dir)
     if len(paths) != 1:
         raise MotionFileError(f"--motion: {target!r} holds {len(paths)} clips; give one")

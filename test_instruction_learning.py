@@ -1524,7 +1524,8 @@ def test_play_writes_a_video_of_the_policy(tmp_path, tiny_run):
     video = tmp_path / "play.gif"
     result = subprocess.run([sys.executable, "instruction_learning.py", "--play",
                              str(tiny_run / "checkpoint.pt"), "--motion", "wave_left",
-                             "--video", str(video), "--max-episode-steps", "10"],
+                             "--video", str(video), "--max-episode-steps", "10",
+                             "--threads", "1", "--num-envs", "4"],   # (play uses one copy)
                             capture_output=True, text=True, timeout=300, env=env)
     assert result.returncode == 0, result.stderr
     import imageio.v3 as iio
