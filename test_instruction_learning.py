@@ -1934,6 +1934,12 @@ def test_leaveout_folds_by_family_hold_out_whole_kinds_of_motion(tmp_path):
     assert il.expand_folds([["one_leg", "golf"], ["wave"]], f"all,{LIBRARY}", il.CLIPS_DIR) == [
         ["knee_raises", "stand_left_leg", "stand_right_leg", "golf"],
         ["wave_both", "wave_left", "wave_right"]]
+    # a straight-legged variant is held out with its original (it carries the family)
+    fold, = il.expand_folds([["swing", "one_leg"]], f"all,{LIBRARY},{STRAIGHT}", il.CLIPS_DIR)
+    assert sorted(fold) == sorted(
+        ["golf", "tennis", "golf_drive01_poses_up4cm", "tennis_forehand_left01_poses_up4cm"]
+        + [f"{m}{up}" for m in ("knee_raises", "stand_left_leg", "stand_right_leg")
+           for up in ("", "_up4cm")])
 
 
 def _families_of_library():
