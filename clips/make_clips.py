@@ -50,9 +50,6 @@ SETS = ((KEYFRAMES, HERE), (LIBRARY, HERE / "library"))
 # about 35 degrees; real people (and the real H2O clips) stand with the knees nearly straight.
 # 4 cm is as far as the legs reach with the feet still flat on the floor in every motion.
 STRAIGHT_RAISE, STRAIGHT = 0.04, HERE / "straight"
-# The family of each paper stand-in, for the notes of its variants (leave-out folds by family).
-STAND_IN_FAMILY = {"golf": "swing", "tennis": "swing", "guitar": "instrument",
-                   "violin": "instrument", "wave": "wave"}
 FPS = 100.0
 C = il.SMPL_TO_H1
 J = {name: i for i, name in enumerate(il.SMPL_JOINTS)}
@@ -319,8 +316,8 @@ def variant_name(name: str, metres: float) -> str:
 
 def variant_note(name: str, spec: dict, metres: float) -> str:
     """The note of a raised-pelvis variant: synthetic, what it is a variant of, its family."""
-    family = spec.get("family") or next(f for prefix, f in STAND_IN_FAMILY.items()
-                                        if name.startswith(prefix))
+    family = spec.get("family") or next(il.PAPER_FAMILY[motion] for motion, prefix in
+                                        il.MOTIONS.items() if name.startswith(prefix))
     return (f"SYNTHETIC, not motion capture: {name} (clips/make_clips.py) with the pelvis "
             f"{100 * metres:.0f} cm higher at every key, standing straighter-legged. "
             f"Family: {family}. " + spec.get("description", ""))
