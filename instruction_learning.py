@@ -34,14 +34,18 @@ as in MuJoCo. The paper's k_b and the reward's angles are in degrees, as in the 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import dataclasses
+import errno
 import json
+import numbers
 import os
 import sys
 import tempfile
 import time
 import warnings
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -223,49 +227,7 @@ class Config:
     friction_scale_max: float = field(default=1.0, metadata={"help": "see friction_scale_min"})
 
     def __post_init__(self):
-        substeps = self.control_dt / self.physics_dt
-        if self.physics_dt <= 0 or abs(substeps - round(substeps)) > 1e-6 or round(substeps) < 1:
-            raise ValueError(f"control_dt ({self.control_dt}) must be a whole multiple of "
-                             f"physics_dt ({self.physics_dt})")
-        for name in ("start_noise_deg", "ff_noise_deg", "ff_shift", "ff_posture_deg",
-                     "push_impulse"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        if self.push_interval <= 0:
-            raise ValueError(f"push_interval must be positive, got {self.push_interval}")
-        for name in ("mass_scale", "friction_scale"):
-            lo, hi = getattr(self, name + "_min"), getattr(self, name + "_max")
-            if not 0 < lo <= hi:
-                raise ValueError(f"{name}_min/max must satisfy 0 < min <= max, got {lo}, {hi}")
-        if not 0.0 <= self.random_start <= 1.0:
-            raise ValueError(f"random_start must be in [0, 1], got {self.random_start}")
-        if self.planted_tol <= 0:
-            raise ValueError(f"planted_tol must be positive, got {self.planted_tol}")
-        if not 0.0 <= self.k_k < 1.0:
-            raise ValueError(f"k_k must be in [0, 1), got {self.k_k}")
-        if self.num_envs < 1:
-            raise ValueError(f"num_envs must be at least 1, got {self.num_envs}")
-        if self.switch_window < 0:
-            raise ValueError(f"switch_window must be >= 0, got {self.switch_window}")
-        if self.minibatch_size > self.buffer_size or self.minibatch_size < 1:
-            raise ValueError(f"minibatch_size ({self.minibatch_size}) must be between 1 and "
-                             f"buffer_size ({self.buffer_size})")
-        if self.buffer_size < self.num_envs:
-            raise ValueError(f"buffer_size ({self.buffer_size}) must be at least num_envs "
-                             f"({self.num_envs})")
-        if self.steps < 1 or self.epochs < 1:
-            raise ValueError(f"steps and epochs must be positive, got {self.steps}, {self.epochs}")
-        if not 0.0 <= self.fast_phase_fraction < 1.0:
-            raise ValueError(f"fast_phase_fraction must be in [0, 1), got "
-                             f"{self.fast_phase_fraction}")
-        if self.action_clip <= 0:
-            raise ValueError(f"action_clip must be positive, got {self.action_clip}")
-        if self.slot_seconds <= 0 or self.fast_slot_seconds <= 0:
-            raise ValueError("slot_seconds and fast_slot_seconds must be positive")
-        if self.precision not in ("auto", "bf16", "fp32"):
-            raise ValueError(f"precision must be auto, bf16 or fp32, got {self.precision!r}")
-        if not all(item.strip() for item in self.motions.split(",")):
-            raise ValueError(f"motions: expected a comma-separated list, got {self.motions!r}")
+        check_config(self)
 
     @property
     def substeps(self) -> int:
@@ -274,6 +236,77 @@ class Config:
     @property
     def obs_size(self) -> int:
         return OBS_SIZE + int(self.observe_phase)
+
+
+# What each setting may be: an interval, "[" and "]" ends included, "(" and ")" excluded.
+# check_config tests them whenever a Config is made: from the flags, from a checkpoint, in a
+# notebook, by dataclasses.replace. Settings not listed only need the right type.
+CONFIG_RANGES = {
+    "k_b": "[0, 360]", "k_k": "[0, 1)", "k_r": "[0, inf)", "k_p": "[0, inf)",
+    "switch_window": "[0, inf)", "max_angle_deg": "(0, 180]", "max_pos_err": "(0, inf)",
+    "max_episode_steps": "[1, inf)", "random_start": "[0, 1]",
+    "num_envs": "[1, inf)", "control_dt": "(0, 1]", "physics_dt": "(0, 1]", "threads": "[0, inf)",
+    "seed": "[0, inf)", "planted_tol": "(0, inf)", "slot_seconds": "(0, inf)",
+    "fast_slot_seconds": "(0, inf)", "fast_phase_fraction": "[0, 1)",
+    "steps": "[1, inf)", "buffer_size": "[1, inf)", "minibatch_size": "[1, inf)",
+    "epochs": "[1, inf)", "learning_rate": "(0, inf)", "clip_epsilon": "(0, 1]",
+    "entropy_beta": "[0, inf)", "gamma": "[0, 1]", "gae_lambda": "[0, 1]",
+    "value_coef": "[0, inf)", "max_grad_norm": "(0, inf)", "init_log_std": "[-20, 5]",
+    "action_clip": "(0, inf)", "checkpoint_every": "[1, inf)", "torch_threads": "[0, inf)",
+    "joint_reward_weight": "[0, inf)", "joint_reward_scale": "[0, inf)",
+    "start_noise_deg": "[0, 180]", "ff_noise_deg": "[0, 180]", "ff_shift": "[0, inf)",
+    "ff_posture_deg": "[0, 90]", "push_impulse": "[0, inf)", "push_interval": "(0, inf)",
+    "mass_scale_min": "(0, inf)", "mass_scale_max": "(0, inf)",
+    "friction_scale_min": "(0, inf)", "friction_scale_max": "(0, inf)",
+}
+
+
+def in_interval(value: float, interval: str) -> bool:
+    """Whether value lies in an interval written like "[0, 1)"."""
+    low, high = (float(x) for x in interval[1:-1].split(","))
+    return (low <= value if interval[0] == "[" else low < value) and \
+        (value <= high if interval[-1] == "]" else value < high)
+
+
+def check_config(cfg) -> None:
+    """Raise ValueError, naming the setting, its flag and what was expected, for the first
+    setting of cfg that is of the wrong type, not finite or out of its CONFIG_RANGES."""
+    def fail(name: str, expected: str):
+        flag = "--" + name.replace("_", "-")
+        return ValueError(f"{name} ({flag}) must be {expected}, got {getattr(cfg, name)!r}")
+    for f in dataclasses.fields(cfg):
+        value, kind = getattr(cfg, f.name), type(f.default)
+        if kind is bool and not isinstance(value, (bool, np.bool_)):
+            raise fail(f.name, "true or false")
+        if kind in (int, float):
+            whole = kind is int
+            if isinstance(value, (bool, np.bool_)) or not isinstance(
+                    value, numbers.Integral if whole else numbers.Real):
+                raise fail(f.name, "a whole number" if whole else "a number")
+            if not np.isfinite(value):
+                raise fail(f.name, "a finite number")
+            if f.name in CONFIG_RANGES and not in_interval(value, CONFIG_RANGES[f.name]):
+                raise fail(f.name, "in " + CONFIG_RANGES[f.name])
+        if kind is str and not isinstance(value, str):
+            raise fail(f.name, "text")
+    substeps = cfg.control_dt / cfg.physics_dt
+    if abs(substeps - round(substeps)) > 1e-6 or round(substeps) < 1:
+        raise ValueError(f"control_dt ({cfg.control_dt}) must be a whole multiple of "
+                         f"physics_dt ({cfg.physics_dt})")
+    for name in ("mass_scale", "friction_scale"):
+        lo, hi = getattr(cfg, name + "_min"), getattr(cfg, name + "_max")
+        if not lo <= hi:
+            raise ValueError(f"{name}_min/max must satisfy 0 < min <= max, got {lo}, {hi}")
+    if cfg.minibatch_size > cfg.buffer_size:
+        raise ValueError(f"minibatch_size ({cfg.minibatch_size}) must be between 1 and "
+                         f"buffer_size ({cfg.buffer_size})")
+    if cfg.buffer_size < cfg.num_envs:
+        raise ValueError(f"buffer_size ({cfg.buffer_size}) must be at least num_envs "
+                         f"({cfg.num_envs})")
+    if cfg.precision not in ("auto", "bf16", "fp32"):
+        raise ValueError(f"precision must be auto, bf16 or fp32, got {cfg.precision!r}")
+    if not all(item.strip() for item in cfg.motions.split(",")):
+        raise ValueError(f"motions: expected a comma-separated list, got {cfg.motions!r}")
 
 
 def add_config_flags(parser: argparse.ArgumentParser, cls=Config) -> None:
@@ -435,8 +468,11 @@ class Clip:
             raise ValueError(f"clip {self.name!r}: needs at least 2 frames, got {T}")
         if abs(self.time[0]) > 1e-9 or np.any(np.diff(self.time) <= 0):
             raise ValueError(f"clip {self.name!r}: time must start at 0 and increase")
-        self.pelvis_quat = self.pelvis_quat / np.linalg.norm(self.pelvis_quat, axis=1,
-                                                              keepdims=True)
+        norms = np.linalg.norm(self.pelvis_quat, axis=1, keepdims=True)
+        if norms.min() < 1e-6:    # not a rotation: normalising would give NaN
+            raise ValueError(f"clip {self.name!r}: pelvis_quat row {int(norms.argmin())} is "
+                             f"zero; a quaternion needs a length > 0")
+        self.pelvis_quat = self.pelvis_quat / norms
 
 
 def standing_clip(duration: float = 10.0, name: str = "stand") -> Clip:
@@ -506,6 +542,30 @@ class MotionFileError(ValueError):
     """A motion file or folder that cannot be read; the message names it and the problem."""
 
 
+# Frame rates a motion file may declare (AMASS: 60-250; H2O: 30): anything outside is a
+# damaged file, and would make a clip of a few microseconds or of millions of years.
+MIN_FPS, MAX_FPS = 1.0, 1000.0
+
+
+def read_npz(path: Path) -> dict[str, np.ndarray]:
+    """The arrays of an .npz file, never unpickling anything (allow_pickle=False)."""
+    try:
+        with open(path, "rb") as f:
+            magic = f.read(4)
+    except FileNotFoundError:
+        raise MotionFileError(f"{path}: no such file") from None
+    except OSError as error:
+        raise MotionFileError(f"{path}: cannot be read ({error.strerror})") from None
+    if magic not in (b"PK\x03\x04", b"PK\x05\x06"):    # an .npz is a zip archive
+        raise MotionFileError(f"{path}: not an .npz file (an .npz is a zip archive of "
+                              f"arrays; this file starts with {magic!r})")
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            return {key: npz[key] for key in npz.files}
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as error:
+        raise MotionFileError(f"{path}: not a readable .npz file ({error})") from None
+
+
 @dataclass
 class HumanMotion:
     name: str
@@ -525,13 +585,7 @@ def load_amass(path: str | os.PathLike) -> HumanMotion:
     distributed. Only the body joints are used (hands, jaw, eyes are dropped)."""
     path = Path(path)
     fail = lambda problem: MotionFileError(f"{path}: {problem}")  # noqa: E731
-    try:
-        with np.load(path, allow_pickle=False) as npz:
-            data = {key: npz[key] for key in npz.files}
-    except FileNotFoundError:
-        raise fail("no such file") from None
-    except (OSError, ValueError, EOFError) as error:
-        raise fail(f"not a readable .npz file ({error})") from None
+    data = read_npz(path)
     if "poses" not in data or "trans" not in data:
         missing = [k for k in ("poses", "trans") if k not in data]
         raise fail(f"missing key(s) {missing}; an AMASS file has 'poses', 'trans' and "
@@ -541,8 +595,9 @@ def load_amass(path: str | os.PathLike) -> HumanMotion:
         raise fail("missing frame rate: expected key 'mocap_framerate' or 'mocap_frame_rate'")
     fps = data[rate_key]
     if fps.size != 1 or not np.issubdtype(fps.dtype, np.number) or not np.isfinite(fps) \
-            or float(fps) <= 0:
-        raise fail(f"frame rate {rate_key} must be a positive number, got {fps!r}")
+            or not MIN_FPS <= float(fps) <= MAX_FPS:
+        raise fail(f"frame rate {rate_key} must be a number from {MIN_FPS:g} to {MAX_FPS:g} "
+                   f"frames per second, got {fps!r}")
     poses, trans = data["poses"], data["trans"]
     for key, value in (("poses", poses), ("trans", trans)):
         if not np.issubdtype(value.dtype, np.number):
@@ -550,8 +605,8 @@ def load_amass(path: str | os.PathLike) -> HumanMotion:
     if poses.ndim != 2 or poses.shape[1] < 66 or poses.shape[1] % 3:
         raise fail(f"'poses' has shape {poses.shape}, expected (T, 156) for SMPL+H or "
                    f"(T, 165) for SMPL-X")
-    if len(poses) == 0:
-        raise fail("has zero frames")
+    if len(poses) < 2:
+        raise fail(f"has {len(poses)} frame(s); a motion needs at least 2")
     if trans.shape != (len(poses), 3):
         raise fail(f"'trans' has shape {trans.shape}, expected ({len(poses)}, 3) to match "
                    f"'poses'")
@@ -561,8 +616,12 @@ def load_amass(path: str | os.PathLike) -> HumanMotion:
         if body.shape != (len(poses), 66):
             raise fail(f"'root_orient' + 'pose_body' have shape {body.shape}, expected "
                        f"({len(poses)}, 66)")
-    if not (np.isfinite(body).all() and np.isfinite(trans).all()):
-        raise fail("contains NaN or infinite values in 'poses' or 'trans'")
+    for key, value in (("poses", body), ("trans", trans)):
+        bad = ~np.isfinite(value)
+        if bad.any():
+            row, column = np.argwhere(bad)[0]
+            raise fail(f"'{key}' holds NaN or infinite values (first at frame {row}, "
+                       f"column {column})")
     source = str(data["stand_in_note"]) if "stand_in_note" in data else path.name
     name = path.name.removesuffix(".npz")
     return HumanMotion(name=name, fps=float(fps), root_orient=body[:, :3],
@@ -1158,8 +1217,16 @@ def load_h2o_folder(path: str | os.PathLike, default_fps: float = 30.0) -> Clip:
             raise MotionFileError(f"{file}: has no data rows after the header")
         if values.shape[1] != columns:
             raise MotionFileError(f"{file}: has {values.shape[1]} columns, expected {columns}")
+        # rows counted from 1 after the header, so row k is line k + 1 of the file
         if not np.isfinite(values).all():
-            raise MotionFileError(f"{file}: contains NaN or infinite values")
+            row, column = np.argwhere(~np.isfinite(values))[0]
+            raise MotionFileError(f"{file}: NaN or infinite value in data row {row + 1} "
+                                  f"(line {row + 2}), column {column + 1}")
+        if name == "root_rot.csv" and (np.linalg.norm(values, axis=1) < 1e-6).any():
+            row = int(np.argmax(np.linalg.norm(values, axis=1) < 1e-6))
+            raise MotionFileError(f"{file}: data row {row + 1} (line {row + 2}) is a zero "
+                                  f"quaternion; each row must be a rotation x y z w of "
+                                  f"length > 0")
         arrays[name] = values
     lengths = {name: len(v) for name, v in arrays.items()}
     if len(set(lengths.values())) != 1:
@@ -1171,8 +1238,9 @@ def load_h2o_folder(path: str | os.PathLike, default_fps: float = 30.0) -> Clip:
             fps = float(text)
         except ValueError:
             raise MotionFileError(f"{path / 'fps.txt'}: expected a number, got {text!r}") from None
-        if not np.isfinite(fps) or fps <= 0:
-            raise MotionFileError(f"{path / 'fps.txt'}: frame rate must be positive, got {fps}")
+        if not (np.isfinite(fps) and MIN_FPS <= fps <= MAX_FPS):
+            raise MotionFileError(f"{path / 'fps.txt'}: frame rate must be from {MIN_FPS:g} "
+                                  f"to {MAX_FPS:g} frames per second, got {fps}")
     T = lengths["dof.csv"]
     try:
         return Clip(path.name, np.arange(T) / fps, arrays["dof.csv"],
@@ -1184,28 +1252,15 @@ def load_h2o_folder(path: str | os.PathLike, default_fps: float = 30.0) -> Clip:
 # --- the project's clip files (.clip.npz): a Clip as arrays, written atomically
 
 def save_clip(clip: Clip, path: str | os.PathLike, source: str = "") -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp.npz")
-    os.close(fd)
-    try:
+    with atomic_path(path, suffix=".tmp.npz") as tmp:
         np.savez_compressed(tmp, name=np.array(clip.name), time=clip.time, joints=clip.joints,
                             pelvis_pos=clip.pelvis_pos, pelvis_quat=clip.pelvis_quat,
                             joint_names=np.array(JOINT_NAMES), source=np.array(source))
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def load_clip_file(path: str | os.PathLike) -> Clip:
     path = Path(path)
-    try:
-        with np.load(path, allow_pickle=False) as npz:
-            data = {key: npz[key] for key in npz.files}
-    except (OSError, ValueError, EOFError) as error:
-        raise MotionFileError(f"{path}: not a readable clip file ({error})") from None
+    data = read_npz(path)
     missing = [k for k in ("time", "joints", "pelvis_pos", "pelvis_quat") if k not in data]
     if missing:
         raise MotionFileError(f"{path}: missing key(s) {missing} of a clip file")
@@ -1303,6 +1358,9 @@ def motion_paths(spec: str, clips_dir: str | os.PathLike = CLIPS_DIR) -> dict[st
         found.setdefault(name, path)
 
     for item in (x.strip() for x in spec.split(",")):
+        if not item:
+            raise MotionFileError(f"--motions: an empty entry in {spec!r}; expected 'all', "
+                                  f"motion names, clip paths or folders, comma-separated")
         if item in ("all", *MOTIONS):
             for name in (MOTIONS if item == "all" else [item]):
                 add(name, find_motion(name, _resolve(clips_dir)))
@@ -1925,6 +1983,172 @@ def schedule(start: float, end: float, progress: float) -> float:
 # 9. Training: `python instruction_learning.py --motions all`
 # =============================================================================================
 
+# --- files: written whole or not at all
+# Every file the program writes goes to a temporary file beside it, renamed onto it when
+# complete: an interrupted write (Ctrl-C, a kill, a full disk) leaves the old file as it was.
+# Logs of one JSON line per row are appended one row per write call, so a crash leaves at
+# worst a torn last line, which readers skip and a resumed run removes.
+
+class OutputError(RuntimeError):
+    """A place the program cannot write: a run folder in use or holding another run, an
+    output path that is a folder, no permission, a full disk. The message names it."""
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike, suffix: str = ".tmp"):
+    """with atomic_path(p) as tmp: write tmp (a path beside p ending in suffix, for writers
+    that pick a format by it); it replaces p if the block succeeds and is removed if not."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=suffix)
+    os.close(fd)
+    try:
+        yield tmp
+        os.chmod(tmp, 0o644)         # mkstemp makes it private; an output file is not
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_json_atomic(path: str | os.PathLike, obj) -> None:
+    with atomic_path(path) as tmp, open(tmp, "w") as f:
+        json.dump(obj, f, indent=2)
+
+
+def append_jsonl(path: str | os.PathLike, row: dict) -> None:
+    """Append one JSON line in a single write call."""
+    data = (json.dumps(row) + "\n").encode()
+    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+    try:
+        if os.write(fd, data) != len(data):
+            raise OSError(errno.ENOSPC, "short write (disk full?)", str(path))
+    finally:
+        os.close(fd)
+
+
+def read_jsonl(path: str | os.PathLike) -> list[dict]:
+    """The rows of a JSON-lines file ([] if there is none); a torn line is skipped."""
+    path = Path(path)
+    if not path.is_file():
+        return []
+    rows = []
+    for line in path.read_text().splitlines():
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            pass
+    return rows
+
+
+def read_metrics(run_dir: str | os.PathLike, name: str = "metrics.jsonl") -> list[dict]:
+    """The metrics rows of a run, one per PPO update."""
+    return read_jsonl(Path(run_dir) / name)
+
+
+def repair_jsonl(path: Path, step: int, log=print) -> None:
+    """Before a resumed run appends to a JSON-lines log: drop torn lines (saying so) and the
+    rows past `step` (updates after the checkpoint, about to be redone), atomically."""
+    if not path.is_file():
+        return
+    text = path.read_text()
+    kept, torn = [], 0
+    for line in text.splitlines():
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            torn += 1
+            continue
+        if isinstance(row, dict) and row.get("step", 0) <= step:
+            kept.append(line + "\n")
+    if "".join(kept) == text:
+        return
+    if torn:
+        log(f"note: {path}: dropped {torn} line(s) that do not parse (cut short by a crash)")
+    with atomic_path(path) as tmp, open(tmp, "w") as f:
+        f.writelines(kept)
+
+
+def check_output(path: str | os.PathLike, flag: str) -> Path:
+    """Before the work: fail at once if an output file cannot be written where asked (a
+    folder is there, or the place is not writable); create its folder."""
+    path = Path(path)
+    if path.is_dir():
+        raise OutputError(f"{flag} {path}: is a folder; expected a file path")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path.parent, prefix=".write-test-"):
+            pass
+    except OSError as error:
+        raise OutputError(f"{flag} {path}: cannot write there ({error.strerror or error})"
+                          ) from None
+    return path
+
+
+# --- run folders: one training at a time, never over another run
+RUN_LOCK = "run.lock"
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:     # someone else's process, alive
+        return True
+    return True
+
+
+def claim_run_dir(run_dir: Path, resume: bool, log=print) -> tuple[Path, bool]:
+    """Make sure run_dir can take this training and hold it: a fresh run refuses a folder
+    holding a run; a lock file (with our pid) keeps a second training out while this one
+    lives; a lock left by a process that is gone is taken over. Returns the lock and whether
+    the folder was created here."""
+    if run_dir.exists() and not run_dir.is_dir():
+        raise OutputError(f"{run_dir}: is a file, not a run folder")
+    if resume and not (run_dir / "checkpoint.pt").is_file():
+        raise CheckpointError(f"{run_dir / 'checkpoint.pt'}: no such checkpoint file "
+                              f"(--resume takes a run folder that holds one)")
+    if not resume:
+        held = [n for n in ("checkpoint.pt", "metrics.jsonl") if (run_dir / n).exists()]
+        if held:
+            raise OutputError(f"{run_dir}: already holds a training run ({', '.join(held)}); "
+                              f"continue it with --resume {run_dir}, or give another --run-dir")
+    created = not run_dir.exists()
+    lock = run_dir / RUN_LOCK
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        for _ in range(2):
+            try:
+                fd = os.open(lock, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+            except FileExistsError:
+                text = lock.read_text().split()
+                pid = int(text[0]) if text and text[0].isdigit() else None
+                if pid is not None and _pid_alive(pid):
+                    raise OutputError(f"{run_dir}: in use by another training (pid {pid}, see "
+                                      f"{lock}); wait for it to end or stop it first") from None
+                log(f"note: {lock}: taking over the lock of process {pid}, which is gone")
+                lock.unlink(missing_ok=True)
+                continue
+            with os.fdopen(fd, "w") as f:
+                f.write(f"{os.getpid()}\n")
+            return lock, created
+        raise OutputError(f"{lock}: could not take the lock")
+    except OSError as error:
+        raise OutputError(f"{run_dir}: cannot write there ({error.strerror or error})") from None
+
+
+def release_run_dir(lock: Path, created: bool) -> None:
+    """Remove our lock; remove the folder too if we made it and nothing was written."""
+    try:
+        if lock.read_text().split()[:1] == [str(os.getpid())]:
+            lock.unlink()
+        if created and not any(lock.parent.iterdir()):
+            lock.parent.rmdir()
+    except OSError:
+        pass
+
+
 class CheckpointError(ValueError):
     """A checkpoint that cannot be used; the message names the file and the problem."""
 
@@ -1935,41 +2159,79 @@ TRAINING_KEYS = POLICY_KEYS + ("optimizer", "iteration", "numpy_rng", "torch_rng
 
 
 def save_checkpoint(path: Path, state: dict) -> None:
-    """torch.save to a temporary file in the same folder, then rename: an interrupted write
-    never destroys the last good checkpoint."""
+    """torch.save through atomic_path: an interrupted or failed write (a full disk) never
+    destroys the last good checkpoint."""
     import torch
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    os.close(fd)
     try:
-        torch.save(state, tmp)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+        with atomic_path(path) as tmp:
+            torch.save(state, tmp)
+    except (OSError, RuntimeError) as error:   # torch reports a full disk as RuntimeError
+        detail = getattr(error, "strerror", None) or "is the disk full? torch: " + \
+            str(error).strip().splitlines()[-1][:100]
+        raise OutputError(f"{path}: could not save the checkpoint ({detail}); the file there "
+                          f"before, if any, is unchanged") from None
 
 
 def load_checkpoint(path: str | os.PathLike, for_training: bool = False) -> dict:
-    """A checkpoint (a .pt file, or a run folder's checkpoint.pt). for_training: it must also
-    hold what resuming needs (an exported policy holds only what acting needs)."""
+    """A checkpoint (a .pt file, or a run folder's checkpoint.pt), checked through and
+    through: its config is a valid Config, its networks have the shapes that config makes,
+    every number is finite. for_training: it must also hold what resuming needs (an
+    exported policy holds only what acting needs). Anything wrong: one CheckpointError
+    naming the file and the problem."""
     import torch
     path = Path(path)
     if path.is_dir():
         path = path / "checkpoint.pt"
     if not path.is_file():
         raise CheckpointError(f"{path}: no such checkpoint file")
+    fail = lambda problem: CheckpointError(f"{path}: {problem}")  # noqa: E731
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as error:  # torch raises many kinds for a damaged or foreign file
-        raise CheckpointError(f"{path}: not a readable checkpoint ({type(error).__name__}: "
-                              f"{str(error).splitlines()[0][:200]})") from None
+        detail = (str(error).strip().splitlines() or ["empty or cut short"])[0][:200]
+        raise fail(f"not a readable checkpoint ({type(error).__name__}: {detail})") from None
     if not isinstance(state, dict) or state.get("format") != "instruction-learning-1":
-        raise CheckpointError(f"{path}: not a checkpoint of this project (expected a dict "
-                              f"with format 'instruction-learning-1')")
+        raise fail("not a checkpoint of this project (expected a dict with format "
+                   "'instruction-learning-1')")
     missing = [k for k in (TRAINING_KEYS if for_training else POLICY_KEYS) if k not in state]
     if missing:
-        raise CheckpointError(f"{path}: checkpoint is missing {missing}")
+        raise fail(f"checkpoint is missing {missing}")
+    if not isinstance(state["config"], dict):
+        raise fail(f"its config is not a table of settings (found {type(state['config']).__name__})")
+    try:
+        cfg = config_from_checkpoint(state)
+    except (TypeError, ValueError) as error:
+        raise fail(f"its config is invalid: {error}") from None
+    if not isinstance(state["agent"], dict):
+        raise fail("its 'agent' is not a table of network weights")
+    expected = make_agent(cfg).state_dict()
+    found = state["agent"]
+    for key in expected:
+        if key not in found:
+            raise fail(f"network weight {key!r} is missing")
+        if not isinstance(found[key], torch.Tensor) or found[key].shape != expected[key].shape:
+            shape = tuple(found[key].shape) if isinstance(found[key], torch.Tensor) else \
+                type(found[key]).__name__
+            raise fail(f"network weight {key!r} has shape {shape}, expected "
+                       f"{tuple(expected[key].shape)} for its config")
+        if not torch.isfinite(found[key]).all():
+            raise fail(f"network weight {key!r} holds NaN or infinite values")
+    extra = sorted(set(found) - set(expected))
+    if extra:
+        raise fail(f"unexpected network weights {extra} for its config")
+    for key in ("obs_mean", "obs_var"):
+        value = state[key]
+        if not isinstance(value, torch.Tensor) or tuple(value.shape) != (cfg.obs_size,):
+            shape = tuple(value.shape) if isinstance(value, torch.Tensor) else type(value).__name__
+            raise fail(f"{key} has shape {shape}, expected ({cfg.obs_size},) (the observation "
+                       f"size of its config)")
+        if not torch.isfinite(value).all() or (key == "obs_var" and (value < 0).any()):
+            raise fail(f"{key} holds NaN, infinite{' or negative' * (key == 'obs_var')} values")
+    for key in ("step", "obs_count", "wall_seconds") + (("iteration",) if for_training else ()):
+        value = state[key]
+        if isinstance(value, bool) or not isinstance(value, numbers.Real) or \
+                not np.isfinite(value) or value < 0:
+            raise fail(f"{key} must be a number >= 0, got {value!r}")
     return state
 
 
@@ -1981,9 +2243,15 @@ def export_policy(checkpoint: str | os.PathLike, path: str | os.PathLike) -> Non
 
 
 def _restore(agent, optimizer, norm: RunningNorm, state: dict) -> None:
+    """Networks, optimiser and observation statistics from a checkpoint (load_checkpoint
+    has checked the networks; a damaged optimiser state is only found here)."""
     agent.load_state_dict(state["agent"])
     if optimizer is not None:
-        optimizer.load_state_dict(state["optimizer"])
+        try:
+            optimizer.load_state_dict(state["optimizer"])
+        except (KeyError, TypeError, ValueError, RuntimeError) as error:
+            raise CheckpointError(f"its optimizer state does not fit the networks "
+                                  f"({type(error).__name__}: {error})") from None
     norm.mean, norm.var = state["obs_mean"].numpy(), state["obs_var"].numpy()
     norm.count = float(state["obs_count"])
 
@@ -1995,25 +2263,44 @@ def config_from_checkpoint(state: dict, **overrides) -> Config:
     return Config(**values)
 
 
-# What may change when a run is resumed: how it uses the machine, not what it learns.
-RESUME_OVERRIDES = ("threads", "torch_threads", "checkpoint_every")
+# What may change when a run is resumed: how it uses the machine, and its length (--steps, to
+# extend a run: the schedules of the learning rate, epsilon and beta then stretch to the new end).
+RESUME_OVERRIDES = ("threads", "torch_threads", "checkpoint_every", "steps")
 
 
 def train(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
           log=print, on_update=None, resume_overrides: dict | None = None) -> dict:
     """PPO with the curriculum. Writes run_dir/config.json, metrics.jsonl (one line per
-    update) and checkpoint.pt (periodically, at the end, and on Ctrl-C / SIGTERM).
-    resume=True continues from run_dir/checkpoint.pt (its config wins, except the
-    RESUME_OVERRIDES given in resume_overrides). on_update(step,
-    agent, norm), if given, is called before the first update and after each one (the
-    ablation evaluates there). Returns the last metrics line."""
+    update) and checkpoint.pt (at the start, periodically, at the end, and on Ctrl-C /
+    SIGTERM). resume=True continues from run_dir/checkpoint.pt (its config wins, except the
+    RESUME_OVERRIDES given in resume_overrides). A fresh run refuses a folder that holds a
+    run; the folder is locked while the run lives (claim_run_dir). on_update(step, agent,
+    norm), if given, is called before the first update and after each one (the ablation
+    evaluates there). Returns the last metrics line."""
+    run_dir = Path(run_dir)
+    lock, created = claim_run_dir(run_dir, resume, log)
+    try:
+        return _train(cfg, run_dir, resume, log, on_update, resume_overrides or {})
+    finally:
+        release_run_dir(lock, created)
+
+
+def _train(cfg: Config, run_dir: Path, resume: bool, log, on_update, resume_overrides: dict
+           ) -> dict:
     import signal
     import torch
-    run_dir = Path(run_dir)
     state = None
     if resume:
         state = load_checkpoint(run_dir / "checkpoint.pt", for_training=True)
-        cfg = config_from_checkpoint(state, **(resume_overrides or {}))
+        if resume_overrides.get("steps", np.inf) < state["step"]:
+            raise CheckpointError(f"{run_dir}: --steps {resume_overrides['steps']:,} is below "
+                                  f"the step the run has reached ({state['step']:,})")
+        cfg = config_from_checkpoint(state, **resume_overrides)
+        changed = {k: (state["config"].get(k), resume_overrides[k]) for k in RESUME_OVERRIDES
+                   if k in resume_overrides and state["config"].get(k) != resume_overrides[k]}
+        if changed:
+            log("resume: applied " + ", ".join(f"--{k.replace('_', '-')} {old} -> {new}"
+                                               for k, (old, new) in changed.items()))
     torch_threads = cfg.torch_threads or os.cpu_count()
     bf16 = use_bf16(cfg)
     act_dtype = torch.bfloat16 if bf16 else torch.float32
@@ -2041,17 +2328,23 @@ def train(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
     norm = RunningNorm(cfg.obs_size)
     step, iteration, wall_before = 0, 0, 0.0
     if state is not None:
-        _restore(agent, optimizer, norm, state)
+        try:
+            _restore(agent, optimizer, norm, state)
+        except CheckpointError as error:
+            raise CheckpointError(f"{run_dir / 'checkpoint.pt'}: {error}") from None
         step, iteration = int(state["step"]), int(state["iteration"])
         wall_before = float(state["wall_seconds"])
-        rng.bit_generator.state = state["numpy_rng"]
-        torch.set_rng_state(state["torch_rng"])
+        try:
+            rng.bit_generator.state = state["numpy_rng"]
+            torch.set_rng_state(state["torch_rng"])
+        except (KeyError, TypeError, ValueError, RuntimeError) as error:
+            raise CheckpointError(f"{run_dir / 'checkpoint.pt'}: its random states are "
+                                  f"damaged ({type(error).__name__}: {error})") from None
         log(f"resuming {run_dir} at step {step:,} of {cfg.steps:,}")
-        # lines logged after the checkpoint are of updates about to be redone: drop them
-        keep_rows_up_to(run_dir / "metrics.jsonl", step)
-    else:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        write_json_atomic(run_dir / "config.json", dataclasses.asdict(cfg))
+        # lines logged after the checkpoint are of updates about to be redone, and a line
+        # torn by a crash would swallow the next one: drop both
+        repair_jsonl(run_dir / "metrics.jsonl", step, log)
+    write_json_atomic(run_dir / "config.json", dataclasses.asdict(cfg))
     if cur.scaled:
         log(f"note: {cfg.steps:,} steps are too few for the paper's slot lengths; slots "
             f"shortened to {cur.slot_steps[0] // cfg.num_envs * cfg.control_dt:.0f} s "
@@ -2082,8 +2375,16 @@ def train(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
         if tag:
             log(f"checkpoint saved ({tag}) at step {step:,}: {run_dir / 'checkpoint.pt'}")
 
+    per_update = T * N
+    end = -(-cfg.steps // per_update) * per_update     # whole updates: cfg.steps rounded up
+    if end != cfg.steps:
+        log(f"note: training runs whole PPO updates of {per_update:,} steps; it ends at step "
+            f"{end:,}")
     start = last_print = time.perf_counter()
+    if state is None:
+        checkpoint()        # a run killed at any time can be resumed, even before update 1
     last_checkpoint = step
+    saving_failed = False
     slot, motion, phase = curriculum_slot(cur, step)
     env.set_clip(motions.index(motion))
     obs = env.reset()
@@ -2202,27 +2503,33 @@ def train(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
                     **{k: float(np.mean([s[k] for s in stats])) for k in stats[0]}}
             episodes_total += max(0, len(finished) - 100)
             finished = finished[-100:]
-            with open(run_dir / "metrics.jsonl", "a") as f:
-                f.write(json.dumps(line) + "\n")
+            try:
+                append_jsonl(run_dir / "metrics.jsonl", line)
+            except OSError as error:
+                raise OutputError(f"{run_dir / 'metrics.jsonl'}: could not append "
+                                  f"({error.strerror or error})") from None
             now = time.perf_counter()
             if now - last_print >= 30 or step >= cfg.steps or iteration == 1:
                 last_print = now
                 rate = (step - (state["step"] if state else 0)) / (now - start)
-                eta = (cfg.steps - step) / max(rate, 1e-9)
-                log(f"step {step:>11,}/{cfg.steps:,}  {rate:6.0f} steps/s  ETA {eta / 60:6.1f} min  "
+                eta = (end - step) / max(rate, 1e-9)
+                log(f"step {step:>11,}/{end:,}  {rate:6.0f} steps/s  ETA {eta / 60:6.1f} min  "
                     f"reward {line['episode_reward'] or 0:7.2f}  length "
                     f"{line['episode_length'] or 0:6.1f}  " +
                     (f"motions mixed ({len(motions)})" if cfg.mix_motions else
                      f"motion {motion} (slot {slot + 1}/{len(cur.slots)}, phase {phase})"))
             if step - last_checkpoint >= cfg.checkpoint_every:
+                saving_failed = True        # if it raises: no second try in `finally`
                 checkpoint()
+                saving_failed = False
                 last_checkpoint = step
             if on_update is not None:
                 on_update(step, agent, norm)
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
-        checkpoint("interrupted by " + stop["signal"] if stop["signal"] else "end")
+        if not saving_failed:
+            checkpoint("interrupted by " + stop["signal"] if stop["signal"] else "end")
     return line
 
 
@@ -2438,7 +2745,7 @@ def play(checkpoint: str, target: str, clips_dir: str, video: str | None, overri
                                   "to record headless (with MUJOCO_GL=egl)")
         viewer = mujoco_viewer.launch_passive(env.model, data)   # would shadow `mujoco`)
     else:
-        renderer = mujoco.Renderer(env.model, height, width)
+        renderer = make_renderer(env.model, height, width)
         camera = tracking_camera()
     k = 0
     while True:
@@ -2464,18 +2771,6 @@ def play(checkpoint: str, target: str, clips_dir: str, video: str | None, overri
         log(f"wrote {video}")
 
 
-def read_metrics(run_dir: str | os.PathLike, name: str = "metrics.jsonl") -> list[dict]:
-    """The metrics lines of a run (a line cut short by an interruption is skipped)."""
-    rows = []
-    with open(Path(run_dir) / name) as f:
-        for line in f:
-            try:
-                rows.append(json.loads(line))
-            except json.JSONDecodeError:
-                pass
-    return rows
-
-
 def paper_figures(run_dir: str | os.PathLike, checkpoint: str | os.PathLike | None,
                   out_dir: str | os.PathLike, episodes: int = 5, log=print) -> dict:
     """Figs. 3, 5 and 6 of the paper, drawn with matplotlib into out_dir:
@@ -2493,10 +2788,9 @@ def paper_figures(run_dir: str | os.PathLike, checkpoint: str | os.PathLike | No
     checkpoint = checkpoint or Path(run_dir) / "checkpoint.pt"
 
     def save(fig, name):
-        tmp = out_dir / (name + ".tmp.png")
-        fig.savefig(tmp, dpi=90)
+        with atomic_path(out_dir / (name + ".png"), suffix=".png") as tmp:
+            fig.savefig(tmp, dpi=90)
         plt.close(fig)
-        os.replace(tmp, out_dir / (name + ".png"))
         log(f"wrote {out_dir / (name + '.png')}")
 
     agent, norm, cfg = load_policy(checkpoint)
@@ -2591,11 +2885,6 @@ def ablation_config(base: Config, variant: str, motion: str, clip: Clip, seed: i
     return dataclasses.replace(cfg, k_b=float(variant[2:]))
 
 
-def _read_jsonl(path: Path) -> list[dict]:
-    """The rows of a JSON-lines file ([] if there is none; a line cut short is skipped)."""
-    return read_metrics(path.parent, path.name) if path.is_file() else []
-
-
 def ablation_run(cfg: Config, clip: Clip, run_dir: Path, eval_every: int, episodes: int = 10,
                  log=print) -> bool:
     """Train one variant (resuming if run_dir holds a checkpoint) and evaluate it every
@@ -2613,8 +2902,8 @@ def ablation_run(cfg: Config, clip: Clip, run_dir: Path, eval_every: int, episod
             raise CheckpointError(f"{run_dir}: holds a run with another config (checkpoint vs "
                                   f"now: {differ}); delete it or use another --run-dir")
         # evaluations after the checkpoint are of a policy about to be retrained
-        keep_rows_up_to(evals_path, int(state["step"]))
-    done = _read_jsonl(evals_path)
+        repair_jsonl(evals_path, int(state["step"]), log)
+    done = read_jsonl(evals_path)
 
     def evaluate_now(step: int, agent, norm) -> None:
         last = done[-1]["step"] if done else None
@@ -2626,8 +2915,7 @@ def ablation_run(cfg: Config, clip: Clip, run_dir: Path, eval_every: int, episod
             "completed", "episodes", "mean_length", "clip_steps", "pos_err_mean",
             "rot_err_mean_deg", "joint_dev_mean_deg")}}
         done.append(row)
-        with open(evals_path, "a") as f:
-            f.write(json.dumps(row) + "\n")
+        append_jsonl(evals_path, row)
 
     if cfg.k_b == 0:            # replay: nothing to learn, evaluate once
         if not done:
@@ -2686,7 +2974,7 @@ def ablation_report(run_dir: str | os.PathLike, completed: int = 9, pos_err: flo
     run_dir = Path(run_dir)
     table = {}
     for folder in sorted(run_dir.glob("*/*/seed*")):
-        evals = _read_jsonl(folder / "evals.jsonl")
+        evals = read_jsonl(folder / "evals.jsonl")
         if not evals:
             continue
         cfg = json.loads((folder / "config.json").read_text())
@@ -2782,10 +3070,9 @@ def ablation_report(run_dir: str | os.PathLike, completed: int = 9, pos_err: flo
     fig.tight_layout()
     out_dir = Path(out_dir or run_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    tmp = out_dir / "ablation.png.tmp.png"
-    fig.savefig(tmp, dpi=90)
+    with atomic_path(out_dir / "ablation.png", suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=90)
     plt.close(fig)
-    os.replace(tmp, out_dir / "ablation.png")
     summary = {m: {v: {s: {k: r[k] for k in ("k_b", "feedforward", "joint_reward_weight",
                                               "budget", "trained_steps", "steps_to_criterion",
                                               "final")}
@@ -3129,6 +3416,15 @@ def tracking_camera(azimuth: float = 150.0) -> mujoco.MjvCamera:
     return camera
 
 
+def make_renderer(model: mujoco.MjModel, height: int, width: int) -> mujoco.Renderer:
+    """An offscreen renderer, or one clear error where OpenGL is missing."""
+    try:
+        return mujoco.Renderer(model, height, width)
+    except Exception as error:   # mujoco.FatalError, or an ImportError from the GL backend
+        raise OutputError(f"cannot render: no OpenGL context ({str(error)[:120]}); on a "
+                          f"machine without a display set MUJOCO_GL=egl (or osmesa)") from None
+
+
 def render_clip(clip: Clip, path: str | os.PathLike | None = None, fps: float = 25.0,
                 width: int = 320, height: int = 240, seconds: float | None = None,
                 azimuth: float = 150.0) -> list[np.ndarray]:
@@ -3142,7 +3438,7 @@ def render_clip(clip: Clip, path: str | os.PathLike | None = None, fps: float = 
     joints, pos, quat = sample_clip(clip, times)
     camera = tracking_camera(azimuth)
     frames = []
-    with mujoco.Renderer(model, height, width) as renderer:
+    with make_renderer(model, height, width) as renderer:
         for k in range(len(times)):
             pose_h1(model, data, pos[k], quat[k], joints[k])
             camera.lookat[:] = [pos[k, 0], pos[k, 1], 0.85]
@@ -3158,10 +3454,8 @@ def write_gif(frames: list[np.ndarray], path: str | os.PathLike, fps: float) -> 
     path = Path(path)
     if path.suffix.lower() != ".gif":
         raise ValueError(f"{path}: videos are written as GIF; give a path ending in .gif")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp.gif")
-    iio.imwrite(tmp, np.stack(frames), duration=1000.0 / fps, loop=0)
-    os.replace(tmp, path)
+    with atomic_path(path, suffix=".gif") as tmp:
+        iio.imwrite(tmp, np.stack(frames), duration=1000.0 / fps, loop=0)
 
 
 def contact_sheet(frames: list[np.ndarray], count: int = 6, columns: int = 3) -> np.ndarray:
@@ -3193,42 +3487,9 @@ def plot_joints(clip: Clip, path: str | os.PathLike) -> None:
     axes[-1].set_xlabel("time (s)")
     fig.suptitle(f"{clip.name}: H1 joint angles (dotted: joint limits)")
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp" + path.suffix)
-    fig.savefig(tmp, dpi=80)
+    with atomic_path(path, suffix=Path(path).suffix) as tmp:
+        fig.savefig(tmp, dpi=80)
     plt.close(fig)
-    os.replace(tmp, path)
-
-
-def keep_rows_up_to(path: Path, step: int) -> None:
-    """Rewrite a JSON-lines log (atomically) without its rows past `step`."""
-    if not path.is_file():
-        return
-    rows = read_metrics(path.parent, path.name)
-    if all(r["step"] <= step for r in rows):
-        return
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        f.writelines(json.dumps(r) + "\n" for r in rows if r["step"] <= step)
-    os.chmod(tmp, 0o644)
-    os.replace(tmp, path)
-
-
-def write_json_atomic(path: str | os.PathLike, obj) -> None:
-    """Write JSON to a temporary file in the same folder, then rename: a reader never sees a
-    half-written file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=2)
-        os.chmod(tmp, 0o644)         # mkstemp makes it private; a result file is not
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 # =============================================================================================
@@ -3238,6 +3499,8 @@ def write_json_atomic(path: str | os.PathLike, obj) -> None:
 def _motion_command(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     model = load_model()
     if args.command == "clips":
+        if args.json:
+            check_output(args.json, "--json")
         paths = motion_paths(args.motions, args.clips)
         report = {}
         print(f"{'motion':11s} {'clip':34s} {'frames':>6s} {'s':>5s} {'keypoint err (m)':>16s} "
@@ -3288,9 +3551,6 @@ def _motion_command(args: argparse.Namespace, parser: argparse.ArgumentParser) -
             write_json_atomic(args.json, report)
         return 0
     if args.command == "show":
-        path = find_motion(args.motion, args.clips) if args.motion in MOTIONS else Path(args.motion)
-        clip, rep = load_motion(path, model)
-        print(f"{path}: {len(clip.time)} frames, {clip.duration:.2f} s")
         if not (args.video or args.frames or args.plot):
             parser.error("nothing to do: give --video PATH.gif, --frames PATH.png or --plot PATH.png")
         for option in ("video", "frames", "plot"):
@@ -3298,6 +3558,11 @@ def _motion_command(args: argparse.Namespace, parser: argparse.ArgumentParser) -
             wanted = ".gif" if option == "video" else ".png"
             if target and not target.lower().endswith(wanted):
                 parser.error(f"--{option} must end in {wanted}, got {target}")
+            if target:
+                check_output(target, "--" + option)
+        path = find_motion(args.motion, args.clips) if args.motion in MOTIONS else Path(args.motion)
+        clip, rep = load_motion(path, model)
+        print(f"{path}: {len(clip.time)} frames, {clip.duration:.2f} s")
         if args.plot:
             plot_joints(clip, args.plot)
             print(f"wrote {args.plot}")
@@ -3316,6 +3581,7 @@ def _motion_command(args: argparse.Namespace, parser: argparse.ArgumentParser) -
     # convert
     if not args.output.endswith(".clip.npz"):
         parser.error(f"the output must end in .clip.npz, got {args.output}")
+    check_output(args.output, "output")
     clip, rep = load_motion(args.input, model)
     save_clip(clip, args.output, source=str(args.input))
     print(f"wrote {args.output}: {len(clip.time)} frames, {clip.duration:.2f} s")
@@ -3335,13 +3601,15 @@ def _learning_command(args: argparse.Namespace, argv: list[str],
                  if k not in ("motions", "clips")}
     if sum(bool(x) for x in (args.eval, args.play, args.resume)) > 1:
         parser.error("give only one of --eval, --play and --resume")
+    try:
+        Config(**overrides)    # validate the flags given before any work
+    except ValueError as error:
+        parser.error(str(error))
     if args.eval:
-        try:
-            if args.episodes < 1:
-                raise ValueError(f"--episodes must be at least 1, got {args.episodes}")
-            Config(**overrides)    # validate the overrides
-        except ValueError as error:
-            parser.error(str(error))
+        if args.episodes < 1:
+            parser.error(f"--episodes must be at least 1, got {args.episodes}")
+        if args.json:
+            check_output(args.json, "--json")
         motion_paths(args.motions, args.clips)      # a clear error before loading anything
         checkpoint = None if args.eval.lower() == "none" else args.eval
         evaluate(checkpoint, args.motions, args.clips, args.episodes, overrides, args.json)
@@ -3351,10 +3619,13 @@ def _learning_command(args: argparse.Namespace, argv: list[str],
             parser.error("--play needs --motion NAME (or a clip path)")
         if args.video and not args.video.lower().endswith(".gif"):
             parser.error(f"--video must end in .gif, got {args.video}")
+        if args.video:
+            check_output(args.video, "--video")
         play(args.play, args.motion, args.clips, args.video, overrides)
         return 0
     if args.resume:
-        other = sorted(set(overrides) - set(RESUME_OVERRIDES))
+        other = sorted((given & config_names) - set(RESUME_OVERRIDES)) + \
+            (["run_dir"] if args.run_dir else [])
         if other:
             flags = lambda names: ", ".join("--" + k.replace("_", "-") for k in names)  # noqa
             parser.error(f"--resume continues the run with its own config; only "
@@ -3366,6 +3637,9 @@ def _learning_command(args: argparse.Namespace, argv: list[str],
     except ValueError as error:
         parser.error(str(error))
     names = list(motion_paths(cfg.motions, cfg.clips))   # a clear error before training
+    unknown = sorted(set(cfg.curriculum.split(",")) - set(names)) if cfg.curriculum else []
+    if unknown:
+        parser.error(f"--curriculum: {unknown} are not among the motions {names}")
     label = "all" if cfg.motions == "all" else "+".join(names[:3]) + \
         (f"+{len(names) - 3}" if len(names) > 3 else "")
     run_dir = args.run_dir or str(HERE / "runs" / (label + "-" + time.strftime("%Y%m%d-%H%M%S")))
@@ -3377,7 +3651,7 @@ def _learning_command(args: argparse.Namespace, argv: list[str],
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        prog="instruction_learning.py",
+        prog="instruction_learning.py", allow_abbrev=False,   # --step is not --steps
         description="Instruction learning for Unitree H1 whole-body motion (Xu et al.).")
     parser.epilog = ("Train: instruction_learning.py --motions all [--steps N] [--run-dir DIR]; "
                      "resume: --resume RUN_DIR; evaluate: --eval CHECKPOINT [--motions ...] "
@@ -3401,7 +3675,7 @@ def main(argv: list[str] | None = None) -> int:
     add_config_flags(parser)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
-    p = sub.add_parser("bench", help="physics and environment throughput")
+    p = sub.add_parser("bench", allow_abbrev=False, help="physics and environment throughput")
     p.add_argument("--control-steps", type=int, default=1000,
                    help="control steps to time per case")
     p.add_argument("--train-updates", type=int, default=3,
@@ -3409,12 +3683,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", metavar="PATH", help="also write the figures as JSON to PATH")
     add_config_flags(p)
 
-    p = sub.add_parser("drives", help="measure how well the joint servos track a moving target")
+    p = sub.add_parser("drives", allow_abbrev=False, help="measure how well the joint servos track a moving target")
     p.add_argument("--frequency", type=float, default=1.0, help="sine frequency, Hz")
     p.add_argument("--amplitude", type=float, default=0.5, help="sine amplitude, rad")
     add_config_flags(p)
 
-    p = sub.add_parser("clips", help="find the motion clips, retarget them to H1 and report "
+    p = sub.add_parser("clips", allow_abbrev=False, help="find the motion clips, retarget them to H1 and report "
                        "the retargeting's quality")
     p.add_argument("--clips", default=str(CLIPS_DIR), metavar="DIR",
                    help="folder of clips: AMASS .npz files, H2O folders or .clip.npz "
@@ -3425,7 +3699,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="H1 clips: prepare_clip's planted-foot tolerance (m)")
     p.add_argument("--json", metavar="PATH", help="also write the report as JSON to PATH")
 
-    p = sub.add_parser("show", help="play a clip kinematically on H1 (no physics): GIF video, "
+    p = sub.add_parser("show", allow_abbrev=False, help="play a clip kinematically on H1 (no physics): GIF video, "
                        "frames and a plot of the 19 joint angles")
     p.add_argument("motion", help="a motion name (" + ", ".join(MOTIONS) + ") or the path of "
                    "an AMASS .npz, an H2O folder or a .clip.npz")
@@ -3440,14 +3714,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--height", type=int, default=240, help="video height in pixels")
     p.add_argument("--azimuth", type=float, default=150.0, help="camera azimuth, degrees")
 
-    p = sub.add_parser("figures", help="draw the paper's Figs. 3, 5 and 6 from a run folder "
+    p = sub.add_parser("figures", allow_abbrev=False, help="draw the paper's Figs. 3, 5 and 6 from a run folder "
                        "and a checkpoint")
     p.add_argument("run", help="the training run folder (metrics.jsonl)")
     p.add_argument("--checkpoint", help="checkpoint to evaluate (default: RUN/checkpoint.pt)")
     p.add_argument("--out", default="figures", help="output folder (default: figures/)")
     p.add_argument("--episodes", type=int, default=5, help="evaluation episodes per task")
 
-    p = sub.add_parser("ablation", help="what instruction learning buys: train each variant "
+    p = sub.add_parser("ablation", allow_abbrev=False, help="what instruction learning buys: train each variant "
                        "(k_b sweep, no feedforward) with the same seed and budget, evaluate as "
                        "it learns, then tabulate and plot (README 'What instruction learning "
                        "buys')")
@@ -3463,7 +3737,7 @@ def main(argv: list[str] | None = None) -> int:
     add_config_flags(p)
     p.set_defaults(motions="guitar,golf", steps=1_000_000)   # the budget of each run
 
-    p = sub.add_parser("leaveout", help="k-fold over motion families: train on all but one "
+    p = sub.add_parser("leaveout", allow_abbrev=False, help="k-fold over motion families: train on all but one "
                        "family, play the held-out one (and --also) with the policy and replay")
     p.add_argument("--folds", default="families", help="the held-out families: 'families' "
                    "(one fold per family of the motions: the paper's seven as swings, "
@@ -3477,7 +3751,7 @@ def main(argv: list[str] | None = None) -> int:
                    "leaveout.json go")
     add_config_flags(p)
 
-    p = sub.add_parser("robustness", help="what each motion withstands, with the policy and "
+    p = sub.add_parser("robustness", allow_abbrev=False, help="what each motion withstands, with the policy and "
                        "with pure replay: the largest push, the mass and friction ranges")
     p.add_argument("checkpoint", help="a checkpoint .pt or a run folder ('none': replay only)")
     p.add_argument("--motions", default="all", help="as for training: names, clip paths, "
@@ -3497,12 +3771,12 @@ def main(argv: list[str] | None = None) -> int:
                    help="a setting passes when at least this share of episodes completes")
     p.add_argument("--json", metavar="PATH", help="also write the table as JSON")
 
-    p = sub.add_parser("export", help="write a checkpoint's policy alone (no optimiser), "
+    p = sub.add_parser("export", allow_abbrev=False, help="write a checkpoint's policy alone (no optimiser), "
                        "for shipping")
     p.add_argument("checkpoint", help="a checkpoint .pt or a run folder")
     p.add_argument("output", help="output .pt path")
 
-    p = sub.add_parser("convert", help="convert an AMASS file or an H2O folder into the "
+    p = sub.add_parser("convert", allow_abbrev=False, help="convert an AMASS file or an H2O folder into the "
                        "project's clip format (.clip.npz, H1 joint angles and pelvis pose)")
     p.add_argument("input", help="AMASS *_poses.npz / *_stageii.npz, or an H2O clip folder")
     p.add_argument("output", help="output path, ending in .clip.npz")
@@ -3516,6 +3790,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.command in ("clips", "show", "convert"):
             return _motion_command(args, parser)
         if args.command == "export":
+            check_output(args.output, "output")
             export_policy(args.checkpoint, args.output)
             print(f"wrote {args.output}")
             return 0
@@ -3529,6 +3804,8 @@ def main(argv: list[str] | None = None) -> int:
                 parser.error("--episodes must be >= 1 and --min-completed in (0, 1]")
             if min(values["pushes"]) < 0 or min(values["masses"] + values["frictions"]) <= 0:
                 parser.error("pushes must be >= 0, mass and friction scales > 0")
+            if args.json:
+                check_output(args.json, "--json")
             motion_paths(args.motions, args.clips)
             checkpoint = None if args.checkpoint.lower() == "none" else args.checkpoint
             robustness(checkpoint, args.motions, args.clips, args.episodes, values["pushes"],
@@ -3538,11 +3815,14 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "figures":
             if not (Path(args.run) / "metrics.jsonl").is_file():
                 parser.error(f"{args.run}: not a training run folder (no metrics.jsonl)")
+            if Path(args.out).exists() and not Path(args.out).is_dir():
+                parser.error(f"--out {args.out}: is a file; expected a folder for the figures")
+            check_output(Path(args.out) / "fig3_cumulative_reward.png", "--out")
             paper_figures(args.run, args.checkpoint, args.out, args.episodes)
             return 0
         if args.command is None:
             return _learning_command(args, argv, parser)
-    except (MotionFileError, CheckpointError) as error:
+    except (MotionFileError, CheckpointError, OutputError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     try:
@@ -3561,7 +3841,7 @@ def main(argv: list[str] | None = None) -> int:
             else:
                 folds = expand_folds(folds, cfg.motions, cfg.clips)
             leave_out(cfg, folds, args.run_dir, args.also, args.episodes)
-        except (MotionFileError, CheckpointError) as error:
+        except (MotionFileError, CheckpointError, OutputError) as error:
             print(f"error: {error}", file=sys.stderr)
             return 2
         return 0
@@ -3582,12 +3862,18 @@ def main(argv: list[str] | None = None) -> int:
                 ablation_report(args.run_dir)
             else:
                 ablation(cfg, variants, seeds, cfg.steps, args.eval_every, args.run_dir)
-        except (FileNotFoundError, MotionFileError, CheckpointError) as error:
+        except (FileNotFoundError, MotionFileError, CheckpointError, OutputError) as error:
             print(f"error: {error}", file=sys.stderr)
             return 2
     elif args.command == "bench":
         if args.control_steps < 10:
             parser.error(f"--control-steps must be at least 10, got {args.control_steps}")
+        if args.json:
+            try:
+                check_output(args.json, "--json")
+            except OutputError as error:
+                print(f"error: {error}", file=sys.stderr)
+                return 2
         bench(cfg, steps=args.control_steps, json_path=args.json,
               train_updates=args.train_updates)
     elif args.command == "drives":

@@ -3,6 +3,8 @@ the environment's bookkeeping, and the command line. Run: python -m pytest -q"""
 
 import dataclasses
 import json
+import os
+import re
 import subprocess
 import sys
 
@@ -395,11 +397,36 @@ def test_thread_count_does_not_change_the_result():
 
 # ------------------------------------------------------------------------------ config, CLI
 
-def test_config_rejects_inconsistent_timesteps():
-    with pytest.raises(ValueError, match="whole multiple"):
-        il.Config(control_dt=0.02, physics_dt=0.003)
-    with pytest.raises(ValueError, match="k_k must be in"):
-        il.Config(k_k=1.0)
+@pytest.mark.parametrize("settings, message", [
+    (dict(control_dt=0.02, physics_dt=0.003), "whole multiple"),
+    (dict(physics_dt=0.0), r"physics_dt \(--physics-dt\) must be in \(0, 1\], got 0.0"),
+    (dict(k_k=1.0), r"k_k \(--k-k\) must be in \[0, 1\), got 1.0"),
+    (dict(k_b=-30.0), r"k_b \(--k-b\) must be in \[0, 360\], got -30.0"),
+    (dict(k_b=float("nan")), r"k_b \(--k-b\) must be a finite number, got nan"),
+    (dict(k_b=float("inf")), r"k_b \(--k-b\) must be a finite number, got inf"),
+    (dict(num_envs=2.5), r"num_envs \(--num-envs\) must be a whole number, got 2.5"),
+    (dict(steps=True), r"steps \(--steps\) must be a whole number, got True"),
+    (dict(hold_pelvis="yes"), r"hold_pelvis \(--hold-pelvis\) must be true or false"),
+    (dict(motions=3), r"motions \(--motions\) must be text, got 3"),
+    (dict(seed=-1), r"seed \(--seed\) must be in \[0, inf\)"),
+    (dict(gamma=1.5), r"gamma \(--gamma\) must be in \[0, 1\]"),
+    (dict(max_angle_deg=0.0), r"max_angle_deg \(--max-angle-deg\) must be in \(0, 180\]"),
+])
+def test_config_refuses_bad_values_naming_the_setting(settings, message):
+    with pytest.raises(ValueError, match=message):
+        il.Config(**settings)
+    with pytest.raises(ValueError, match=message):   # replace() checks the same way
+        dataclasses.replace(il.Config(), **settings)
+
+
+def test_config_ranges_name_real_settings_and_hold_the_defaults():
+    names = {f.name for f in dataclasses.fields(il.Config)}
+    assert set(il.CONFIG_RANGES) <= names
+    for name, interval in il.CONFIG_RANGES.items():
+        assert il.in_interval(getattr(il.Config(), name), interval), name
+    assert il.in_interval(0.0, "[0, 1)") and not il.in_interval(1.0, "[0, 1)")
+    assert not il.in_interval(0.0, "(0, 1]") and il.in_interval(1.0, "(0, 1]")
+    assert il.Config(k_b=np.float64(20.0), seed=np.int64(3)).seed == 3   # numpy numbers pass
 
 
 def test_every_config_field_is_a_command_line_flag():
@@ -608,11 +635,15 @@ def test_amass_reader_reads_smpl_h_and_smpl_x(tmp_path):
 @pytest.mark.parametrize("overrides, message", [
     (dict(poses=None), r"missing key\(s\) \['poses'\]"),
     (dict(mocap_framerate=None), "missing frame rate"),
-    (dict(mocap_framerate=np.array(0.0)), "must be a positive number"),
+    (dict(mocap_framerate=np.array(0.0)), "must be a number from 1 to 1000"),
+    (dict(mocap_framerate=np.array(1e300)), "must be a number from 1 to 1000"),
+    (dict(mocap_framerate=np.array(1e-300)), "must be a number from 1 to 1000"),
     (dict(poses=np.zeros((5, 10))), r"'poses' has shape \(5, 10\)"),
-    (dict(poses=np.zeros((0, 156)), trans=np.zeros((0, 3))), "zero frames"),
+    (dict(poses=np.zeros((0, 156)), trans=np.zeros((0, 3))), r"has 0 frame\(s\)"),
+    (dict(poses=np.zeros((1, 156)), trans=np.zeros((1, 3))), r"has 1 frame\(s\); a motion "
+     "needs at least 2"),
     (dict(trans=np.zeros((4, 3))), r"'trans' has shape \(4, 3\), expected \(5, 3\)"),
-    (dict(poses=np.full((5, 156), np.nan)), "NaN or infinite"),
+    (dict(poses=np.full((5, 156), np.nan)), "NaN or infinite values \\(first at frame 0"),
 ])
 def test_amass_reader_errors_name_the_file_and_the_problem(tmp_path, overrides, message):
     path = write_amass(tmp_path / "bad_poses.npz", **overrides)
@@ -624,8 +655,10 @@ def test_amass_reader_errors_name_the_file_and_the_problem(tmp_path, overrides, 
 def test_amass_reader_rejects_a_file_that_is_not_npz(tmp_path):
     path = tmp_path / "text_poses.npz"
     path.write_text("hello")
-    with pytest.raises(il.MotionFileError, match="not a readable .npz"):
+    with pytest.raises(il.MotionFileError, match=r"not an .npz file \(an .npz is a zip"):
         il.load_amass(path)
+    with pytest.raises(il.MotionFileError, match=r"not an .npz file"):
+        il.load_clip_file(path)
     with pytest.raises(il.MotionFileError, match="no such file"):
         il.load_amass(tmp_path / "missing_poses.npz")
 
@@ -845,7 +878,7 @@ def test_clip_file_roundtrip_and_errors(tmp_path):
     np.testing.assert_array_equal(back.joints, clip.joints)
     np.testing.assert_allclose(back.pelvis_quat, clip.pelvis_quat)
     (tmp_path / "broken.clip.npz").write_bytes(b"not a zip")
-    with pytest.raises(il.MotionFileError, match="not a readable clip file"):
+    with pytest.raises(il.MotionFileError, match=r"broken.clip.npz: not an .npz file"):
         il.load_motion(tmp_path / "broken.clip.npz")
     with pytest.raises(il.MotionFileError, match="no such file or folder"):
         il.load_motion(tmp_path / "nothing.bvh")
@@ -1422,9 +1455,6 @@ def test_interrupt_saves_a_checkpoint_and_resume_continues(tmp_path):
     assert 0 < stopped_at < 200_000
     metrics = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     assert metrics[-1]["step"] == stopped_at
-    # resume with a budget just above where it stopped: it continues the count
-    state["config"]["steps"] = stopped_at + 2000
-    il.save_checkpoint(run / "checkpoint.pt", state)
     # an update logged after the last checkpoint (a run killed between the two) is redone
     with open(run / "metrics.jsonl", "a") as f:
         f.write(json.dumps({**metrics[-1], "step": stopped_at + 1}) + "\n")
@@ -1432,9 +1462,13 @@ def test_interrupt_saves_a_checkpoint_and_resume_continues(tmp_path):
     refused = run_cli("--resume", str(run), "--k-b", "10")
     assert refused.returncode == 2 and "--resume continues the run with its own config" in \
         refused.stderr and "--k-b" in refused.stderr
-    proc = train_cli("--resume", str(run), "--threads", "1", "--torch-threads", "1")
+    # resume with a budget just above where it stopped (--steps extends a run): it continues
+    proc = train_cli("--resume", str(run), "--threads", "1", "--torch-threads", "1",
+                     "--steps", str(stopped_at + 2000))
     out, _ = proc.communicate(timeout=300)
     assert proc.returncode == 0, out
+    assert f"applied --threads 0 -> 1, --torch-threads 0 -> 1, --steps 200000 -> " \
+           f"{stopped_at + 2000}" in out
     assert f"resuming {run} at step {stopped_at:,}" in out
     assert il.load_checkpoint(run)["config"]["torch_threads"] == 1
     metrics = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
@@ -2005,3 +2039,260 @@ def test_anchor_planted_feet_takes_the_swivel_and_slide_out_of_standing_feet():
     # a foot in the air may turn: nothing is taken out while neither foot stands
     free, most_turn, _ = il.anchor_planted_feet(moving, np.zeros((T, 2), bool), model)
     assert most_turn == 0.0 and np.allclose(free.pelvis_quat, moving.pelvis_quat)
+
+
+# ------------------------------------------------------------------------------ when things go wrong
+# Each bad input or fault: the exit code, one line naming the problem, and nothing on disk
+# changed (the bytes of every file compared before and after).
+
+def run_main(capsys, *args):
+    """The command line in this process (no interpreter start-up): (exit code, stdout, stderr)."""
+    try:
+        rc = il.main([str(a) for a in args])
+    except SystemExit as exit_:        # argparse's parser.error
+        rc = exit_.code
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def snapshot(folder):
+    return {str(p.relative_to(folder)): p.read_bytes()
+            for p in sorted(Path(folder).rglob("*")) if p.is_file()}
+
+
+def copy_run(run, tmp_path):
+    import shutil
+    return Path(shutil.copytree(run, tmp_path / "run"))
+
+
+def tiny_config(**overrides):
+    return il.Config(**{**dict(motions="wave_left", steps=1000, buffer_size=960,
+                               minibatch_size=480, num_envs=8, threads=1, torch_threads=1),
+                        **overrides})
+
+
+def test_a_fresh_run_refuses_a_folder_that_holds_a_run(capsys, tmp_path, tiny_run):
+    run = copy_run(tiny_run, tmp_path)
+    before = snapshot(run)
+    rc, _, err = run_main(capsys, "--motions", "wave_left", "--steps", "1000", "--run-dir", run,
+                          *SMALL)
+    assert rc == 2 and "already holds a training run (checkpoint.pt, metrics.jsonl)" in err
+    assert f"--resume {run}" in err and len(err.strip().splitlines()) == 1
+    assert snapshot(run) == before
+    (run / "afile").write_text("x")
+    for target, message in ((run / "afile", "is a file, not a run folder"),
+                            (run / "afile" / "run", "cannot write there")):
+        rc, _, err = run_main(capsys, "--motions", "wave_left", "--run-dir", target, *SMALL)
+        assert rc == 2 and message in err and "Traceback" not in err
+    assert not (run / "afile" / "run").exists()
+
+
+def test_a_run_folder_is_locked_while_its_run_lives(capsys, tmp_path, tiny_run):
+    run = copy_run(tiny_run, tmp_path)
+    (run / il.RUN_LOCK).write_text(f"{os.getpid()}\n")     # this test process: alive
+    before = snapshot(run)
+    rc, _, err = run_main(capsys, "--resume", run)
+    assert rc == 2 and f"in use by another training (pid {os.getpid()}" in err
+    assert snapshot(run) == before
+    gone = subprocess.Popen([sys.executable, "-c", "pass"])
+    gone.wait()                                  # a pid whose process has ended: a stale lock
+    (run / il.RUN_LOCK).write_text(f"{gone.pid}\n")
+    step = il.load_checkpoint(run)["step"]
+    rc, out, err = run_main(capsys, "--resume", run, "--steps", step)   # nothing left to train
+    assert rc == 0, err
+    assert f"taking over the lock of process {gone.pid}, which is gone" in out
+    assert not (run / il.RUN_LOCK).exists()      # released at the end
+    # two trainings into one new folder at once: the second stops at once
+    lock, created = il.claim_run_dir(tmp_path / "new", resume=False, log=lambda m: None)
+    assert created and lock.read_text().split() == [str(os.getpid())]
+    with pytest.raises(il.OutputError, match="in use by another training"):
+        il.claim_run_dir(tmp_path / "new", resume=False, log=lambda m: None)
+    il.release_run_dir(lock, created)
+    assert not (tmp_path / "new").exists()       # made here, left empty: removed
+
+
+def test_resume_drops_a_torn_metrics_line_and_keeps_every_other(capsys, tmp_path, tiny_run):
+    run = copy_run(tiny_run, tmp_path)
+    text = (run / "metrics.jsonl").read_text()
+    rows = text.splitlines()
+    (run / "metrics.jsonl").write_text("\n".join(rows[:-1]) + "\n" + rows[-1][:40])  # a crash
+    step = il.load_checkpoint(run)["step"]
+    rc, out, err = run_main(capsys, "--resume", run, "--steps", step + 960)
+    assert rc == 0, err
+    assert "dropped 1 line(s) that do not parse" in out
+    assert f"applied --steps {il.load_checkpoint(tiny_run)['config']['steps']} -> " \
+           f"{step + 960}" in out
+    lines = (run / "metrics.jsonl").read_text().splitlines()
+    steps = [json.loads(line)["step"] for line in lines]          # every line parses
+    assert steps == [json.loads(r)["step"] for r in rows[:-1]] + [step + 960]
+    assert il.load_checkpoint(run)["step"] == step + 960
+    il.append_jsonl(run / "x.jsonl", {"step": 1})
+    assert (run / "x.jsonl").read_bytes() == b'{"step": 1}\n'
+
+
+def test_resume_flags_that_change_what_is_learned_are_refused(capsys, tmp_path, tiny_run):
+    run = copy_run(tiny_run, tmp_path)
+    before = snapshot(run)
+    for flags, message in ((["--k-b", "0"], "not --k-b"), (["--motions", "golf"], "not --motions"),
+                           (["--run-dir", tmp_path], "not --run-dir"),
+                           (["--steps", "10"], "--steps 10 is below the step the run has "
+                            "reached")):
+        rc, _, err = run_main(capsys, "--resume", run, *flags)
+        assert rc == 2 and message in err, err
+        assert snapshot(run) == before
+
+
+def write_h2o_with(folder, row, values):
+    write_h2o(folder)
+    lines = (folder / "root_rot.csv").read_text().splitlines()
+    lines[row] = values                     # lines[0] is the header: data row k is lines[k]
+    (folder / "root_rot.csv").write_text("\n".join(lines) + "\n")
+
+
+@pytest.mark.parametrize("values, message", [
+    ("0,0,0,0", r"root_rot.csv: data row 3 \(line 4\) is a zero quaternion"),
+    ("0,nan,0,1", r"root_rot.csv: NaN or infinite value in data row 3 \(line 4\), column 2"),
+])
+def test_convert_train_and_eval_refuse_a_clip_with_a_bad_quaternion(capsys, tmp_path, values,
+                                                                     message):
+    folder = tmp_path / "clip"
+    write_h2o_with(folder, 3, values)
+    before = snapshot(tmp_path)
+    for args in (["convert", folder, tmp_path / "out.clip.npz"],
+                 ["--eval", "none", "--motions", folder, "--episodes", "1"],
+                 ["--motions", folder, "--run-dir", tmp_path / "run", *SMALL]):
+        rc, _, err = run_main(capsys, *args)
+        assert rc == 2 and re.search(message, err) and "Traceback" not in err, (args, err)
+        assert snapshot(tmp_path) == before
+    assert not (tmp_path / "out.clip.npz").exists() and not (tmp_path / "run").exists()
+    with pytest.raises(ValueError, match="pelvis_quat row 1 is zero"):
+        il.Clip("c", np.array([0.0, 1.0]), np.zeros((2, 19)), np.zeros((2, 3)),
+                np.array([[1.0, 0, 0, 0], [0, 0, 0, 0]]))
+
+
+def test_a_single_frame_clip_is_refused_everywhere(capsys, tmp_path):
+    path = write_amass(tmp_path / "one_poses.npz", T=1)
+    before = snapshot(tmp_path)
+    for args in (["convert", path, tmp_path / "one.clip.npz"], ["clips", "--motions", path],
+                 ["show", path, "--plot", tmp_path / "p.png"],
+                 ["--eval", "none", "--motions", path, "--episodes", "1"],
+                 ["--motions", path, "--run-dir", tmp_path / "run", *SMALL]):
+        rc, _, err = run_main(capsys, *args)
+        assert rc == 2 and "has 1 frame(s); a motion needs at least 2" in err, (args, err)
+        assert str(path) in err and snapshot(tmp_path) == before
+
+
+def damage(state, kind):
+    import copy as copy_
+    s = copy_.deepcopy(state)
+    w = "actor.0.weight"
+    if kind == "layer sizes":
+        s["agent"][w] = torch.zeros(256, il.OBS_SIZE)
+    elif kind == "missing weight":
+        del s["agent"]["critic.0.bias"]
+    elif kind == "observation size":
+        s["config"]["observe_phase"] = True                 # 47 inputs, the weights have 46
+    elif kind == "obs_mean length":
+        s["obs_mean"] = torch.zeros(40)
+    elif kind == "invalid config":
+        s["config"]["k_k"] = 1.5
+    elif kind == "config not a dict":
+        s["config"] = [1, 2]
+    elif kind == "NaN weights":
+        s["agent"][w] = torch.full_like(s["agent"][w], float("nan"))
+    return s
+
+
+DAMAGE = {
+    "layer sizes": r"network weight 'actor.0.weight' has shape \(256, 46\), expected \(512, 46\)",
+    "missing weight": "network weight 'critic.0.bias' is missing",
+    "observation size": r"'actor.0.weight' has shape \(512, 46\), expected \(512, 47\)",
+    "obs_mean length": r"obs_mean has shape \(40,\), expected \(46,\)",
+    "invalid config": r"its config is invalid: k_k \(--k-k\) must be in \[0, 1\), got 1.5",
+    "config not a dict": "its config is not a table of settings",
+    "NaN weights": "network weight 'actor.0.weight' holds NaN or infinite values",
+}
+
+
+def test_a_damaged_checkpoint_gets_one_line_naming_the_file_and_the_problem(capsys, tmp_path,
+                                                                            tiny_run):
+    state = torch.load(tiny_run / "checkpoint.pt", weights_only=True)
+    (tmp_path / "empty.pt").write_bytes(b"")
+    cases = {"empty": re.escape("not a readable checkpoint (EOFError: empty or cut short)")}
+    for kind, message in DAMAGE.items():
+        torch.save(damage(state, kind), tmp_path / f"{kind}.pt")
+        cases[kind] = message
+    before = snapshot(tmp_path)
+    for kind, message in cases.items():
+        path = tmp_path / f"{kind}.pt"
+        with pytest.raises(il.CheckpointError, match=message):
+            il.load_checkpoint(path)
+        rc, _, err = run_main(capsys, "--eval", path, "--motions", "wave_left", "--episodes", "1")
+        assert rc == 2 and str(path) in err and re.search(message, err), (kind, err)
+        assert len(err.strip().splitlines()) == 1
+    for args in (["export", tmp_path / "NaN weights.pt", tmp_path / "out.pt"],
+                 ["--play", tmp_path / "layer sizes.pt", "--motion", "wave_left", "--video",
+                  tmp_path / "v.gif"]):
+        rc, _, err = run_main(capsys, *args)
+        assert rc == 2 and "network weight 'actor.0.weight'" in err, err
+    assert snapshot(tmp_path) == before
+    run = tmp_path / "resume"
+    run.mkdir()
+    torch.save(damage(state, "invalid config"), run / "checkpoint.pt")
+    before = snapshot(run)
+    rc, _, err = run_main(capsys, "--resume", run)
+    assert rc == 2 and "its config is invalid" in err and snapshot(run) == before
+
+
+def test_invalid_values_are_refused_by_the_flags_before_any_work(capsys, tmp_path):
+    for args, message in (
+            (["--k-b", "-30"], r"k_b \(--k-b\) must be in \[0, 360\], got -30.0"),
+            (["--k-b", "nan"], r"k_b \(--k-b\) must be a finite number, got nan"),
+            (["--eval", "none", "--k-b", "inf"], "must be a finite number, got inf"),
+            (["--physics-dt", "0"], r"physics_dt \(--physics-dt\) must be in \(0, 1\]"),
+            (["--eval", "none", "--motions", ""], "an empty entry in ''")):
+        rc, _, err = run_main(capsys, *args, "--run-dir", tmp_path / "run")
+        assert rc == 2 and re.search(message, err) and "Traceback" not in err, (args, err)
+    assert not (tmp_path / "run").exists()
+
+
+def test_output_paths_are_checked_before_the_work(capsys, tmp_path, tiny_run):
+    (tmp_path / "folder").mkdir()
+    before = snapshot(tmp_path)
+    for args, message in (
+            (["--eval", "none", "--motions", "wave_left", "--json", tmp_path / "folder"],
+             "--json .*folder: is a folder; expected a file path"),
+            (["export", tiny_run, tmp_path / "folder"], "output .*folder: is a folder"),
+            (["clips", "--motions", "wave_left", "--json", tmp_path / "folder"], "is a folder"),
+            (["figures", tiny_run, "--out", tiny_run / "config.json"], "is a file; expected a "
+             "folder")):
+        rc, out, err = run_main(capsys, *args)
+        assert rc == 2 and re.search(message, err), (args, err)
+        assert "wave_left" not in out          # refused before any work was done
+    assert snapshot(tmp_path) == before
+    rc, out, err = run_main(capsys, "show", "wave_left", "--seconds", "0.1", "--plot",
+                            tmp_path / "new" / "deeper" / "joints.png")
+    assert rc == 0 and (tmp_path / "new" / "deeper" / "joints.png").is_file(), err  # created
+
+
+def test_a_full_disk_while_saving_keeps_the_last_checkpoint(tmp_path, monkeypatch):
+    real_save, calls = torch.save, []
+
+    def save(obj, f, *a, **k):       # the second save meets a full disk, as torch reports it
+        calls.append(f)
+        if len(calls) > 1:
+            open(f, "wb").write(b"partial")
+            raise RuntimeError("[enforce fail at inline_container.cc:672] . unexpected pos 1 vs 2")
+        return real_save(obj, f, *a, **k)
+    monkeypatch.setattr(torch, "save", save)
+    run = tmp_path / "run"
+    lines = []
+    with pytest.raises(il.OutputError, match=r"checkpoint.pt: could not save the checkpoint "
+                       r"\(is the disk full\? torch: .*unexpected pos"):
+        il.train(tiny_config(steps=5000, checkpoint_every=1000), run, log=lines.append)
+    assert len(calls) == 2                        # no second try after the failure
+    assert il.load_checkpoint(run, for_training=True)["step"] == 0     # the one at the start
+    assert sorted(p.name for p in run.iterdir()) == ["checkpoint.pt", "config.json",
+                                                     "metrics.jsonl"]   # no temp file, no lock
+    assert not any("ETA -" in line for line in lines)
+    assert any("it ends at step 5,760" in line for line in lines)
