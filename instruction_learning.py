@@ -66,6 +66,7 @@ JOINT_NAMES = (
     "right_shoulder_pitch", "right_shoulder_roll", "right_shoulder_yaw", "right_elbow",
 )
 NUM_JOINTS = len(JOINT_NAMES)
+JOINT = {name: i for i, name in enumerate(JOINT_NAMES)}    # H1 joint name -> column
 
 # Observation layout, Eq. (2): 2 + 3 + 3 + 19 + 19 = 46 values.
 OBS_NAMES = (
@@ -76,6 +77,9 @@ OBS_NAMES = (
     + [f"qdot_{n}" for n in JOINT_NAMES]
 )
 OBS_SIZE = len(OBS_NAMES)
+# Where each part of Eq. (2) sits in an observation row.
+OBS_ROLL_PITCH, OBS_LIN_VEL, OBS_ANG_VEL = slice(0, 2), slice(2, 5), slice(5, 8)
+OBS_JOINT_POS, OBS_JOINT_VEL = slice(8, 27), slice(27, 46)
 
 
 # =============================================================================================
@@ -227,6 +231,11 @@ class Config:
     friction_scale_max: float = field(default=1.0, metadata={"help": "see friction_scale_min"})
 
     def __post_init__(self):
+        for f in dataclasses.fields(self):     # Config(init_log_std=-1): a float all the same
+            value = getattr(self, f.name)
+            if type(f.default) is float and isinstance(value, numbers.Integral) and \
+                    not isinstance(value, (bool, np.bool_)):
+                setattr(self, f.name, float(value))
         check_config(self)
 
     @property
@@ -635,6 +644,7 @@ SMPL_JOINTS = ("pelvis", "left_hip", "right_hip", "spine1", "left_knee", "right_
                "spine2", "left_ankle", "right_ankle", "spine3", "left_foot", "right_foot",
                "neck", "left_collar", "right_collar", "head", "left_shoulder", "right_shoulder",
                "left_elbow", "right_elbow", "left_wrist", "right_wrist")
+SMPL_JOINT = {name: i for i, name in enumerate(SMPL_JOINTS)}   # name -> index
 SMPL_PARENTS = (-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19)
 SMPL_REST_OFFSETS = np.array([  # m, each joint relative to its parent; pelvis: J0
     (-0.0018, -0.2233, 0.0282), (0.0695, -0.0914, -0.0068), (-0.0677, -0.0905, -0.0043),
@@ -691,11 +701,11 @@ def retarget_angles(motion: HumanMotion) -> tuple[np.ndarray, np.ndarray]:
       human's forearm in H1's elbow plane; wrists, hands and head are dropped."""
     _, G = smpl_forward_kinematics(motion)
     local = axis_angle_to_matrix(motion.body_pose)        # (T, 21, 3, 3), joint j at j - 1
-    J = {name: i for i, name in enumerate(SMPL_JOINTS)}
+    J = SMPL_JOINT
     loc = lambda name: _in_h1_axes(local[:, J[name] - 1])  # noqa: E731
     pelvis = G[:, 0] @ SMPL_TO_H1.T                        # pelvis world rotation, H1 axes
     q = np.zeros((motion.num_frames, NUM_JOINTS))
-    col = {name: i for i, name in enumerate(JOINT_NAMES)}
+    col = JOINT
     down, forward = np.array([0.0, 0.0, -1.0]), np.array([1.0, 0.0, 0.0])
 
     for side in ("left", "right"):
@@ -739,7 +749,7 @@ def shift_yaw_to_torso(joints: np.ndarray, pelvis_rot: np.ndarray,
     their pose) and to the torso yaw (the chest keeps its orientation): the turn moves from
     the hips into H1's waist, which has +-2.35 rad."""
     model = model or load_model()
-    col = {name: i for i, name in enumerate(JOINT_NAMES)}
+    col = JOINT
     lo, hi = model.jnt_range[1 + col["left_hip_yaw"]]
     yaws = joints[:, [col["left_hip_yaw"], col["right_hip_yaw"]]]
     need_up, room_down = lo - yaws.min(axis=1), hi - yaws.max(axis=1)   # e must be in between
@@ -767,6 +777,14 @@ def pose_h1(model: mujoco.MjModel, data: mujoco.MjData, pelvis_pos, pelvis_quat,
     mujoco.mj_kinematics(model, data)
     if com:
         mujoco.mj_comPos(model, data)
+
+
+# Damped least-squares inverse kinematics of the legs (balance_over_feet): iterations per
+# frame, damping (m^2) and the largest joint change per iteration (rad).
+IK_ITERATIONS, IK_DAMPING, IK_MAX_STEP = 8, 1e-4, 0.2
+# Retargeting: H1's hip-to-ankle length (m; the human's is scaled to it), and how close
+# (m) to the lower ankle a person's ankle counts as planted.
+H1_LEG_LENGTH, HUMAN_PLANTED_TOL = 0.8, 0.03
 
 
 def balance_over_feet(joints: np.ndarray, pelvis_pos: np.ndarray, pelvis_quat: np.ndarray,
@@ -800,7 +818,7 @@ def balance_over_feet(joints: np.ndarray, pelvis_pos: np.ndarray, pelvis_quat: n
     data = mujoco.MjData(model)
     original_joints, original_pos = joints, pelvis_pos
     joints, pelvis_pos = joints.copy(), pelvis_pos.copy()
-    col = {name: i for i, name in enumerate(JOINT_NAMES)}
+    col = JOINT
     geoms = np.array([model.geom(name).id for name in SOLE_GEOMS]).reshape(2, 3)
     legs = [(model.site(f"{side}_ankle").id, model.site(f"{side}_foot").id,
              model.body(f"{side}_ankle_link").id,
@@ -815,15 +833,15 @@ def balance_over_feet(joints: np.ndarray, pelvis_pos: np.ndarray, pelvis_quat: n
 
     def reach_each_leg(t, targets):      # each leg's ankle onto its target, the pelvis fixed
         for i, (ankle_site, _, _, dofs, _) in enumerate(legs):
-            for _ in range(8):
+            for _ in range(IK_ITERATIONS):
                 pose(t)
                 residual = targets[i] - data.site_xpos[ankle_site]
                 if residual @ residual < 1e-10:
                     break
                 mujoco.mj_jacSite(model, data, jac, None, ankle_site)
                 A = jac[:, [6 + d for d in dofs]]
-                step = A.T @ np.linalg.solve(A @ A.T + 1e-4 * np.eye(3), residual)
-                step *= min(1.0, 0.2 / max(np.abs(step).max(), 1e-12))   # small steps
+                step = A.T @ np.linalg.solve(A @ A.T + IK_DAMPING * np.eye(3), residual)
+                step *= min(1.0, IK_MAX_STEP / max(np.abs(step).max(), 1e-12))   # small steps
                 joints[t, dofs] = np.clip(joints[t, dofs] + step, lo[dofs], hi[dofs])
 
     def reach_with_height(t, targets):   # the planted ankles and the pelvis height together
@@ -840,7 +858,7 @@ def balance_over_feet(joints: np.ndarray, pelvis_pos: np.ndarray, pelvis_quat: n
                 rows.append(jac[:, [2] + [6 + d for d in dofs]].copy())
             A = np.concatenate(rows)
             for _ in range(2):            # a joint at its limit (a straight knee) is left out
-                step = A.T @ np.linalg.solve(A @ A.T + 1e-4 * np.eye(len(A)), residual)
+                step = A.T @ np.linalg.solve(A @ A.T + IK_DAMPING * np.eye(len(A)), residual)
                 q = joints[t, dofs]
                 stuck = ((q <= lo[dofs] + 1e-6) & (step[1:] < 0)) | \
                     ((q >= hi[dofs] - 1e-6) & (step[1:] > 0))
@@ -1037,7 +1055,7 @@ def anchor_planted_feet(clip: Clip, planted: np.ndarray, model: mujoco.MjModel):
     yaw, _ = feet_yaw_and_position(clip, model)
     turn = standing_change(yaw)                          # (T,) accumulated swivel, rad
     joints = clip.joints.copy()
-    torso = JOINT_NAMES.index("torso")
+    torso = JOINT["torso"]
     joints[:, torso] = np.clip(joints[:, torso] + turn, *model.jnt_range[1 + torso])
     back = np.stack([rot("z", -a) for a in turn])
     quat = quat_from_matrix(back @ quat_to_matrix(clip.pelvis_quat))
@@ -1109,11 +1127,10 @@ def retarget(motion: HumanMotion, model: mujoco.MjModel | None = None,
     quat = quat_from_matrix(pelvis_rot)
 
     # Scale: H1's hip-to-ankle length over the human's (thigh + shank).
-    J = {name: i for i, name in enumerate(SMPL_JOINTS)}
+    J = SMPL_JOINT
     human_leg = np.linalg.norm(SMPL_REST_OFFSETS[J["left_knee"]]) + \
         np.linalg.norm(SMPL_REST_OFFSETS[J["left_ankle"]])
-    h1_leg = 0.8
-    scale = h1_leg / human_leg
+    scale = H1_LEG_LENGTH / human_leg
     pos = human_pos[:, 0] * scale
     pos[:, :2] -= pos[0, :2]          # start at the origin
     pos[:, 2] = 0.0
@@ -1121,9 +1138,9 @@ def retarget(motion: HumanMotion, model: mujoco.MjModel | None = None,
     pos[:, 2] = -lowest.min(axis=1)   # the lower foot on the floor
     balance_shift = np.zeros(len(joints))
     if balance:
-        # the person's planted feet: ankles within 3 cm of the lower one
+        # the person's planted feet: ankles within HUMAN_PLANTED_TOL of the lower one
         ankle_z = human_pos[:, [J["left_ankle"], J["right_ankle"]], 2]
-        planted = ankle_z < ankle_z.min(axis=1, keepdims=True) + 0.03
+        planted = ankle_z < ankle_z.min(axis=1, keepdims=True) + HUMAN_PLANTED_TOL
         # where a foot is lifted and put down (a step), the weight moves over several frames
         # (balance_over_feet's smooth, 0.3 s); with both feet down throughout, frame by frame
         steps = bool((planted != planted[:1]).any())
@@ -1402,14 +1419,6 @@ def load_motions(cfg: Config, spec: str | None = None, model: mujoco.MjModel | N
 # 3. Observation, Eq. (2), and action, Eqs. (3)-(4)
 # =============================================================================================
 
-def roll_pitch(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Roll (about x) and pitch (about y) of the z-y-x (yaw-pitch-roll) Euler decomposition
-    R = Rz(yaw) Ry(pitch) Rx(roll), radians. Yaw is not observed: the task does not depend on
-    heading."""
-    R = quat_to_matrix(q)
-    return np.arctan2(R[:, 2, 1], R[:, 2, 2]), np.arcsin(np.clip(-R[:, 2, 0], -1.0, 1.0))
-
-
 def observe(qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
     """Eq. (2): O_t = [roll, pitch, v (3), omega (3), Theta (19), Theta_dot (19)], 46 values
     (names in OBS_NAMES). v and omega are the pelvis linear and angular velocity in the pelvis
@@ -1419,12 +1428,14 @@ def observe(qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
     velocity; the order does not matter to an MLP, this one reads like the paper.)"""
     R = quat_to_matrix(qpos[:, 3:7])
     obs = np.empty((len(qpos), OBS_SIZE))
-    obs[:, 0] = np.arctan2(R[:, 2, 1], R[:, 2, 2])                  # roll
+    # roll and pitch of R = Rz(yaw) Ry(pitch) Rx(roll); yaw is not observed (the task does
+    # not depend on heading)
+    obs[:, 0] = np.arctan2(R[:, 2, 1], R[:, 2, 2])                       # roll
     obs[:, 1] = np.arcsin(np.minimum(np.maximum(-R[:, 2, 0], -1.0), 1.0))   # pitch
-    obs[:, 2:5] = np.einsum("nji,nj->ni", R, qvel[:, 0:3])          # v, body frame
-    obs[:, 5:8] = qvel[:, 3:6]                                      # omega, body frame
-    obs[:, 8:27] = qpos[:, 7:]                                      # joint angles
-    obs[:, 27:46] = qvel[:, 6:]                                     # joint velocities
+    obs[:, OBS_LIN_VEL] = np.einsum("nji,nj->ni", R, qvel[:, 0:3])       # v, body frame
+    obs[:, OBS_ANG_VEL] = qvel[:, 3:6]                                   # omega, body frame
+    obs[:, OBS_JOINT_POS] = qpos[:, 7:]                                  # joint angles
+    obs[:, OBS_JOINT_VEL] = qvel[:, 6:]                                  # joint velocities
     return obs
 
 
@@ -1553,7 +1564,6 @@ class InstructionEnv:
         self.all_ids = np.arange(self.n)
         self._holding = False
         self._one_clip = True
-        self.seconds_physics = 0.0  # time spent in MuJoCo, for the benchmark's breakdown
         self._warnings = np.zeros(self.n, dtype=np.int64)
         # An episode starts from a frame of its clip: that frame's pelvis pose and joint
         # angles, servo targets = those angles; at the first frame with zero velocity (as the
@@ -1709,12 +1719,10 @@ class InstructionEnv:
                 self.push_step[pushed] += max(1, int(round(cfg.push_interval / cfg.control_dt)))
 
         fault = np.zeros(self.n, dtype=bool)
-        tic = time.perf_counter()
         try:
             self.batch.step(nstep=cfg.substeps)                           # physics
         except mujoco.batch.SimulationError as error:                     # a copy raised
             fault[error.ids] = True
-        self.seconds_physics += time.perf_counter() - tic
         self.step_count = k_next
 
         obs = observe(self.qpos, self.qvel)
@@ -1725,9 +1733,9 @@ class InstructionEnv:
         # A numerical fault resets that copy, is counted, and never stops the run. MuJoCo
         # itself resets a copy whose state or accelerations blow up, with a warning; a NaN or
         # an infinity anywhere in the observation makes their sum non-finite.
-        warnings = self.batch.warning[:, :, 1].sum(axis=1)   # (lastinfo, number) per kind
-        fault |= (warnings != self._warnings) | ~np.isfinite(obs.sum(axis=1) + pos_err)
-        self._warnings = warnings
+        warning_counts = self.batch.warning[:, :, 1].sum(axis=1)   # (lastinfo, number) per kind
+        fault |= (warning_counts != self._warnings) | ~np.isfinite(obs.sum(axis=1) + pos_err)
+        self._warnings = warning_counts
         any_fault = fault.any()
         if any_fault:
             self.faults += int(fault.sum())
@@ -2268,28 +2276,48 @@ def config_from_checkpoint(state: dict, **overrides) -> Config:
 RESUME_OVERRIDES = ("threads", "torch_threads", "checkpoint_every", "steps")
 
 
-def train(cfg: Config, run_dir: str | os.PathLike, resume: bool = False,
-          log=print, on_update=None, resume_overrides: dict | None = None) -> dict:
-    """PPO with the curriculum. Writes run_dir/config.json, metrics.jsonl (one line per
-    update) and checkpoint.pt (at the start, periodically, at the end, and on Ctrl-C /
-    SIGTERM). resume=True continues from run_dir/checkpoint.pt (its config wins, except the
-    RESUME_OVERRIDES given in resume_overrides). A fresh run refuses a folder that holds a
-    run; the folder is locked while the run lives (claim_run_dir). on_update(step, agent,
-    norm), if given, is called before the first update and after each one (the ablation
-    evaluates there). Returns the last metrics line."""
-    run_dir = Path(run_dir)
-    lock, created = claim_run_dir(run_dir, resume, log)
-    try:
-        return _train(cfg, run_dir, resume, log, on_update, resume_overrides or {})
-    finally:
-        release_run_dir(lock, created)
+@dataclass
+class Run:
+    """A training run between two PPO updates: what the loop carries from one to the next
+    and what a checkpoint saves."""
+    cfg: Config
+    run_dir: Path
+    env: InstructionEnv
+    cur: Curriculum
+    motions: list[str]      # the clip names, in the environment's clip order
+    agent: object           # torch ModuleDict: actor, critic, log_std (make_agent)
+    optimizer: object       # torch.optim.Adam
+    norm: RunningNorm
+    rng: np.random.Generator
+    obs: np.ndarray         # (N, obs_size): the copies' current observations
+    step: int = 0           # environment steps so far, summed over the copies
+    iteration: int = 0      # PPO updates so far
+    wall_before: float = 0.0       # seconds of training before this process
+    started: float = 0.0           # time.perf_counter() when this process started training
+    first_step: int = 0            # the step this process started at (for its steps/s)
+    last_checkpoint: int = 0
+    last_print: float = 0.0
+    episodes: list = field(default_factory=list)    # (return, length, completed), last 100
+    episodes_before: int = 0       # episodes that have left that list
+    row: dict = field(default_factory=dict)         # the last metrics row
+    ep_return: np.ndarray = None   # (N,) return and length of each copy's current episode
+    ep_length: np.ndarray = None
+    stop: str = ""                 # the name of the signal that asked the run to stop
+
+    @property
+    def end(self) -> int:
+        """The step training stops at: cfg.steps rounded up to whole updates."""
+        per_update = self.cfg.buffer_size // self.cfg.num_envs * self.cfg.num_envs
+        return -(-self.cfg.steps // per_update) * per_update
 
 
-def _train(cfg: Config, run_dir: Path, resume: bool, log, on_update, resume_overrides: dict
-           ) -> dict:
-    import signal
+def start_run(cfg: Config, run_dir: Path, resume: bool = False, log=print,
+              resume_overrides: dict | None = None) -> Run:
+    """Everything a run needs before its first update: the clips, the curriculum (planned
+    from replay when not given), the environment, the networks; from the checkpoint when
+    resuming (its config wins, except the RESUME_OVERRIDES given)."""
     import torch
-    state = None
+    state, resume_overrides = None, resume_overrides or {}
     if resume:
         state = load_checkpoint(run_dir / "checkpoint.pt", for_training=True)
         if resume_overrides.get("steps", np.inf) < state["step"]:
@@ -2301,19 +2329,16 @@ def _train(cfg: Config, run_dir: Path, resume: bool, log, on_update, resume_over
         if changed:
             log("resume: applied " + ", ".join(f"--{k.replace('_', '-')} {old} -> {new}"
                                                for k, (old, new) in changed.items()))
-    torch_threads = cfg.torch_threads or os.cpu_count()
-    bf16 = use_bf16(cfg)
-    act_dtype = torch.bfloat16 if bf16 else torch.float32
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-
     clips = load_motions(cfg)
     motions = list(clips)
     if not cfg.curriculum:
         cfg = dataclasses.replace(cfg, curriculum=",".join(plan_curriculum(cfg, clips, log)))
     unknown = set(cfg.curriculum.split(",")) - set(motions)
     if unknown:
-        raise ValueError(f"curriculum: {sorted(unknown)} are not among the motions {motions}")
+        raise MotionFileError(f"curriculum: {sorted(unknown)} are not among the motions "
+                              f"{motions}")
     env = InstructionEnv(cfg, list(clips.values()))
     cur = make_curriculum(cfg)
     log(f"curriculum ({len(cur.slots)} slots per cycle): {', '.join(cur.slots)}")
@@ -2325,212 +2350,258 @@ def _train(cfg: Config, run_dir: Path, resume: bool, log, on_update, resume_over
             ", ".join(f"{m} {int(c)}/{len(cur.slots)}" for m, c in zip(motions, counts)))
     agent = make_agent(cfg)
     optimizer = torch.optim.Adam(agent.parameters(), lr=cfg.learning_rate, eps=1e-5)
-    norm = RunningNorm(cfg.obs_size)
-    step, iteration, wall_before = 0, 0, 0.0
+    run = Run(cfg, run_dir, env, cur, motions, agent, optimizer, RunningNorm(cfg.obs_size),
+              rng, obs=None, ep_return=np.zeros(cfg.num_envs),
+              ep_length=np.zeros(cfg.num_envs, dtype=np.int64))
     if state is not None:
         try:
-            _restore(agent, optimizer, norm, state)
-        except CheckpointError as error:
-            raise CheckpointError(f"{run_dir / 'checkpoint.pt'}: {error}") from None
-        step, iteration = int(state["step"]), int(state["iteration"])
-        wall_before = float(state["wall_seconds"])
-        try:
+            _restore(agent, optimizer, run.norm, state)
             rng.bit_generator.state = state["numpy_rng"]
             torch.set_rng_state(state["torch_rng"])
-        except (KeyError, TypeError, ValueError, RuntimeError) as error:
-            raise CheckpointError(f"{run_dir / 'checkpoint.pt'}: its random states are "
-                                  f"damaged ({type(error).__name__}: {error})") from None
-        log(f"resuming {run_dir} at step {step:,} of {cfg.steps:,}")
-        # lines logged after the checkpoint are of updates about to be redone, and a line
+        except (CheckpointError, KeyError, TypeError, ValueError, RuntimeError) as error:
+            raise CheckpointError(f"{run_dir / 'checkpoint.pt'}: cannot resume from it "
+                                  f"({error})") from None
+        run.step = run.first_step = run.last_checkpoint = int(state["step"])
+        run.iteration, run.wall_before = int(state["iteration"]), float(state["wall_seconds"])
+        log(f"resuming {run_dir} at step {run.step:,} of {cfg.steps:,}")
+        # rows logged after the checkpoint are of updates about to be redone, and a row
         # torn by a crash would swallow the next one: drop both
-        repair_jsonl(run_dir / "metrics.jsonl", step, log)
+        repair_jsonl(run_dir / "metrics.jsonl", run.step, log)
     write_json_atomic(run_dir / "config.json", dataclasses.asdict(cfg))
     if cur.scaled:
         log(f"note: {cfg.steps:,} steps are too few for the paper's slot lengths; slots "
             f"shortened to {cur.slot_steps[0] // cfg.num_envs * cfg.control_dt:.0f} s "
             f"(phase 1) and {cur.slot_steps[1] // cfg.num_envs * cfg.control_dt:.0f} s "
             f"(phase 2) of simulated time so every motion is visited")
+    if run.end != cfg.steps:
+        log(f"note: training runs whole PPO updates of "
+            f"{cfg.buffer_size // cfg.num_envs * cfg.num_envs:,} steps; it ends at step "
+            f"{run.end:,}")
+    run.started = run.last_print = time.perf_counter()
+    if state is None:
+        save_run(run)       # a run killed at any time can be resumed, even before update 1
+    slot, motion, phase = curriculum_slot(cur, run.step)
+    env.set_clip(motions.index(motion))
+    run.obs = env.reset()
+    return run
 
+
+def save_run(run: Run, tag: str = "", log=print) -> None:
+    """The run's checkpoint: networks, optimiser, observation statistics, random states."""
+    import torch
+    save_checkpoint(run.run_dir / "checkpoint.pt", {
+        "format": "instruction-learning-1", "config": dataclasses.asdict(run.cfg),
+        "agent": run.agent.state_dict(), "optimizer": run.optimizer.state_dict(),
+        "obs_mean": torch.tensor(run.norm.mean), "obs_var": torch.tensor(run.norm.var),
+        "obs_count": float(run.norm.count), "step": run.step, "iteration": run.iteration,
+        "wall_seconds": run.wall_before + time.perf_counter() - run.started,
+        "numpy_rng": run.rng.bit_generator.state, "torch_rng": torch.get_rng_state()})
+    run.last_checkpoint = run.step
+    if tag:
+        log(f"checkpoint saved ({tag}) at step {run.step:,}: {run.run_dir / 'checkpoint.pt'}")
+
+
+def collect_rollout(run: Run) -> dict[str, np.ndarray]:
+    """T = buffer_size / N steps of each of the N copies with the current policy: arrays
+    (T, N, ...) of observations (normalised), actions, log-probabilities, values, rewards,
+    dones and next values V(s_t+1) (0 after a termination: there is no next state)."""
+    import torch
+    cfg, env, norm = run.cfg, run.env, run.norm
     T, N = cfg.buffer_size // cfg.num_envs, cfg.num_envs
     buf = {k: np.zeros((T, N) + shape, dtype=np.float32) for k, shape in (
         ("obs", (cfg.obs_size,)), ("actions", (NUM_JOINTS,)), ("logp", ()), ("values", ()),
         ("rewards", ()), ("dones", ()), ("next_values", ()))}
-    ep_return, ep_length = np.zeros(N), np.zeros(N, dtype=np.int64)
-    finished = []                       # (return, length, completed) of recent episodes
-    episodes_total = 0
-    stop = {"signal": None}
-
-    def on_signal(signum, frame):       # finish the current step, then save and leave
-        stop["signal"] = signal.Signals(signum).name
-    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-
-    def checkpoint(tag: str = "") -> None:
-        save_checkpoint(run_dir / "checkpoint.pt", {
-            "format": "instruction-learning-1", "config": dataclasses.asdict(cfg),
-            "agent": agent.state_dict(), "optimizer": optimizer.state_dict(),
-            "obs_mean": torch.tensor(norm.mean), "obs_var": torch.tensor(norm.var),
-            "obs_count": float(norm.count), "step": step, "iteration": iteration,
-            "wall_seconds": wall_before + time.perf_counter() - start,
-            "numpy_rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state()})
-        if tag:
-            log(f"checkpoint saved ({tag}) at step {step:,}: {run_dir / 'checkpoint.pt'}")
-
-    per_update = T * N
-    end = -(-cfg.steps // per_update) * per_update     # whole updates: cfg.steps rounded up
-    if end != cfg.steps:
-        log(f"note: training runs whole PPO updates of {per_update:,} steps; it ends at step "
-            f"{end:,}")
-    start = last_print = time.perf_counter()
-    if state is None:
-        checkpoint()        # a run killed at any time can be resumed, even before update 1
-    last_checkpoint = step
-    saving_failed = False
-    slot, motion, phase = curriculum_slot(cur, step)
-    env.set_clip(motions.index(motion))
-    obs = env.reset()
-    line = {}
-    if on_update is not None:
-        on_update(step, agent, norm)
-    try:
-        while step < cfg.steps and stop["signal"] is None:
-            # ---- collect T steps from each of the N copies
-            # One torch thread here: a 24-row forward pass gains nothing from more, and idle
-            # torch worker threads spin-wait on the core that MuJoCo's second thread needs.
-            torch.set_num_threads(1)
-            t_env = t_policy = 0.0
-            physics_before = env.seconds_physics
-            # The actor that acts: in bf16 a bfloat16 copy of its weights, cast once here (the
-            # update's autocast rounds them the same way), not at every step.
-            acting = copy.deepcopy(agent["actor"]).to(act_dtype) if bf16 else agent["actor"]
-            if env.random_dynamics:            # robustness: new masses and frictions
-                env.sample_dynamics()
-            log_std = agent.log_std.detach().numpy().copy()
-            std = np.exp(log_std)
-            for t in range(T):
-                slot, motion, phase = curriculum_slot(cur, step)
-                if cfg.mix_motions:
-                    slot, motion = 0, "mixed"
-                else:
-                    env.set_clip(motions.index(motion))    # takes effect at each next episode
-                norm.update(obs)
-                o = norm(obs).astype(np.float32)
-                tic = time.perf_counter()
-                with torch.inference_mode():
-                    x = torch.from_numpy(o)
-                    mean = acting(x.to(act_dtype)).float().numpy()
-                    value = agent["critic"](x).squeeze(-1).numpy()
-                # a ~ N(mean, std), and log pi(a) = sum -(a - mean)^2 / 2 std^2 - log std
-                # - log(2 pi) / 2: written out in numpy, as torch.distributions costs more
-                # than the network itself on 24 rows
-                noise = rng.standard_normal(mean.shape, dtype=np.float32)
-                action = mean + std * noise
-                logp = (-0.5 * noise ** 2 - log_std - HALF_LOG_2PI).sum(-1)
-                toc = time.perf_counter()
-                u_nn = network_to_u_nn(action.astype(np.float64), cfg.action_clip)
-                obs, reward, term, trunc, info = env.step(u_nn)
-                t_policy += toc - tic
-                t_env += time.perf_counter() - toc
-                buf["obs"][t], buf["actions"][t], buf["logp"][t] = o, action, logp
-                buf["values"][t], buf["rewards"][t] = value, reward
-                done = term | trunc
-                buf["dones"][t] = done
-                # V(s_t+1): filled from the next step's value below; truncated copies need the
-                # value of their final observation (the reset obs is another episode's)
-                buf["next_values"][t] = 0.0
-                if trunc.any():
-                    with torch.no_grad():
-                        fo = torch.from_numpy(norm(info["final_obs"][trunc]).astype(np.float32))
-                        buf["next_values"][t][trunc] = agent["critic"](fo).squeeze(-1).numpy()
-                ep_return += reward
-                ep_length += 1
-                for i in np.flatnonzero(done):    # (return, length, reached the end)
-                    finished.append((ep_return[i], ep_length[i], bool(trunc[i])))
-                    ep_return[i], ep_length[i] = 0.0, 0
-                step += N
+    # One torch thread here: a 24-row forward pass gains nothing from more, and idle torch
+    # worker threads spin-wait on the core that MuJoCo's second thread needs.
+    torch.set_num_threads(1)
+    # The actor that acts: in bf16 a bfloat16 copy of its weights, cast once here (the
+    # update's autocast rounds them the same way), not at every step.
+    bf16 = use_bf16(cfg)
+    act_dtype = torch.bfloat16 if bf16 else torch.float32
+    acting = copy.deepcopy(run.agent["actor"]).to(act_dtype) if bf16 else run.agent["actor"]
+    critic = run.agent["critic"]
+    if env.random_dynamics:            # robustness: new masses and frictions
+        env.sample_dynamics()
+    log_std = run.agent.log_std.detach().numpy().copy()
+    std = np.exp(log_std)
+    obs = run.obs
+    for t in range(T):
+        if not cfg.mix_motions:        # the curriculum's clip, from each next episode start
+            env.set_clip(run.motions.index(curriculum_slot(run.cur, run.step)[1]))
+        norm.update(obs)
+        o = norm(obs).astype(np.float32)
+        with torch.inference_mode():
+            x = torch.from_numpy(o)
+            mean = acting(x.to(act_dtype)).float().numpy()
+            value = critic(x).squeeze(-1).numpy()
+        # a ~ N(mean, std), and log pi(a) = sum -(a - mean)^2 / 2 std^2 - log std
+        # - log(2 pi) / 2: written out in numpy, as torch.distributions costs more than the
+        # network itself on 24 rows
+        noise = run.rng.standard_normal(mean.shape, dtype=np.float32)
+        action = mean + std * noise
+        logp = (-0.5 * noise ** 2 - log_std - HALF_LOG_2PI).sum(-1)
+        obs, reward, term, trunc, info = env.step(
+            network_to_u_nn(action.astype(np.float64), cfg.action_clip))
+        buf["obs"][t], buf["actions"][t], buf["logp"][t] = o, action, logp
+        buf["values"][t], buf["rewards"][t] = value, reward
+        done = term | trunc
+        buf["dones"][t] = done
+        # V(s_t+1) of a truncated copy: the value of its final observation (the reset obs
+        # is another episode's); of a continuing copy: filled from the next step's value
+        if trunc.any():
             with torch.no_grad():
-                last_value = agent["critic"](torch.from_numpy(norm(obs).astype(np.float32)))
-            following = np.concatenate([buf["values"][1:], last_value.numpy().T], axis=0)
-            not_done = 1.0 - buf["dones"]
-            buf["next_values"] += not_done * following   # continuing: V of the next obs
+                fo = torch.from_numpy(norm(info["final_obs"][trunc]).astype(np.float32))
+                buf["next_values"][t][trunc] = critic(fo).squeeze(-1).numpy()
+        run.ep_return += reward
+        run.ep_length += 1
+        for i in np.flatnonzero(done):    # (return, length, reached the end)
+            run.episodes.append((run.ep_return[i], run.ep_length[i], bool(trunc[i])))
+            run.ep_return[i], run.ep_length[i] = 0.0, 0
+        run.step += N
+    run.obs = obs
+    with torch.no_grad():
+        last_value = critic(torch.from_numpy(norm(obs).astype(np.float32))).numpy()
+    following = np.concatenate([buf["values"][1:], last_value.T], axis=0)
+    buf["next_values"] += (1.0 - buf["dones"]) * following
+    return buf
 
-            # ---- PPO update: `epochs` passes over the buffer in minibatches
-            torch.set_num_threads(torch_threads)
-            tic = time.perf_counter()
-            progress = step / cfg.steps
-            lr = schedule(cfg.learning_rate, 0.0, progress)
-            epsilon = schedule(cfg.clip_epsilon, 0.1, progress)
-            beta = schedule(cfg.entropy_beta, 1e-5, progress)
-            for group in optimizer.param_groups:
-                group["lr"] = lr
-            advantages, returns = gae(buf["rewards"], buf["values"], buf["next_values"],
-                                      buf["dones"], cfg.gamma, cfg.gae_lambda)
-            flat = {k: torch.from_numpy(v.reshape(T * N, *v.shape[2:])) for k, v in (
-                ("obs", buf["obs"]), ("actions", buf["actions"]), ("logp", buf["logp"]),
-                ("advantages", advantages), ("returns", returns))}
-            stats = []
-            for _ in range(cfg.epochs):
-                order = torch.from_numpy(rng.permutation(T * N))
-                for lo in range(0, T * N - cfg.minibatch_size + 1, cfg.minibatch_size):
-                    idx = order[lo:lo + cfg.minibatch_size]
-                    loss, info_ = ppo_loss(agent, flat["obs"][idx], flat["actions"][idx],
-                                           flat["logp"][idx], flat["advantages"][idx],
-                                           flat["returns"][idx], epsilon, beta, cfg.value_coef,
-                                           bf16)
-                    optimizer.zero_grad()
-                    loss.backward()
-                    # clip the actor's and the critic's gradients separately: the value loss
-                    # is on the scale of returns (~100) and would swamp the policy's
-                    for part in ("actor", "critic"):
-                        torch.nn.utils.clip_grad_norm_(agent[part].parameters(), cfg.max_grad_norm)
-                    optimizer.step()
-                    stats.append(info_)
-            t_update = time.perf_counter() - tic
-            iteration += 1
 
-            # ---- log
-            recent = finished[-100:]
-            wall = wall_before + time.perf_counter() - start
-            line = {"step": step, "iteration": iteration, "wall_seconds": round(wall, 1),
-                    "motion": motion, "slot": slot, "phase": phase,
-                    "episode_reward": float(np.mean([r for r, _, _ in recent])) if recent else None,
-                    "episode_length": float(np.mean([n for _, n, _ in recent])) if recent else None,
-                    "completed": float(np.mean([c for _, _, c in recent])) if recent else None,
-                    "episodes": episodes_total + len(finished), "faults": env.faults,
-                    "lr": lr, "epsilon": epsilon, "beta": beta,
-                    "seconds_env": round(t_env, 3), "seconds_policy": round(t_policy, 3),
-                    "seconds_physics": round(env.seconds_physics - physics_before, 3),
-                    "seconds_update": round(t_update, 3),
-                    **{k: float(np.mean([s[k] for s in stats])) for k in stats[0]}}
-            episodes_total += max(0, len(finished) - 100)
-            finished = finished[-100:]
-            try:
-                append_jsonl(run_dir / "metrics.jsonl", line)
-            except OSError as error:
-                raise OutputError(f"{run_dir / 'metrics.jsonl'}: could not append "
-                                  f"({error.strerror or error})") from None
-            now = time.perf_counter()
-            if now - last_print >= 30 or step >= cfg.steps or iteration == 1:
-                last_print = now
-                rate = (step - (state["step"] if state else 0)) / (now - start)
-                eta = (end - step) / max(rate, 1e-9)
-                log(f"step {step:>11,}/{end:,}  {rate:6.0f} steps/s  ETA {eta / 60:6.1f} min  "
-                    f"reward {line['episode_reward'] or 0:7.2f}  length "
-                    f"{line['episode_length'] or 0:6.1f}  " +
-                    (f"motions mixed ({len(motions)})" if cfg.mix_motions else
-                     f"motion {motion} (slot {slot + 1}/{len(cur.slots)}, phase {phase})"))
-            if step - last_checkpoint >= cfg.checkpoint_every:
-                saving_failed = True        # if it raises: no second try in `finally`
-                checkpoint()
-                saving_failed = False
-                last_checkpoint = step
-            if on_update is not None:
-                on_update(step, agent, norm)
+# Where the decaying clip range and entropy bonus end (as in the reference trainer); the
+# learning rate ends at 0.
+EPSILON_END, BETA_END = 0.1, 1e-5
+
+
+def ppo_update(run: Run, buf: dict[str, np.ndarray]) -> dict:
+    """`epochs` passes of PPO over the rollout in minibatches; the learning rate, epsilon and
+    beta decay linearly over the run. Returns the schedule's values and the mean losses."""
+    import torch
+    cfg = run.cfg
+    T, N = buf["rewards"].shape
+    torch.set_num_threads(cfg.torch_threads or os.cpu_count())
+    progress = run.step / cfg.steps
+    lr = schedule(cfg.learning_rate, 0.0, progress)
+    epsilon = schedule(cfg.clip_epsilon, EPSILON_END, progress)
+    beta = schedule(cfg.entropy_beta, BETA_END, progress)
+    for group in run.optimizer.param_groups:
+        group["lr"] = lr
+    advantages, returns = gae(buf["rewards"], buf["values"], buf["next_values"], buf["dones"],
+                              cfg.gamma, cfg.gae_lambda)
+    flat = {k: torch.from_numpy(v.reshape(T * N, *v.shape[2:])) for k, v in (
+        ("obs", buf["obs"]), ("actions", buf["actions"]), ("logp", buf["logp"]),
+        ("advantages", advantages), ("returns", returns))}
+    stats = []
+    for _ in range(cfg.epochs):
+        order = torch.from_numpy(run.rng.permutation(T * N))
+        for lo in range(0, T * N - cfg.minibatch_size + 1, cfg.minibatch_size):
+            idx = order[lo:lo + cfg.minibatch_size]
+            loss, info = ppo_loss(run.agent, flat["obs"][idx], flat["actions"][idx],
+                                  flat["logp"][idx], flat["advantages"][idx],
+                                  flat["returns"][idx], epsilon, beta, cfg.value_coef,
+                                  use_bf16(cfg))
+            run.optimizer.zero_grad()
+            loss.backward()
+            # clip the actor's and the critic's gradients separately: the value loss is on
+            # the scale of returns (~100) and would swamp the policy's
+            for part in ("actor", "critic"):
+                torch.nn.utils.clip_grad_norm_(run.agent[part].parameters(), cfg.max_grad_norm)
+            run.optimizer.step()
+            stats.append(info)
+    run.iteration += 1
+    return {"lr": lr, "epsilon": epsilon, "beta": beta,
+            **{k: float(np.mean([s[k] for s in stats])) for k in stats[0]}}
+
+
+# How many of the latest episodes the logged episode reward, length and completion average.
+EPISODE_WINDOW = 100
+
+
+def log_update(run: Run, update: dict, log=print) -> dict:
+    """Append the update's metrics row to metrics.jsonl (and print a progress line every
+    30 s): the curriculum's slot, the mean return, length and completion of the last
+    EPISODE_WINDOW episodes, the schedule and the losses."""
+    cfg = run.cfg
+    slot, motion, phase = curriculum_slot(run.cur, run.step - cfg.num_envs)  # the last step's
+    if cfg.mix_motions:
+        slot, motion = 0, "mixed"
+    recent = run.episodes[-EPISODE_WINDOW:]
+    mean = lambda i: float(np.mean([e[i] for e in recent])) if recent else None  # noqa: E731
+    row = {"step": run.step, "iteration": run.iteration,
+           "wall_seconds": round(run.wall_before + time.perf_counter() - run.started, 1),
+           "motion": motion, "slot": slot, "phase": phase, "episode_reward": mean(0),
+           "episode_length": mean(1), "completed": mean(2),
+           "episodes": run.episodes_before + len(run.episodes), "faults": run.env.faults,
+           **update}
+    run.episodes_before += max(0, len(run.episodes) - EPISODE_WINDOW)
+    run.episodes = recent
+    try:
+        append_jsonl(run.run_dir / "metrics.jsonl", row)
+    except OSError as error:
+        raise OutputError(f"{run.run_dir / 'metrics.jsonl'}: could not append "
+                          f"({error.strerror or error})") from None
+    now = time.perf_counter()
+    if now - run.last_print >= 30 or run.step >= cfg.steps or run.iteration == 1:
+        run.last_print = now
+        rate = (run.step - run.first_step) / (now - run.started)
+        log(f"step {run.step:>11,}/{run.end:,}  {rate:6.0f} steps/s  ETA "
+            f"{(run.end - run.step) / max(rate, 1e-9) / 60:6.1f} min  reward "
+            f"{row['episode_reward'] or 0:7.2f}  length {row['episode_length'] or 0:6.1f}  " +
+            (f"motions mixed ({len(run.motions)})" if cfg.mix_motions else
+             f"motion {motion} (slot {slot + 1}/{len(run.cur.slots)}, phase {phase})"))
+    run.row = row
+    return row
+
+
+def train_one_update(run: Run, log=print) -> dict:
+    """Collect a rollout, update the networks, log; a checkpoint every checkpoint_every."""
+    rollout = collect_rollout(run)
+    row = log_update(run, ppo_update(run, rollout), log)
+    if run.step - run.last_checkpoint >= run.cfg.checkpoint_every:
+        save_run(run)
+    return row
+
+
+@contextlib.contextmanager
+def training_run(cfg: Config, run_dir: str | os.PathLike, resume: bool = False, log=print,
+                 resume_overrides: dict | None = None):
+    """with training_run(...) as run: the run folder claimed (claim_run_dir), the run
+    started (start_run); Ctrl-C and SIGTERM set run.stop instead of killing the process, so
+    the loop can finish its update; on the way out a checkpoint is saved (unless the disk
+    just refused one) and the folder released."""
+    import signal
+    run_dir = Path(run_dir)
+    lock, created = claim_run_dir(run_dir, resume, log)
+    previous = {}
+    try:
+        run = start_run(cfg, run_dir, resume, log, resume_overrides)
+
+        def on_signal(signum, frame):
+            run.stop = signal.Signals(signum).name
+        previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        write_failed = False
+        try:
+            yield run
+        except OutputError:          # a checkpoint or metrics row could not be written
+            write_failed = True
+            raise
+        finally:
+            if not write_failed:
+                save_run(run, f"interrupted by {run.stop}" if run.stop else "end", log)
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
-        if not saving_failed:
-            checkpoint("interrupted by " + stop["signal"] if stop["signal"] else "end")
-    return line
+        release_run_dir(lock, created)
+
+
+def train(cfg: Config, run_dir: str | os.PathLike, resume: bool = False, log=print,
+          resume_overrides: dict | None = None) -> dict:
+    """PPO with the curriculum, `python instruction_learning.py --motions all`. Writes
+    run_dir/config.json, metrics.jsonl (a row per update) and checkpoint.pt (at the start,
+    every checkpoint_every steps, at the end, on Ctrl-C / SIGTERM). resume: continue from
+    run_dir/checkpoint.pt. Returns the last metrics row."""
+    with training_run(cfg, run_dir, resume, log, resume_overrides) as run:
+        while run.step < run.cfg.steps and not run.stop:
+            train_one_update(run, log)
+    return run.row
 
 
 def _resolve(folder: str) -> Path:
@@ -2598,7 +2669,7 @@ def evaluate_clip(cfg: Config, clip: Clip, agent=None, norm=None, episodes: int 
             else mean_action(agent, norm, obs, cfg.action_clip)
         u_ff, _, _ = env.reference(env.step_count + 1)
         obs, _, term, trunc, info = env.step(u_nn)
-        q = info["final_obs"][:, 8:27]
+        q = info["final_obs"][:, OBS_JOINT_POS]
         pos_err.append(info["pos_err"][alive])
         rot_err.append(info["angle_deg"][alive])
         joint_dev.append(np.degrees(np.abs(q - u_ff).mean(axis=1))[alive])
@@ -2905,7 +2976,7 @@ def ablation_run(cfg: Config, clip: Clip, run_dir: Path, eval_every: int, episod
         repair_jsonl(evals_path, int(state["step"]), log)
     done = read_jsonl(evals_path)
 
-    def evaluate_now(step: int, agent, norm) -> None:
+    def evaluate_now(step: int, agent=None, norm=None) -> None:
         last = done[-1]["step"] if done else None
         if not (last is None or step >= last + eval_every or (step >= cfg.steps and step != last)):
             return
@@ -2927,10 +2998,14 @@ def ablation_run(cfg: Config, clip: Clip, run_dir: Path, eval_every: int, episod
     def finished() -> bool:
         return (run_dir / "metrics.jsonl").is_file() and \
             (read_metrics(run_dir) or [{"step": 0}])[-1]["step"] >= cfg.steps
-    if not finished():
-        train(cfg, run_dir, resume=resume, on_update=evaluate_now,
-              log=lambda msg: log(f"  [{run_dir.parent.parent.name}/{run_dir.parent.name}/"
-                                  f"{run_dir.name}] {msg}"))
+    if not finished():       # train's loop, evaluating before the first update and after each
+        tagged = lambda msg: log(f"  [{run_dir.parent.parent.name}/{run_dir.parent.name}/"  # noqa
+                                 f"{run_dir.name}] {msg}")
+        with training_run(cfg, run_dir, resume, tagged) as run:
+            evaluate_now(run.step, run.agent, run.norm)
+            while run.step < cfg.steps and not run.stop:
+                train_one_update(run, tagged)
+                evaluate_now(run.step, run.agent, run.norm)
     return finished()
 
 
@@ -3317,22 +3392,28 @@ def bench(cfg: Config, steps: int = 1000, json_path: str | None = None,
     # pays for warming up, is left out), its time split into physics, the rest of the
     # environment step, policy inference and the PPO update.
     if train_updates > 0:
-        with tempfile.TemporaryDirectory() as tmp:
-            per_update = cfg.buffer_size // cfg.num_envs * cfg.num_envs
-            tcfg = dataclasses.replace(cfg, steps=(train_updates + 1) * per_update,
-                                       checkpoint_every=10**12)
-            train(tcfg, tmp, log=lambda *a: None)
-            warm_up, *rows = read_metrics(tmp)
-        samples = rows[-1]["step"] - warm_up["step"]
-        wall = rows[-1]["wall_seconds"] - warm_up["wall_seconds"]
-        physics = sum(r["seconds_physics"] for r in rows)
+        clock = {"physics": 0.0, "env": 0.0, "collect": 0.0, "update": 0.0}
+        per_update = cfg.buffer_size // cfg.num_envs * cfg.num_envs
+        tcfg = dataclasses.replace(cfg, steps=(train_updates + 1) * per_update,
+                                   checkpoint_every=10**12)
+        with tempfile.TemporaryDirectory() as tmp, \
+                training_run(tcfg, Path(tmp) / "run", log=lambda *a: None) as run:
+            run.env.batch = _TimedBatch(run.env.batch, clock)      # physics, timed around
+            run.env.step = _timed(run.env.step, clock, "env")       # the environment's step
+            for i in range(train_updates + 1):
+                if i == 1:           # the first update pays for warming up: left out
+                    clock.update(physics=0.0, env=0.0, collect=0.0, update=0.0)
+                    first, tic = run.step, time.perf_counter()
+                rollout = _timed(collect_rollout, clock, "collect")(run)
+                _timed(ppo_update, clock, "update")(run, rollout)
+            samples, wall = run.step - first, time.perf_counter() - tic
         results.update({
-            "train_updates": len(rows), "train_samples": samples,
+            "train_updates": train_updates, "train_samples": samples,
             "train_steps_per_s": samples / wall,
-            "seconds_physics": physics,
-            "seconds_env_other": sum(r["seconds_env"] for r in rows) - physics,
-            "seconds_policy": sum(r["seconds_policy"] for r in rows),
-            "seconds_update": sum(r["seconds_update"] for r in rows),
+            "seconds_physics": clock["physics"],
+            "seconds_env_other": clock["env"] - clock["physics"],
+            "seconds_policy": clock["collect"] - clock["env"],
+            "seconds_update": clock["update"],
             "projected_12M_hours": 12e6 / (samples / wall) / 3600,
             "train_to_physics_ratio": samples / wall / results["physics_steps_per_s"]})
         results.update(training_bounds(cfg, results["physics_steps_per_s"]))
@@ -3351,7 +3432,8 @@ def bench(cfg: Config, steps: int = 1000, json_path: str | None = None,
         print(f"  training loop ({r['train_updates']} PPO updates, {r['train_samples']} samples): "
               f"{r['train_steps_per_s']:.0f} steps/s; of its time physics "
               f"{r['seconds_physics']:.1f} s, rest of the env step {r['seconds_env_other']:.1f} s, "
-              f"policy {r['seconds_policy']:.1f} s, PPO update {r['seconds_update']:.1f} s; "
+              f"policy and the rest of the rollout {r['seconds_policy']:.1f} s, PPO update "
+              f"{r['seconds_update']:.1f} s; "
               f"projected 12 M steps: {r['projected_12M_hours']:.2f} h")
         print(f"  training / physics throughput {r['train_to_physics_ratio']:.2f}; lower bounds "
               f"on 12 M steps: physics alone {r['bound_physics_12M_hours']:.2f} h, the PPO "
@@ -3362,6 +3444,27 @@ def bench(cfg: Config, steps: int = 1000, json_path: str | None = None,
         write_json_atomic(json_path, results)
         print(f"  written to {json_path}")
     return results
+
+
+def _timed(fn, clock: dict, key: str):
+    """fn, adding the seconds each call takes to clock[key]."""
+    def timed(*args, **kwargs):
+        tic = time.perf_counter()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            clock[key] += time.perf_counter() - tic
+    return timed
+
+
+class _TimedBatch:
+    """A Batch whose step() adds its seconds to clock["physics"]."""
+
+    def __init__(self, batch, clock: dict):
+        self.batch, self.step = batch, _timed(batch.step, clock, "physics")
+
+    def __getattr__(self, name):
+        return getattr(self.batch, name)
 
 
 class _RecordingBatch:

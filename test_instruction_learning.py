@@ -163,6 +163,11 @@ def test_observation_size_order_and_known_values():
     qvel[0, 6:] = -np.arange(19) * 0.1
     obs = il.observe(qpos, qvel)
     assert obs.shape == (1, 46) == (1, il.OBS_SIZE) and len(il.OBS_NAMES) == 46
+    names = np.array(il.OBS_NAMES)
+    assert list(names[il.OBS_JOINT_POS]) == [f"q_{n}" for n in il.JOINT_NAMES]
+    assert list(names[il.OBS_JOINT_VEL]) == [f"qdot_{n}" for n in il.JOINT_NAMES]
+    assert list(names[il.OBS_ROLL_PITCH]) == ["roll", "pitch"]
+    assert names[il.OBS_LIN_VEL][0] == "lin_vel_x" and names[il.OBS_ANG_VEL][0] == "ang_vel_x"
     assert il.OBS_NAMES[:8] == ["roll", "pitch", "lin_vel_x", "lin_vel_y", "lin_vel_z",
                                 "ang_vel_x", "ang_vel_y", "ang_vel_z"]
     np.testing.assert_allclose(obs[0, 0:2], [roll, pitch], atol=1e-12)
@@ -170,8 +175,8 @@ def test_observation_size_order_and_known_values():
     mujoco.mju_quat2Mat(R, q)
     np.testing.assert_allclose(obs[0, 2:5], R.reshape(3, 3).T @ [1.0, 0, 0], atol=1e-12)
     np.testing.assert_allclose(obs[0, 5:8], [0.1, 0.2, 0.3])
-    np.testing.assert_allclose(obs[0, 8:27], np.arange(19) * 0.01)
-    np.testing.assert_allclose(obs[0, 27:46], -np.arange(19) * 0.1)
+    np.testing.assert_allclose(obs[0, il.OBS_JOINT_POS], np.arange(19) * 0.01)
+    np.testing.assert_allclose(obs[0, il.OBS_JOINT_VEL], -np.arange(19) * 0.1)
     del env
 
 
@@ -236,7 +241,7 @@ def test_k_b_zero_replays_the_feedforward():
         obs, *_ = env.step(rng.uniform(-1, 1, (3, 19)))   # the policy's output is ignored
         u_ff, _, _ = env.reference(env.step_count)
         np.testing.assert_array_equal(env.ctrl, u_ff)
-        errors.append(obs[:, 8:27] - u_ff)
+        errors.append(obs[:, il.OBS_JOINT_POS] - u_ff)
     # and the arms follow it (the legs also carry the body, so look at the arms)
     arms = slice(11, 19)
     assert np.degrees(np.abs(np.array(errors)[5:, :, arms]).max()) < 3.0
@@ -263,11 +268,19 @@ def test_reward_values():
     assert r[0] == 1.0                        # not in the switching window either
 
 
-def test_environment_reward_is_one_at_a_perfect_match():
-    env = small_env(num_envs=1, switch_window=0, hold_pelvis=False)
-    u_ff, p_ref, q_ref = env.reference(env.step_count + 1)
-    angle = il.quat_angle_deg(q_ref, q_ref)
-    assert il.reward(angle, np.linalg.norm(p_ref - p_ref, axis=1), 0.01, 1.0)[0] == 1.0
+def test_environment_reward_is_eq5_of_the_pelvis_error_after_the_step():
+    env = small_env(num_envs=3, switch_window=0, hold_pelvis=False, k_r=0.02, k_p=2.0)
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        _, p_ref, q_ref = env.reference(env.step_count + 1)   # the reference at the step's end
+        _, rew, term, trunc, info = env.step(rng.uniform(-1, 1, (3, 19)))
+        assert not (term | trunc).any()          # no reset: qpos is the state reached
+        pos_err = np.linalg.norm(env.qpos[:, :3] - p_ref, axis=1)
+        angle = il.quat_angle_deg(env.qpos[:, 3:7], q_ref)
+        np.testing.assert_allclose(info["pos_err"], pos_err, atol=1e-12)
+        np.testing.assert_allclose(info["angle_deg"], angle, atol=1e-9)
+        np.testing.assert_allclose(rew, 1.0 - 0.02 * angle - 2.0 * pos_err, atol=1e-12)
+    assert (pos_err > 1e-4).all() and (rew < 1.0).all()     # the robot moved: not a trivial 1
 
 
 # ------------------------------------------------------------------------------ Eq. (6)
@@ -568,10 +581,14 @@ def test_bench_writes_its_figures_as_json(tmp_path):
     assert figures["update_mflop_per_sample"] == pytest.approx(
         (3 * actor - 2 * 46 * 512 + 3 * critic - 2 * 46 * 128) / 1e6)
     assert figures["train_updates"] == 2 and figures["train_samples"] == 2 * 960
+    # the time split, measured around the calls, adds up to the updates' wall time
+    parts = sum(figures[k] for k in ("seconds_physics", "seconds_env_other", "seconds_policy",
+                                     "seconds_update"))
+    assert parts == pytest.approx(figures["train_samples"] / figures["train_steps_per_s"],
+                                  rel=0.02)
     assert figures["projected_12M_hours"] == pytest.approx(
         12e6 / figures["train_steps_per_s"] / 3600)
-    assert figures["ratio"] == pytest.approx(
-        figures["env_steps_per_s"] / figures["physics_steps_per_s"], rel=0.5)
+    assert 0 < figures["ratio"] < 1.2     # the environment does the physics and more
     assert "ratio env / physics" in result.stdout
     assert not list(tmp_path.glob("*.tmp"))   # written atomically
 
@@ -1348,6 +1365,24 @@ def test_ppo_loss_runs_and_its_parts_have_the_right_sign():
     assert info["clip_fraction"] == 0.0                             # same policy: ratio 1
     assert info["entropy"] == pytest.approx(19 * (0.5 + 0.5 * np.log(2 * np.pi)), rel=1e-4)
     loss.backward()
+    # the sign of the policy term: a step down the loss makes the actions with a positive
+    # advantage more likely and those with a negative one less likely
+    advantages = torch.where(torch.arange(64) < 32, 1.0, -1.0)
+    optimizer = torch.optim.SGD(agent.parameters(), lr=1e-3)
+    loss, _ = il.ppo_loss(agent, obs, actions, logp, advantages, value, 0.2, 0.0, 0.0)
+    optimizer.zero_grad()
+    loss.backward()
+    optimizer.step()
+    with torch.no_grad():
+        change = il.policy(agent, obs)[0].log_prob(actions).sum(-1) - logp
+    assert change[:32].mean() > 0 > change[32:].mean()
+    # and of the entropy bonus: with no advantage, a step widens the policy
+    loss, before = il.ppo_loss(agent, obs, actions, logp, torch.zeros(64), value, 0.2, 1.0, 0.0)
+    optimizer.zero_grad()
+    loss.backward()
+    optimizer.step()
+    after = il.ppo_loss(agent, obs, actions, logp, torch.zeros(64), value, 0.2, 1.0, 0.0)[1]
+    assert after["entropy"] > before["entropy"]
 
 
 def test_network_sizes_are_the_papers():
