@@ -12,6 +12,7 @@ import mujoco
 import numpy as np
 import pytest
 
+import experiments as ex
 import instruction_learning as il
 
 
@@ -101,8 +102,8 @@ def test_standing_keyframe_has_soles_on_the_floor():
 
 def test_joints_track_a_moving_target_within_three_degrees():
     cfg = il.Config()
-    ahead = il.measure_joint_tracking(cfg, aim_ahead=True)
-    behind = il.measure_joint_tracking(cfg, aim_ahead=False)
+    ahead = ex.measure_joint_tracking(cfg, aim_ahead=True)
+    behind = ex.measure_joint_tracking(cfg, aim_ahead=False)
     assert max(ahead.values()) < 3.0 and max(behind.values()) < 3.0
     assert max(ahead.values()) < max(behind.values())  # aiming at the step's end removes lag
 
@@ -516,19 +517,19 @@ def test_bf16_actor_is_close_to_float32_and_precision_is_checked():
 def test_ablation_configs_and_the_criterion():
     clip, _ = il.load_motion(il.find_motion("golf"))
     base = il.Config()
-    cfg = il.ablation_config(base, "no_ff", "golf", clip, 3, 5000)
+    cfg = ex.ablation_config(base, "no_ff", "golf", clip, 3, 5000)
     top = np.degrees(np.abs(clip.joints)).max()
     assert cfg.k_b >= top and cfg.k_b - top < 10 and cfg.k_b % 10 == 0
     assert (cfg.feedforward, cfg.observe_phase, cfg.joint_reward_weight) == (False, True, 1.0)
     assert (cfg.motions, cfg.seed, cfg.steps) == ("golf", 3, 5000)
-    cfg = il.ablation_config(base, "kb60", "golf", clip, 1, 5000)
+    cfg = ex.ablation_config(base, "kb60", "golf", clip, 1, 5000)
     assert cfg.k_b == 60.0 and cfg.feedforward and cfg.joint_reward_weight == 0.0
     rows = [{"step": 0, "completed": 10, "pos_err_mean": 0.2},
             {"step": 10, "completed": 8, "pos_err_mean": 0.05},
             {"step": 20, "completed": 9, "pos_err_mean": 0.09}]
-    assert il.steps_to_criterion(rows) == 20
-    assert il.steps_to_criterion(rows[:2]) is None
-    assert il.steps_to_criterion(rows, completed=8) == 10
+    assert ex.steps_to_criterion(rows) == 20
+    assert ex.steps_to_criterion(rows[:2]) is None
+    assert ex.steps_to_criterion(rows, completed=8) == 10
 
 
 def test_ablation_command_trains_evaluates_resumes_and_reports(tmp_path):
@@ -595,7 +596,6 @@ def test_bench_writes_its_figures_as_json(tmp_path):
 
 # ============================================================================== motion pipeline
 
-import os
 from pathlib import Path
 
 REAL_CLIPS = Path(__file__).resolve().parent.parent / "shared" / "real_clips"
@@ -982,8 +982,8 @@ def test_straight_set_stands_every_motion_straighter_with_the_feet_where_they_we
                           for f in (path, variant))        # the SMPL knees' bend, rad
         assert np.degrees(bent - straight) > 5, name
         assert "SYNTHETIC" in il.load_amass(variant).source
-        assert il.motion_family(name, path) == il.motion_family(variant.stem, variant) or \
-            il.motion_family(variant.stem, variant) == il.PAPER_FAMILY[
+        assert ex.motion_family(name, path) == ex.motion_family(variant.stem, variant) or \
+            ex.motion_family(variant.stem, variant) == il.PAPER_FAMILY[
                 next(k for k, v in il.MOTIONS.items() if name.startswith(v))]
 
 
@@ -1990,21 +1990,21 @@ def test_evaluation_turns_the_training_perturbations_off(tiny_run, tmp_path):
 
 
 def test_leaveout_folds_by_family_hold_out_whole_kinds_of_motion(tmp_path):
-    assert il.family_folds("all", il.CLIPS_DIR) == [
+    assert ex.family_folds("all", il.CLIPS_DIR) == [
         ["golf", "tennis"], ["guitar", "violin"], ["wave_both", "wave_left", "wave_right"]]
-    folds = il.family_folds(f"all,{LIBRARY}", il.CLIPS_DIR)
+    folds = ex.family_folds(f"all,{LIBRARY}", il.CLIPS_DIR)
     assert sorted(len(f) for f in folds) == sorted(
         [2, 2, 3] + [len(v) for v in _families_of_library().values()])
     assert ["knee_raises", "stand_left_leg", "stand_right_leg"] in folds
     own = tmp_path / "dance.clip.npz"                 # a clip without a family: its own
     il.save_clip(il.standing_clip(duration=1.0), own)
-    assert il.family_folds(f"golf,{own}", il.CLIPS_DIR) == [["golf"], ["dance"]]
+    assert ex.family_folds(f"golf,{own}", il.CLIPS_DIR) == [["golf"], ["dance"]]
     # folds named by family (and motion) names, as --folds takes them
-    assert il.expand_folds([["one_leg", "golf"], ["wave"]], f"all,{LIBRARY}", il.CLIPS_DIR) == [
+    assert ex.expand_folds([["one_leg", "golf"], ["wave"]], f"all,{LIBRARY}", il.CLIPS_DIR) == [
         ["knee_raises", "stand_left_leg", "stand_right_leg", "golf"],
         ["wave_both", "wave_left", "wave_right"]]
     # a straight-legged variant is held out with its original (it carries the family)
-    fold, = il.expand_folds([["swing", "one_leg"]], f"all,{LIBRARY},{STRAIGHT}", il.CLIPS_DIR)
+    fold, = ex.expand_folds([["swing", "one_leg"]], f"all,{LIBRARY},{STRAIGHT}", il.CLIPS_DIR)
     assert sorted(fold) == sorted(
         ["golf", "tennis", "golf_drive01_poses_up4cm", "tennis_forehand_left01_poses_up4cm"]
         + [f"{m}{up}" for m in ("knee_raises", "stand_left_leg", "stand_right_leg")
@@ -2014,7 +2014,7 @@ def test_leaveout_folds_by_family_hold_out_whole_kinds_of_motion(tmp_path):
 def _families_of_library():
     out = {}
     for path in sorted(LIBRARY.glob("*.npz")):
-        out.setdefault(il.motion_family(path.stem, path), []).append(path.stem)
+        out.setdefault(ex.motion_family(path.stem, path), []).append(path.stem)
     return out
 
 

@@ -1,0 +1,1176 @@
+"""Experiments around instruction learning: everything that is not the method itself.
+
+instruction_learning.py is the method (the environment, Eqs. 1-6, the curriculum, PPO,
+training and evaluation); this file holds the tools that study it, each using the method only
+through its public functions:
+  - watching a policy (play) and a clip (show, render_clip), the paper's Figs. 3, 5, 6
+  - robustness: the largest push and the mass and friction ranges each motion withstands
+  - the ablation: what instruction learning buys (a k_b sweep, pure RL; not in the paper)
+  - leave-out evaluation on motion families never trained on
+  - the joint-drive check and the benchmark; export of a policy for shipping
+
+Run `python experiments.py --help` (or `python instruction_learning.py COMMAND ...`, which
+forwards these commands here).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from instruction_learning import (  # noqa: F401  (the method's public functions)
+    CLIPS_DIR, CheckpointError, Clip, Config, InstructionEnv, JOINT_NAMES, MOTIONS,
+    MotionFileError, NUM_JOINTS, OutputError, PAPER_FAMILY, POLICY_KEYS, SCENE_XML,
+    TRAINING_PERTURBATIONS, add_config_flags, append_jsonl, atomic_path, check_output,
+    collect_rollout, config_from_args, evaluate, evaluate_clip, find_motion,
+    load_checkpoint, load_model, load_motion, load_motions, load_policy, mean_action,
+    motion_paths, pose_h1, ppo_update, read_jsonl, read_metrics, repair_jsonl,
+    sample_clip, save_checkpoint, tracking_trace, train, train_one_update, training_run,
+    use_bf16, write_json_atomic,
+)
+
+
+# =============================================================================================
+# 1. Watching a policy, the paper's figures, what each motion withstands, export
+# =============================================================================================
+
+def export_policy(checkpoint: str | os.PathLike, path: str | os.PathLike) -> None:
+    """A checkpoint without the optimiser and random states: what evaluating and playing
+    need, a third of the size (the project ships its policy this way)."""
+    state = load_checkpoint(checkpoint)
+    save_checkpoint(Path(path), {k: state[k] for k in POLICY_KEYS})
+
+
+
+def robustness(checkpoint: str | None, motions: str, clips_dir: str, episodes: int,
+               pushes: list[float], masses: list[float], frictions: list[float],
+               min_completed: float = 0.9, overrides: dict | None = None,
+               json_path: str | None = None, log=print) -> dict:
+    """What each motion withstands, for a policy and for pure replay (k_b = 0): the largest
+    push (N s, every push_interval seconds, random horizontal directions) and the ranges of
+    body mass and friction scale (around 1, contiguous) in which at least min_completed of
+    `episodes` evaluation episodes play the clip to the end. Returns {motion: {who: row}}."""
+    players = {"replay": (None, None, Config(**{**(overrides or {}), "k_b": 0.0}))}
+    if checkpoint is not None:
+        agent, norm, cfg = load_policy(checkpoint)
+        players = {"policy": (agent, norm, dataclasses.replace(cfg, **(overrides or {}))),
+                   **players}
+    clips = load_motions(dataclasses.replace(players["replay"][2], clips=clips_dir), motions)
+    need = int(np.ceil(min_completed * episodes - 1e-9))
+
+    def completes(cfg, clip, agent, norm, **change) -> bool:
+        return evaluate_clip(dataclasses.replace(cfg, **change), clip, agent, norm,
+                             episodes)["completed"] >= need
+
+    def widest(values, ok) -> list:   # the contiguous run of passing values around 1.0
+        values = sorted(values)
+        passed = [ok(v) for v in values]
+        i = int(np.argmin(np.abs(np.array(values) - 1.0)))
+        if not passed[i]:
+            return [None, None]
+        lo = hi = i
+        while lo > 0 and passed[lo - 1]:
+            lo -= 1
+        while hi < len(values) - 1 and passed[hi + 1]:
+            hi += 1
+        return [values[lo], values[hi]]
+
+    report = {}
+    log(f"{'motion':28s} {'who':7s} {'largest push (N s)':>18s} {'mass scale':>12s} "
+        f"{'friction scale':>15s}")
+    for name, clip in clips.items():
+        report[name] = {}
+        for who, (agent, norm, cfg) in players.items():
+            largest = None     # the largest impulse below the first that fails
+            for j in sorted(pushes):
+                if not completes(cfg, clip, agent, norm, push_impulse=j):
+                    break
+                largest = j
+            row = {"largest_push_Ns": largest,
+                   "mass_scale": widest(masses, lambda v: completes(
+                       cfg, clip, agent, norm, mass_scale_min=v, mass_scale_max=v)),
+                   "friction_scale": widest(frictions, lambda v: completes(
+                       cfg, clip, agent, norm, friction_scale_min=v, friction_scale_max=v))}
+            report[name][who] = row
+            text = lambda r: "fails" if r[0] is None else f"{r[0]:g}-{r[1]:g}"  # noqa: E731
+            log(f"{name:28s} {who:7s} {'fails' if largest is None else f'{largest:g}':>18s} "
+                f"{text(row['mass_scale']):>12s} {text(row['friction_scale']):>15s}")
+    result = {"checkpoint": checkpoint, "episodes": episodes, "min_completed": min_completed,
+              "push_interval_s": players["replay"][2].push_interval, "pushes_Ns": pushes,
+              "mass_scales": masses, "friction_scales": frictions, "motions": report}
+    if json_path:
+        write_json_atomic(json_path, result)
+    return result
+
+
+def play(checkpoint: str, target: str, clips_dir: str, video: str | None, overrides: dict,
+         fps: float = 25.0, width: int = 320, height: int = 240, log=print) -> None:
+    """Run the policy on one clip with physics: the MuJoCo viewer where a display exists, or
+    a GIF with --video (headless, MUJOCO_GL=egl)."""
+    agent, norm, cfg = load_policy(checkpoint)
+    cfg = dataclasses.replace(cfg, **{"threads": 1, **overrides, "num_envs": 1,
+                                       "clips": clips_dir})      # one copy, whatever was given
+    paths = motion_paths(target, clips_dir)
+    if len(paths) != 1:
+        raise MotionFileError(f"--motion: {target!r} holds {len(paths)} clips; give one")
+    (name, path), = paths.items()
+    clip = load_motions(cfg, target)[name]
+    env = InstructionEnv(cfg, clip)
+    obs = env.reset()
+    every = max(1, int(round(1.0 / (fps * cfg.control_dt))))
+    frames, viewer, renderer = [], None, None
+    data = mujoco.MjData(env.model)       # a copy of copy 0's pose, to draw
+    if video is None:
+        from mujoco import viewer as mujoco_viewer   # (a plain `import mujoco.viewer` here
+        if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+            raise CheckpointError("no display for the MuJoCo viewer: give --video PATH.gif "
+                                  "to record headless (with MUJOCO_GL=egl)")
+        viewer = mujoco_viewer.launch_passive(env.model, data)   # would shadow `mujoco`)
+    else:
+        renderer = make_renderer(env.model, height, width)
+        camera = tracking_camera()
+    k = 0
+    while True:
+        obs, _, term, trunc, info = env.step(mean_action(agent, norm, obs, cfg.action_clip))
+        k += 1
+        if not (term[0] or trunc[0]):        # (a finished copy has been reset already)
+            data.qpos[:] = env.qpos[0]
+            mujoco.mj_kinematics(env.model, data)
+        if renderer is not None and k % every == 0:
+            camera.lookat[:] = [data.qpos[0], data.qpos[1], 0.85]
+            renderer.update_scene(data, camera)
+            frames.append(renderer.render().copy())
+        if viewer is not None:
+            viewer.sync()
+            time.sleep(cfg.control_dt)
+        if term[0] or trunc[0]:
+            log(f"{path.name}: {'completed' if trunc[0] else 'terminated'} after {k} steps "
+                f"({k * cfg.control_dt:.1f} s)")
+            break
+    if renderer is not None:
+        renderer.close()
+        write_gif(frames, video, 1.0 / (every * cfg.control_dt))
+        log(f"wrote {video}")
+
+
+def paper_figures(run_dir: str | os.PathLike, checkpoint: str | os.PathLike | None,
+                  out_dir: str | os.PathLike, episodes: int = 5, log=print) -> dict:
+    """Figs. 3, 5 and 6 of the paper, drawn with matplotlib into out_dir:
+    fig3_cumulative_reward.png: mean episode reward over training, motion switches marked;
+    fig5_tracking_error.png: average and max pelvis position and orientation error per task;
+    fig6_error_over_time.png: position and orientation error over time, guitar and violin
+    (the paper's choice: its smallest and largest error), or for another motion set the
+    motions with the smallest and the largest mean position error.
+    Returns the evaluation used for Fig. 5."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    checkpoint = checkpoint or Path(run_dir) / "checkpoint.pt"
+
+    def save(fig, name):
+        with atomic_path(out_dir / (name + ".png"), suffix=".png") as tmp:
+            fig.savefig(tmp, dpi=90)
+        plt.close(fig)
+        log(f"wrote {out_dir / (name + '.png')}")
+
+    agent, norm, cfg = load_policy(checkpoint)
+    clips = load_motions(cfg)
+    names = list(clips)
+    rows = [r for r in read_metrics(run_dir) if r.get("episode_reward") is not None]
+    fig, ax = plt.subplots(figsize=(10, 4))
+    steps = np.array([r["step"] for r in rows])
+    ax.plot(steps / 1e6, [r["episode_reward"] for r in rows], lw=1)
+    palette = plt.cm.tab10.colors if len(names) <= 10 else plt.cm.tab20.colors
+    colours = {name: palette[i % len(palette)] for i, name in enumerate(names)}
+    for i, r in enumerate(rows):               # shade each slot by its motion
+        if i == 0 or r["motion"] != rows[i - 1]["motion"] or r["slot"] != rows[i - 1]["slot"]:
+            ax.axvline(r["step"] / 1e6, color=colours[r["motion"]], lw=0.8, alpha=0.8)
+    for name, colour in colours.items():
+        ax.plot([], [], color=colour, label=name)
+    ax.set_xlabel("environment steps (millions)")
+    ax.set_ylabel("mean episode reward")
+    ax.set_title("Fig. 3: cumulative reward during training (lines: motion switches)")
+    ax.legend(fontsize=7, ncol=min(len(names), 7), loc="lower right")
+    fig.tight_layout()
+    save(fig, "fig3_cumulative_reward")
+
+    evaluation = {name: evaluate_clip(cfg, clip, agent, norm, episodes)
+                  for name, clip in clips.items()}
+    fig, axes = plt.subplots(1, 2, figsize=(max(11, 0.6 * len(names)), 4))
+    x = np.arange(len(names))
+    for ax, key, unit in ((axes[0], "pos_err", "m"), (axes[1], "rot_err", "deg")):
+        suffix = "" if unit == "m" else "_deg"
+        ax.bar(x - 0.2, [evaluation[n][f"{key}_mean{suffix}"] for n in names], 0.4,
+               label="average error")
+        ax.bar(x + 0.2, [evaluation[n][f"{key}_max{suffix}"] for n in names], 0.4,
+               label="max error")
+        ax.set_xticks(x, names, rotation=30, fontsize=8)
+        ax.set_ylabel(f"pelvis {'position' if unit == 'm' else 'orientation'} error ({unit})")
+        ax.legend(fontsize=8)
+    fig.suptitle(f"Fig. 5: motion tracking error ({episodes} episodes per task, mean action)")
+    fig.tight_layout()
+    save(fig, "fig5_tracking_error")
+
+    fig, axes = plt.subplots(2, 1, figsize=(9, 5), sharex=True)
+    by_error = sorted(names, key=lambda n: evaluation[n]["pos_err_mean"])
+    shown = ("guitar", "violin") if {"guitar", "violin"} <= set(names) else \
+        tuple(dict.fromkeys([by_error[0], by_error[-1]]))
+    for name in shown:
+        trace = tracking_trace(cfg, clips[name], agent, norm)
+        axes[0].plot(trace["time"], trace["pos_err"], label=name)
+        axes[1].plot(trace["time"], trace["rot_err_deg"], label=name)
+    axes[0].set_ylabel("position error (m)")
+    axes[1].set_ylabel("rotation error (deg)")
+    axes[1].set_xlabel("time (s)")
+    axes[0].legend()
+    fig.suptitle("Fig. 6: tracking error over time")
+    fig.tight_layout()
+    save(fig, "fig6_error_over_time")
+    return evaluation
+
+
+# =============================================================================================
+# 2. What instruction learning buys: the ablation (not in the paper)
+# =============================================================================================
+# The paper says the feedforward "significantly" speeds up training but never trains without
+# it. Here every variant trains on one motion with the same seed and step budget and is
+# evaluated every `eval_every` steps (10 mean-action episodes, evaluate_clip):
+#   kb0:   k_b = 0, pure replay of the feedforward. The policy's output is multiplied by 0, so
+#          training cannot change it: evaluated once, drawn as a flat line.
+#   kb10, kb30 (the paper), kb60: instruction learning with that k_b (degrees).
+#   no_ff: no feedforward, u_total = k_b u_fb: the policy outputs the whole joint target, with
+#          k_b the largest |u_ff| of the clip rounded up to 10 degrees (so it can reach every
+#          pose of the motion), the clip phase observed (else nothing tells it where in the
+#          motion it is) and a DeepMimic-style joint term in the reward (else nothing asks for
+#          the motion): r = 1 - k_r angle - k_p |dp| + w_j exp(-k_j sum_i (theta_i - u_ff,i)^2).
+# Criterion: at least 9 of 10 evaluation episodes complete the clip with a mean pelvis
+# position error under 0.1 m.
+
+ABLATION_VARIANTS = ("kb0", "kb10", "kb30", "kb60", "no_ff")
+ABLATION_LABELS = {"kb0": "k_b = 0 (replay)", "kb10": "k_b = 10", "kb30": "k_b = 30 (paper)",
+                   "kb60": "k_b = 60", "no_ff": "no feedforward (pure RL)"}
+
+
+def ablation_config(base: Config, variant: str, motion: str, clip: Clip, seed: int,
+                    steps: int) -> Config:
+    """The training config of one ablation run."""
+    cfg = dataclasses.replace(base, motions=motion, seed=seed, steps=steps)
+    if variant == "no_ff":
+        k_b = float(np.ceil(np.degrees(np.abs(clip.joints)).max() / 10.0) * 10.0)
+        return dataclasses.replace(cfg, feedforward=False, k_b=k_b, observe_phase=True,
+                                   joint_reward_weight=base.joint_reward_weight or 1.0)
+    if variant not in ABLATION_VARIANTS:
+        raise ValueError(f"unknown ablation variant {variant!r}; expected one of "
+                         f"{', '.join(ABLATION_VARIANTS)}")
+    return dataclasses.replace(cfg, k_b=float(variant[2:]))
+
+
+def ablation_run(cfg: Config, clip: Clip, run_dir: Path, eval_every: int, episodes: int = 10,
+                 log=print) -> bool:
+    """Train one variant (resuming if run_dir holds a checkpoint) and evaluate it every
+    eval_every steps into run_dir/evals.jsonl. Returns whether the run is complete (False:
+    training was interrupted by Ctrl-C or SIGTERM)."""
+    evals_path = run_dir / "evals.jsonl"
+    resume = (run_dir / "checkpoint.pt").is_file()
+    if resume:
+        state = load_checkpoint(run_dir, for_training=True)
+        # a folder left by another experiment (another budget, say) is not resumed as this one
+        ignore = ("threads", "torch_threads", "checkpoint_every", "curriculum")
+        differ = {k: (v, getattr(cfg, k)) for k, v in state["config"].items()
+                  if k not in ignore and hasattr(cfg, k) and v != getattr(cfg, k)}
+        if differ:
+            raise CheckpointError(f"{run_dir}: holds a run with another config (checkpoint vs "
+                                  f"now: {differ}); delete it or use another --run-dir")
+        # evaluations after the checkpoint are of a policy about to be retrained
+        repair_jsonl(evals_path, int(state["step"]), log)
+    done = read_jsonl(evals_path)
+
+    def evaluate_now(step: int, agent=None, norm=None) -> None:
+        last = done[-1]["step"] if done else None
+        if not (last is None or step >= last + eval_every or (step >= cfg.steps and step != last)):
+            return
+        result = evaluate_clip(dataclasses.replace(cfg, **TRAINING_PERTURBATIONS), clip, agent,
+                               norm, episodes)
+        row = {"step": step, **{k: result[k] for k in (
+            "completed", "episodes", "mean_length", "clip_steps", "pos_err_mean",
+            "rot_err_mean_deg", "joint_dev_mean_deg")}}
+        done.append(row)
+        append_jsonl(evals_path, row)
+
+    if cfg.k_b == 0:            # replay: nothing to learn, evaluate once
+        if not done:
+            run_dir.mkdir(parents=True, exist_ok=True)
+            write_json_atomic(run_dir / "config.json", dataclasses.asdict(cfg))
+            evaluate_now(0, None, None)
+        return True
+
+    def finished() -> bool:
+        return (run_dir / "metrics.jsonl").is_file() and \
+            (read_metrics(run_dir) or [{"step": 0}])[-1]["step"] >= cfg.steps
+    if not finished():       # train's loop, evaluating before the first update and after each
+        tagged = lambda msg: log(f"  [{run_dir.parent.parent.name}/{run_dir.parent.name}/"  # noqa
+                                 f"{run_dir.name}] {msg}")
+        with training_run(cfg, run_dir, resume, tagged) as run:
+            evaluate_now(run.step, run.agent, run.norm)
+            while run.step < cfg.steps and not run.stop:
+                train_one_update(run, tagged)
+                evaluate_now(run.step, run.agent, run.norm)
+    return finished()
+
+
+def steps_to_criterion(evals: list[dict], completed: int = 9, pos_err: float = 0.1):
+    """The first evaluated step meeting the criterion, or None."""
+    for row in evals:
+        if row["completed"] >= completed and row["pos_err_mean"] < pos_err:
+            return row["step"]
+    return None
+
+
+def ablation(base: Config, variants: list[str], seeds: list[int], steps: int,
+             eval_every: int, run_dir: str | os.PathLike, log=print) -> dict:
+    """Train every motion of base.motions x variant x seed into
+    run_dir/<motion>/<variant>/seed<k>/, then write run_dir/ablation.json (the table) and
+    run_dir/ablation.png (the learning curves). Interrupted? Run it again: finished runs are
+    kept, unfinished ones resume from their checkpoints."""
+    run_dir = Path(run_dir)
+    paths = motion_paths(base.motions, base.clips)
+    clips = load_motions(base)
+    for motion in clips:
+        spec = motion if motion in MOTIONS else str(paths[motion])   # what each run trains on
+        for variant in variants:
+            for seed in seeds:
+                cfg = ablation_config(base, variant, spec, clips[motion], seed, steps)
+                folder = run_dir / motion / variant / f"seed{seed}"
+                log(f"ablation: {motion} {variant} seed {seed} ({steps:,} steps)")
+                if not ablation_run(cfg, clips[motion], folder, eval_every, log=log):
+                    log("ablation interrupted: run the same command again to resume")
+                    return ablation_report(run_dir, log=log)
+    return ablation_report(run_dir, log=log)
+
+
+def ablation_report(run_dir: str | os.PathLike, completed: int = 9, pos_err: float = 0.1,
+                    out_dir: str | os.PathLike | None = None, log=print) -> dict:
+    """The table and the figure of whatever runs run_dir holds, written to out_dir (default
+    run_dir) as ablation.json and ablation.png."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    run_dir = Path(run_dir)
+    table = {}
+    for folder in sorted(run_dir.glob("*/*/seed*")):
+        evals = read_jsonl(folder / "evals.jsonl")
+        if not evals:
+            continue
+        cfg = json.loads((folder / "config.json").read_text())
+        motion, variant, seed = folder.parent.parent.name, folder.parent.name, folder.name
+        metrics = read_metrics(folder) if (folder / "metrics.jsonl").is_file() else []
+        table.setdefault(motion, {}).setdefault(variant, {})[seed] = {
+            "k_b": cfg["k_b"], "feedforward": cfg["feedforward"],
+            "joint_reward_weight": cfg["joint_reward_weight"], "budget": cfg["steps"],
+            "trained_steps": metrics[-1]["step"] if metrics else 0,
+            "steps_to_criterion": steps_to_criterion(evals, completed, pos_err),
+            "final": evals[-1], "evals": evals,
+            "train_curve": [(m["step"], m["episode_length"]) for m in metrics]}
+    if not table:
+        raise FileNotFoundError(f"{run_dir}: no ablation runs (expected "
+                                f"<motion>/<variant>/seed<k>/evals.jsonl)")
+    log(f"criterion: >= {completed}/10 episodes complete with mean pelvis error < {pos_err} m")
+    log(f"{'motion':8s} {'variant':26s} {'k_b':>5s} {'seeds':>5s} {'steps to criterion':>28s} "
+        f"{'final: done, pos err (m), joint dev (deg)':>42s}")
+    for motion, variants in table.items():
+        for variant in sorted(variants, key=ABLATION_VARIANTS.index):
+            runs = variants[variant]
+            hits = [r["steps_to_criterion"] for r in runs.values()]
+            budget = max(r["budget"] for r in runs.values())
+            hit_text = ", ".join("never" if h is None else f"{h:,}" for h in hits)
+            final = ", ".join(f"{r['final']['completed']}/10 {r['final']['pos_err_mean']:.3f} "
+                              f"{r['final']['joint_dev_mean_deg']:.1f}" for r in runs.values())
+            k_b = next(iter(runs.values()))["k_b"]
+            short = [r["trained_steps"] for r in runs.values()
+                     if variant != "kb0" and r["trained_steps"] < r["budget"]]
+            log(f"{motion:8s} {ABLATION_LABELS[variant]:26s} {k_b:5.0f} {len(runs):5d} "
+                f"{hit_text:>28s} {final:>42s}" + (
+                    "   (replay: nothing to train)" if variant == "kb0" else
+                    f"   (never: not within {budget:,})" if None in hits else "")
+                + (f"   UNFINISHED: {', '.join(f'{n:,}' for n in short)} steps so far"
+                   if short else ""))
+
+    # Learning curves: one column per motion; training episode length (with exploration
+    # noise), evaluation episodes completed, evaluation pelvis error, evaluation joint
+    # deviation from the reference (the criterion does not look at the joints: a robot that
+    # stands still near the reference pelvis would pass it). Mean over seeds, each seed faint.
+    motions = list(table)
+    metrics = ((1, "completed"), (2, "pos_err_mean"), (3, "joint_dev_mean_deg"))
+    fig, axes = plt.subplots(4, len(motions), figsize=(5.5 * len(motions), 11), squeeze=False,
+                             sharex="col")
+    colours = dict(zip(ABLATION_VARIANTS, ("0.5", "tab:orange", "tab:blue", "tab:green",
+                                           "tab:red")))
+    for col, motion in enumerate(motions):
+        budget = max(r["budget"] for v in table[motion].values() for r in v.values())
+        for variant in sorted(table[motion], key=ABLATION_VARIANTS.index):
+            runs, c = table[motion][variant], colours[variant]
+            label = ABLATION_LABELS[variant]
+            if variant == "kb0":     # evaluated once: the replay does not change
+                e = next(iter(runs.values()))["final"]
+                for row, key in metrics:
+                    axes[row, col].axhline(e[key], color=c, ls="--", label=label)
+                axes[0, col].axhline(e["mean_length"], color=c, ls="--", label=label)
+                continue
+            for r in runs.values():
+                x = [s for s, _ in r["train_curve"]]
+                axes[0, col].plot(x, [n for _, n in r["train_curve"]], color=c, alpha=0.3, lw=0.8)
+                s = [e["step"] for e in r["evals"]]
+                for row, key in metrics:
+                    axes[row, col].plot(s, [e[key] for e in r["evals"]], color=c, alpha=0.3,
+                                        lw=0.8)
+            # the mean over seeds, at the evaluation steps all seeds share
+            common = sorted(set.intersection(*[{e["step"] for e in r["evals"]}
+                                               for r in runs.values()]))
+            for row, key in metrics:
+                mean = [np.mean([next(e[key] for e in r["evals"] if e["step"] == s)
+                                 for r in runs.values()]) for s in common]
+                axes[row, col].plot(common, mean, color=c, marker="o", ms=3,
+                                    label=f"{label} ({len(runs)} seed{'s' * (len(runs) > 1)})")
+            steps_ = sorted(set.intersection(*[{s for s, _ in r["train_curve"]}
+                                               for r in runs.values()]))
+            curves = [dict(r["train_curve"]) for r in runs.values()]
+            axes[0, col].plot(steps_, [np.mean([cv[s] or 0 for cv in curves]) for s in steps_],
+                              color=c, label=label)
+        clip_steps = next(iter(next(iter(table[motion].values())).values()))["final"]["clip_steps"]
+        axes[0, col].axhline(clip_steps, color="k", lw=0.5)
+        axes[0, col].set_title(f"{motion} (budget {budget:,} steps)")
+        axes[0, col].set_ylabel("training episode length (steps)")
+        axes[1, col].set_ylabel("evaluation: episodes completed (of 10)")
+        axes[1, col].axhline(completed, color="k", lw=0.5, ls=":")
+        axes[1, col].set_ylim(-0.3, 10.3)
+        axes[2, col].set_ylabel("evaluation: mean pelvis error (m)")
+        axes[2, col].axhline(pos_err, color="k", lw=0.5, ls=":")
+        axes[2, col].set_ylim(0, 0.3)
+        axes[3, col].set_ylabel("evaluation: mean |joint - u_ff| (deg)")
+        axes[3, col].set_ylim(bottom=0)
+        axes[3, col].set_xlabel("environment steps")
+        axes[1, col].legend(fontsize=7)
+    fig.suptitle("Instruction learning against pure RL and a k_b sweep (same seeds and budget)")
+    fig.tight_layout()
+    out_dir = Path(out_dir or run_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with atomic_path(out_dir / "ablation.png", suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    summary = {m: {v: {s: {k: r[k] for k in ("k_b", "feedforward", "joint_reward_weight",
+                                              "budget", "trained_steps", "steps_to_criterion",
+                                              "final")}
+                       for s, r in runs.items()} for v, runs in vs.items()}
+               for m, vs in table.items()}
+    summary["criterion"] = {"completed_of_10": completed, "pos_err_mean_below_m": pos_err}
+    write_json_atomic(out_dir / "ablation.json", summary)
+    log(f"wrote {out_dir / 'ablation.json'} and {out_dir / 'ablation.png'}")
+    return summary
+
+
+# --- leave-out evaluation: does one policy stabilise motions it never trained on?
+# The feedforward carries the motion and the observation holds no reference, so the policy
+# could be a general stabiliser. Test it as a k-fold over motion families: train on every
+# family but one, then play the held-out family (and any extra clips, e.g. the real ones)
+# with the policy and with pure replay. Folds are families, not random motions, so the test
+# motions are really new (no near-copy of them was trained on).
+
+def motion_family(name: str, path: Path) -> str:
+    """What kind of motion a clip is: the paper's seven by name (swing, instrument, wave),
+    a library clip by the 'Family: X.' of its note (clips/library.toml), any other clip is a
+    family of its own (its name)."""
+    if name in PAPER_FAMILY:
+        return PAPER_FAMILY[name]
+    if path.is_file() and path.suffix == ".npz" and not path.name.endswith(".clip.npz"):
+        with np.load(path, allow_pickle=False) as npz:
+            note = str(npz["stand_in_note"]) if "stand_in_note" in npz.files else ""
+        if "Family: " in note:
+            return note.split("Family: ", 1)[1].split(".", 1)[0]
+    return name
+
+
+def motion_families(motions: str, clips_dir: str | os.PathLike) -> dict[str, list[str]]:
+    """{family: its motions} of a motion set, in order of first appearance."""
+    families: dict[str, list[str]] = {}
+    for name, path in motion_paths(motions, clips_dir).items():
+        families.setdefault(motion_family(name, path), []).append(name)
+    return families
+
+
+def family_folds(motions: str, clips_dir: str | os.PathLike) -> list[list[str]]:
+    """One leave-out fold per motion family of a motion set, in order of first appearance."""
+    return list(motion_families(motions, clips_dir).values())
+
+
+def expand_folds(folds: list[list[str]], motions: str,
+                 clips_dir: str | os.PathLike) -> list[list[str]]:
+    """Folds given by motion names or family names (a family stands for all its motions in
+    the set): "reach,twist;bend,squat" -> two folds of the library's motions."""
+    families = motion_families(motions, clips_dir)
+    return [[m for entry in fold for m in families.get(entry, [entry])] for fold in folds]
+
+
+def leave_out(base: Config, folds: list[list[str]], run_dir: str | os.PathLike,
+              also: str = "", episodes: int = 10, log=print) -> dict | None:
+    """Train one run per fold on base.motions minus that fold (run_dir/fold<k>/, resumable:
+    finished runs are kept, unfinished ones resume), then evaluate its policy and pure replay
+    on the fold's motions and on `also` (a motion set never trained on). Writes and returns
+    run_dir/leaveout.json; None if training was interrupted (run the command again)."""
+    run_dir = Path(run_dir)
+    paths = motion_paths(base.motions, base.clips)
+    unknown = sorted({m for fold in folds for m in fold} - set(paths))
+    if unknown:
+        raise MotionFileError(f"--folds: {unknown} are not among the motions {list(paths)}")
+    spec = lambda names: ",".join(n if n in MOTIONS else str(paths[n]) for n in names)  # noqa
+    report = {"motions": list(paths), "also": also, "episodes": episodes, "folds": []}
+    for k, fold in enumerate(folds, start=1):
+        folder = run_dir / f"fold{k}"
+        cfg = dataclasses.replace(base, motions=spec([n for n in paths if n not in fold]),
+                                  curriculum="")
+        log(f"leave-out fold {k}/{len(folds)}: held out {', '.join(fold)}; "
+            f"training on {len(paths) - len(fold)} motions ({cfg.steps:,} steps)")
+        resume = (folder / "checkpoint.pt").is_file()
+        done = resume and load_checkpoint(folder)["step"] >= cfg.steps
+        if not done:
+            last = train(cfg, folder, resume=resume, log=lambda m: log(f"  [fold{k}] {m}"))
+            if last.get("step", 0) < cfg.steps:
+                log("leave-out interrupted: run the same command again to resume")
+                return None
+        tests = spec(fold) + ("," + also if also else "")
+        policy = evaluate(str(folder / "checkpoint.pt"), tests, base.clips, episodes, {},
+                          log=lambda m: None)
+        replay = evaluate(None, tests, base.clips, episodes,
+                          {"k_b": 0.0, **{k: getattr(base, k) for k in (
+                              "prepare_clips", "planted_tol", "anchor_feet", "hold_feet")}},
+                          log=lambda m: None)
+        rows = {name: {who: {key: r["motions"][name][key] for key in (
+            "completed", "episodes", "pos_err_mean", "rot_err_mean_deg")}
+            for who, r in (("policy", policy), ("replay", replay))}
+            for name in policy["motions"]}
+        report["folds"].append({"held_out": fold, "run": str(folder), "results": rows})
+    log(f"{'fold':5s} {'motion':28s} {'policy done':>11s} {'pos err':>8s} "
+        f"{'replay done':>11s} {'pos err':>8s}")
+    totals = {"policy": 0, "replay": 0}
+    for k, fold in enumerate(report["folds"], start=1):
+        for name, row in fold["results"].items():
+            p, r = row["policy"], row["replay"]
+            log(f"{k:<5d} {name:28s} {p['completed']:>6d}/{p['episodes']:<4d} "
+                f"{p['pos_err_mean']:8.3f} {r['completed']:>6d}/{r['episodes']:<4d} "
+                f"{r['pos_err_mean']:8.3f}")
+            for who in totals:
+                totals[who] += row[who]["completed"]
+    report["completed_total"] = totals
+    log(f"completed in all: policy {totals['policy']}, replay {totals['replay']}")
+    # By family: the held-out motions, and (apart) the `also` set, once per fold's policy.
+    where = {**paths, **(motion_paths(also, base.clips) if also else {})}
+    families: dict[str, dict] = {}
+    for fold in report["folds"]:
+        for name, row in fold["results"].items():
+            key = motion_family(name, where[name]) + ("" if name in fold["held_out"]
+                                                     else " (also)")
+            entry = families.setdefault(key, {"episodes": 0, "policy": 0, "replay": 0})
+            entry["episodes"] += row["policy"]["episodes"]
+            for who in ("policy", "replay"):
+                entry[who] += row[who]["completed"]
+    report["families"] = families
+    log(f"{'family':24s} {'episodes':>8s} {'policy done':>11s} {'replay done':>11s}")
+    for key, entry in families.items():
+        log(f"{key:24s} {entry['episodes']:8d} {entry['policy']:11d} {entry['replay']:11d}")
+    write_json_atomic(run_dir / "leaveout.json", report)
+    log(f"wrote {run_dir / 'leaveout.json'}")
+    return report
+
+
+# =============================================================================================
+# 3. Joint-drive check, benchmark, and seeing a clip
+# =============================================================================================
+
+def measure_joint_tracking(cfg: Config, frequency: float = 1.0, amplitude: float = 0.5,
+                           seconds: float = 3.0, aim_ahead: bool = True) -> dict[str, float]:
+    """RMS joint-tracking error (degrees) of the position servos, per joint, with the pelvis
+    held fixed in the air (2 m up, so the feet cannot touch the floor) and a sine target of
+    `frequency` Hz on every joint, updated once per control step as the policy's would be.
+    aim_ahead: each control step aims at the target's value at the END of the step, as the
+    environment does with the feedforward; False aims at its value at the start (one step of
+    lag). The amplitude is reduced where a joint's range is smaller (hip yaw and roll:
+    +-0.43 rad), and the sine is centred where it fits the range. The first second is left out
+    (transient); the error is measured against the continuous sine at every physics step."""
+    spec = mujoco.MjSpec.from_file(str(SCENE_XML))
+    spec.delete(spec.joint("pelvis"))      # no free joint: the pelvis is fixed to the world
+    spec.delete(spec.key("stand"))
+    spec.body("pelvis").pos = [0.0, 0.0, 2.0]
+    spec.option.timestep = cfg.physics_dt
+    model = spec.compile()
+    data = mujoco.MjData(model)
+    lo, hi = model.jnt_range[:, 0], model.jnt_range[:, 1]
+    amp = np.minimum(amplitude, 0.45 * (hi - lo))
+    centre = np.clip(0.0, lo + amp, hi - amp)
+    target = lambda t: centre + amp * np.sin(2 * np.pi * frequency * t)  # noqa: E731
+    data.qpos[:] = target(0.0)
+    errors = []
+    for k in range(int(round(seconds / cfg.control_dt))):
+        data.ctrl[:] = target((k + aim_ahead) * cfg.control_dt)
+        for s in range(cfg.substeps):
+            mujoco.mj_step(model, data)
+            if data.time >= 1.0:
+                errors.append(data.qpos - target(data.time))
+    rms = np.degrees(np.sqrt(np.mean(np.square(errors), axis=0)))
+    return dict(zip(JOINT_NAMES, rms.tolist()))
+
+
+def bench(cfg: Config, steps: int = 1000, json_path: str | None = None,
+          train_updates: int = 3) -> dict:
+    """Throughput, in control steps per second summed over the copies.
+
+    env: InstructionEnv.step with random actions (Eqs. 3-6, physics, resets).
+    physics: the same model and substeps, mujoco.batch.Batch.step only (what the environment
+        uses), replaying exactly the states the environment stepped from, so both do the same
+        physics work (random actions make the robots flail and fall: more contacts than
+        standing). ratio = env / physics: the share of time that is physics.
+    For comparison, the other two ways to step many copies replay the same states: a Python
+    loop of mj_step over one MjData per copy (one thread), and mujoco.rollout's thread pool."""
+    from mujoco import rollout
+    n, sub = cfg.num_envs, cfg.substeps
+    nthread = cfg.threads or os.cpu_count()
+    env = InstructionEnv(cfg)
+    model, batch = env.model, env.batch   # one thread pool: two would compete for the cores
+    rounds = 5
+    k = max(10, steps // rounds)
+    actions = np.random.default_rng(cfg.seed).uniform(-1, 1, (k, n, NUM_JOINTS))
+
+    def env_steps():
+        for a in actions:
+            env.step(a)
+
+    def physics(states):
+        for state in states:
+            batch.state[:] = state
+            batch.step(nstep=sub)
+
+    # This machine's speed drifts (shared CPUs): alternate the two cases in short rounds and
+    # take the medians, so that their ratio compares like with like.
+    phys, envs, recorded = [], [], []
+    for _ in range(rounds + 1):  # the first round warms up
+        start = env.batch.state.copy()
+        envs.append(n * k / _seconds(env_steps))
+        env.batch.state[:] = start            # the same episodes again, recording the states
+        env.batch = recorder = _RecordingBatch(batch)
+        env_steps()
+        env.batch, recorded = batch, recorder.states
+        phys.append(n * k / _seconds(physics, recorded))
+    phys, envs = np.array(phys[1:]), np.array(envs[1:])
+    results = {"physics_steps_per_s": float(np.median(phys)),
+               "env_steps_per_s": float(np.median(envs)),
+               "ratio": float(np.median(envs / phys)),
+               "num_envs": n, "substeps": sub, "physics_dt": cfg.physics_dt,
+               "threads": nthread, "control_steps_per_round": k, "rounds": rounds}
+    del env, batch
+
+    # The same recorded states, stepped the two other ways.
+    integration, full = mujoco.mjtState.mjSTATE_INTEGRATION, mujoco.mjtState.mjSTATE_FULLPHYSICS
+    datas = [mujoco.MjData(model) for _ in range(max(n, nthread))]
+
+    def loop():
+        for states in recorded:
+            for d, state in zip(datas, states):
+                mujoco.mj_setState(model, d, state, integration)
+                mujoco.mj_step(model, d, sub)
+    results["mj_step_loop_1thread_steps_per_s"] = n * k / _seconds(loop)
+
+    full_states = np.empty((k, n, mujoco.mj_stateSize(model, full)))
+    controls = np.empty((k, n, 1, model.nu))
+    for i, states in enumerate(recorded):
+        for j, state in enumerate(states):
+            mujoco.mj_setState(model, datas[0], state, integration)
+            mujoco.mj_getState(model, datas[0], full_states[i, j], full)
+            controls[i, j, 0] = datas[0].ctrl
+    out = np.empty((n, sub, full_states.shape[-1]))
+    with rollout.Rollout(nthread=nthread) as pool:
+        def roll():
+            for i in range(k):
+                pool.rollout(model, datas[:nthread], full_states[i],
+                             np.repeat(controls[i], sub, axis=1), nstep=sub, state=out)
+        results["rollout_steps_per_s"] = n * k / _seconds(roll)
+
+    # The training loop: a real training run for a few PPO updates (the first one, which
+    # pays for warming up, is left out), its time split into physics, the rest of the
+    # environment step, policy inference and the PPO update.
+    if train_updates > 0:
+        clock = {"physics": 0.0, "env": 0.0, "collect": 0.0, "update": 0.0}
+        per_update = cfg.buffer_size // cfg.num_envs * cfg.num_envs
+        tcfg = dataclasses.replace(cfg, steps=(train_updates + 1) * per_update,
+                                   checkpoint_every=10**12)
+        with tempfile.TemporaryDirectory() as tmp, \
+                training_run(tcfg, Path(tmp) / "run", log=lambda *a: None) as run:
+            run.env.batch = _TimedBatch(run.env.batch, clock)      # physics, timed around
+            run.env.step = _timed(run.env.step, clock, "env")       # the environment's step
+            for i in range(train_updates + 1):
+                if i == 1:           # the first update pays for warming up: left out
+                    clock.update(physics=0.0, env=0.0, collect=0.0, update=0.0)
+                    first, tic = run.step, time.perf_counter()
+                rollout = _timed(collect_rollout, clock, "collect")(run)
+                _timed(ppo_update, clock, "update")(run, rollout)
+            samples, wall = run.step - first, time.perf_counter() - tic
+        results.update({
+            "train_updates": train_updates, "train_samples": samples,
+            "train_steps_per_s": samples / wall,
+            "seconds_physics": clock["physics"],
+            "seconds_env_other": clock["env"] - clock["physics"],
+            "seconds_policy": clock["collect"] - clock["env"],
+            "seconds_update": clock["update"],
+            "projected_12M_hours": 12e6 / (samples / wall) / 3600,
+            "train_to_physics_ratio": samples / wall / results["physics_steps_per_s"]})
+        results.update(training_bounds(cfg, results["physics_steps_per_s"]))
+
+    print(f"H1 benchmark: {n} copies, {sub} physics substeps of {cfg.physics_dt} s per "
+          f"{cfg.control_dt} s control step, {nthread} threads, random actions, "
+          f"median of {rounds} rounds of {k} control steps")
+    print(f"  physics only (Batch.step)       {results['physics_steps_per_s']:8.0f} control steps/s")
+    print(f"  environment (Eqs. 2-6, resets)  {results['env_steps_per_s']:8.0f} control steps/s")
+    print(f"  ratio env / physics             {results['ratio']:8.2f}")
+    print(f"  for comparison, the same physics stepped by a Python loop of mj_step (1 thread): "
+          f"{results['mj_step_loop_1thread_steps_per_s']:.0f}; by mujoco.rollout "
+          f"({nthread} threads): {results['rollout_steps_per_s']:.0f} control steps/s")
+    if train_updates > 0:
+        r = results
+        print(f"  training loop ({r['train_updates']} PPO updates, {r['train_samples']} samples): "
+              f"{r['train_steps_per_s']:.0f} steps/s; of its time physics "
+              f"{r['seconds_physics']:.1f} s, rest of the env step {r['seconds_env_other']:.1f} s, "
+              f"policy and the rest of the rollout {r['seconds_policy']:.1f} s, PPO update "
+              f"{r['seconds_update']:.1f} s; "
+              f"projected 12 M steps: {r['projected_12M_hours']:.2f} h")
+        print(f"  training / physics throughput {r['train_to_physics_ratio']:.2f}; lower bounds "
+              f"on 12 M steps: physics alone {r['bound_physics_12M_hours']:.2f} h, the PPO "
+              f"update's arithmetic ({r['update_mflop_per_sample']:.2f} MFLOP per sample and "
+              f"epoch, {r['precision']} products at {r['matmul_gflop_per_s']:.0f} GFLOP/s) "
+              f"{r['bound_update_12M_hours']:.2f} h")
+    if json_path:
+        write_json_atomic(json_path, results)
+        print(f"  written to {json_path}")
+    return results
+
+
+def _timed(fn, clock: dict, key: str):
+    """fn, adding the seconds each call takes to clock[key]."""
+    def timed(*args, **kwargs):
+        tic = time.perf_counter()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            clock[key] += time.perf_counter() - tic
+    return timed
+
+
+class _TimedBatch:
+    """A Batch whose step() adds its seconds to clock["physics"]."""
+
+    def __init__(self, batch, clock: dict):
+        self.batch, self.step = batch, _timed(batch.step, clock, "physics")
+
+    def __getattr__(self, name):
+        return getattr(self.batch, name)
+
+
+class _RecordingBatch:
+    """A Batch that keeps a copy of the state before every step: the benchmark replays them."""
+
+    def __init__(self, batch):
+        self.batch, self.states = batch, []
+
+    def __getattr__(self, name):
+        return getattr(self.batch, name)
+
+    def step(self, **kwargs):
+        self.states.append(self.batch.state.copy())
+        self.batch.step(**kwargs)
+
+
+def training_bounds(cfg: Config, physics_steps_per_s: float) -> dict:
+    """Two lower bounds on the wall time of 12 M training steps: physics alone, and the PPO
+    update's arithmetic, cfg.epochs passes of forward + backward through both networks at the
+    rate this machine multiplies a 2048 x 512 by a 512 x 512 matrix (in the actor's precision).
+    Forward: 2 in out FLOP per layer and sample; backward: twice that (weight and input
+    gradients), less the first layer's input gradient, which nothing needs."""
+    import torch
+    bf16 = use_bf16(cfg)
+    flop = 0.0
+    for sizes in ([cfg.obs_size, 512, 512, 512, NUM_JOINTS], [cfg.obs_size, 128, 128, 1]):
+        forward = sum(2 * a * b for a, b in zip(sizes[:-1], sizes[1:]))
+        flop += 3 * forward - 2 * sizes[0] * sizes[1]
+    torch.set_num_threads(cfg.torch_threads or os.cpu_count())
+    dtype = torch.bfloat16 if bf16 else torch.float32
+    a, b = torch.randn(cfg.minibatch_size, 512, dtype=dtype), torch.randn(512, 512, dtype=dtype)
+    for _ in range(5):
+        a @ b
+    reps = 100
+    rate = 2 * cfg.minibatch_size * 512 * 512 * reps / _seconds(lambda: [a @ b for _ in range(reps)])
+    return {"precision": "bf16" if bf16 else "fp32", "matmul_gflop_per_s": rate / 1e9,
+            "update_mflop_per_sample": flop / 1e6,
+            "bound_physics_12M_hours": 12e6 / physics_steps_per_s / 3600,
+            "bound_update_12M_hours": 12e6 * cfg.epochs * flop / rate / 3600}
+
+
+def _seconds(fn, *args) -> float:
+    start = time.perf_counter()
+    fn(*args)
+    return time.perf_counter() - start
+
+
+def tracking_camera(azimuth: float = 150.0) -> mujoco.MjvCamera:
+    """A free camera 2.8 m from the robot, slightly above; set its lookat each frame."""
+    camera = mujoco.MjvCamera()
+    camera.distance, camera.azimuth, camera.elevation = 2.8, azimuth, -10.0
+    return camera
+
+
+def make_renderer(model: mujoco.MjModel, height: int, width: int) -> mujoco.Renderer:
+    """An offscreen renderer, or one clear error where OpenGL is missing."""
+    try:
+        return mujoco.Renderer(model, height, width)
+    except Exception as error:   # mujoco.FatalError, or an ImportError from the GL backend
+        raise OutputError(f"cannot render: no OpenGL context ({str(error)[:120]}); on a "
+                          f"machine without a display set MUJOCO_GL=egl (or osmesa)") from None
+
+
+def render_clip(clip: Clip, path: str | os.PathLike | None = None, fps: float = 25.0,
+                width: int = 320, height: int = 240, seconds: float | None = None,
+                azimuth: float = 150.0) -> list[np.ndarray]:
+    """Play a clip kinematically on H1 (no physics: each frame is posed from the clip) and
+    return the rendered frames; with a path ending .gif, also write them as an animated GIF.
+    Headless rendering needs MUJOCO_GL=egl (or osmesa)."""
+    model = load_model()
+    data = mujoco.MjData(model)
+    duration = clip.duration if seconds is None else min(seconds, clip.duration)
+    times = np.arange(0.0, duration + 1e-9, 1.0 / fps)
+    joints, pos, quat = sample_clip(clip, times)
+    camera = tracking_camera(azimuth)
+    frames = []
+    with make_renderer(model, height, width) as renderer:
+        for k in range(len(times)):
+            pose_h1(model, data, pos[k], quat[k], joints[k])
+            camera.lookat[:] = [pos[k, 0], pos[k, 1], 0.85]
+            renderer.update_scene(data, camera)
+            frames.append(renderer.render().copy())
+    if path is not None:
+        write_gif(frames, path, fps)
+    return frames
+
+
+def write_gif(frames: list[np.ndarray], path: str | os.PathLike, fps: float) -> None:
+    import imageio.v3 as iio
+    path = Path(path)
+    if path.suffix.lower() != ".gif":
+        raise ValueError(f"{path}: videos are written as GIF; give a path ending in .gif")
+    with atomic_path(path, suffix=".gif") as tmp:
+        iio.imwrite(tmp, np.stack(frames), duration=1000.0 / fps, loop=0)
+
+
+def contact_sheet(frames: list[np.ndarray], count: int = 6, columns: int = 3) -> np.ndarray:
+    """`count` evenly spaced frames in a grid of `columns`, as one image."""
+    picks = np.linspace(0, len(frames) - 1, count).round().astype(int)
+    tiles = [frames[i] for i in picks] + [np.zeros_like(frames[0])] * (-count % columns)
+    rows = [np.concatenate(tiles[r:r + columns], axis=1) for r in range(0, len(tiles), columns)]
+    return np.concatenate(rows, axis=0)
+
+
+def plot_joints(clip: Clip, path: str | os.PathLike) -> None:
+    """The 19 joint trajectories of a clip (degrees), one panel per body part, with H1's
+    joint limits dashed."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    model = load_model()
+    groups = {"left leg": range(0, 5), "right leg": range(5, 10), "torso": range(10, 11),
+              "left arm": range(11, 15), "right arm": range(15, 19)}
+    fig, axes = plt.subplots(len(groups), 1, figsize=(9, 11), sharex=True)
+    for ax, (title, idx) in zip(axes, groups.items()):
+        for i in idx:
+            line, = ax.plot(clip.time, np.degrees(clip.joints[:, i]), label=JOINT_NAMES[i])
+            for limit in model.jnt_range[i + 1]:
+                ax.axhline(np.degrees(limit), color=line.get_color(), ls=":", lw=0.8)
+        ax.set_title(title, fontsize=9)
+        ax.set_ylabel("deg")
+        ax.legend(fontsize=7, loc="upper right", ncol=2)
+    axes[-1].set_xlabel("time (s)")
+    fig.suptitle(f"{clip.name}: H1 joint angles (dotted: joint limits)")
+    fig.tight_layout()
+    with atomic_path(path, suffix=Path(path).suffix) as tmp:
+        fig.savefig(tmp, dpi=80)
+    plt.close(fig)
+
+
+
+# =============================================================================================
+# Command line: python experiments.py COMMAND (instruction_learning.py COMMAND forwards here)
+# =============================================================================================
+
+def _run(args: argparse.Namespace, argv: list[str], parser: argparse.ArgumentParser) -> int:
+    if args.command == "show":
+        model = load_model()
+    if args.command == "show":
+        if not (args.video or args.frames or args.plot):
+            parser.error("nothing to do: give --video PATH.gif, --frames PATH.png or --plot PATH.png")
+        for option in ("video", "frames", "plot"):
+            target = getattr(args, option)
+            wanted = ".gif" if option == "video" else ".png"
+            if target and not target.lower().endswith(wanted):
+                parser.error(f"--{option} must end in {wanted}, got {target}")
+            if target:
+                check_output(target, "--" + option)
+        path = find_motion(args.motion, args.clips) if args.motion in MOTIONS else Path(args.motion)
+        clip, rep = load_motion(path, model)
+        print(f"{path}: {len(clip.time)} frames, {clip.duration:.2f} s")
+        if args.plot:
+            plot_joints(clip, args.plot)
+            print(f"wrote {args.plot}")
+        if args.video or args.frames:
+            start = time.perf_counter()
+            frames = render_clip(clip, args.video, args.fps, args.width, args.height,
+                                 args.seconds, args.azimuth)
+            print(f"rendered {len(frames)} frames in {time.perf_counter() - start:.1f} s")
+            if args.video:
+                print(f"wrote {args.video}")
+            if args.frames:
+                import imageio.v3 as iio
+                iio.imwrite(args.frames, contact_sheet(frames, 8, 4))
+                print(f"wrote {args.frames}")
+        return 0
+    if args.command == "export":
+        check_output(args.output, "output")
+        export_policy(args.checkpoint, args.output)
+        print(f"wrote {args.output}")
+        return 0
+    if args.command == "robustness":
+        try:
+            values = {k: [float(x) for x in getattr(args, k).split(",")]
+                      for k in ("pushes", "masses", "frictions")}
+        except ValueError:
+            parser.error("--pushes, --masses, --frictions: expected comma-separated numbers")
+        if args.episodes < 1 or not 0 < args.min_completed <= 1:
+            parser.error("--episodes must be >= 1 and --min-completed in (0, 1]")
+        if min(values["pushes"]) < 0 or min(values["masses"] + values["frictions"]) <= 0:
+            parser.error("pushes must be >= 0, mass and friction scales > 0")
+        if args.json:
+            check_output(args.json, "--json")
+        motion_paths(args.motions, args.clips)
+        checkpoint = None if args.checkpoint.lower() == "none" else args.checkpoint
+        robustness(checkpoint, args.motions, args.clips, args.episodes, values["pushes"],
+                   values["masses"], values["frictions"], args.min_completed,
+                   {"push_interval": args.push_interval}, args.json)
+        return 0
+    if args.command == "figures":
+        if not (Path(args.run) / "metrics.jsonl").is_file():
+            parser.error(f"{args.run}: not a training run folder (no metrics.jsonl)")
+        if Path(args.out).exists() and not Path(args.out).is_dir():
+            parser.error(f"--out {args.out}: is a file; expected a folder for the figures")
+        check_output(Path(args.out) / "fig3_cumulative_reward.png", "--out")
+        paper_figures(args.run, args.checkpoint, args.out, args.episodes)
+        return 0
+    if args.command == "play":
+        given = {a[2:].split("=")[0].replace("-", "_") for a in argv if a.startswith("--")}
+        overrides = {k: getattr(args, k) for k in given & {f.name for f in dataclasses.fields(Config)}
+                     if k not in ("motions", "clips")}
+        try:
+            Config(**overrides)
+        except ValueError as error:
+            parser.error(str(error))
+        if args.video and not args.video.lower().endswith(".gif"):
+            parser.error(f"--video must end in .gif, got {args.video}")
+        if args.video:
+            check_output(args.video, "--video")
+        play(args.checkpoint, args.motion, args.clips, args.video, overrides)
+        return 0
+    try:
+        cfg = config_from_args(args)
+    except ValueError as error:
+        parser.error(str(error))
+    if args.command == "leaveout":
+        folds = [[m.strip() for m in fold.split(",") if m.strip()]
+                 for fold in args.folds.split(";") if fold.strip()]
+        if not folds or args.episodes < 1:
+            parser.error("--folds needs at least one family and --episodes must be >= 1")
+        try:
+            if args.folds.strip() == "families":
+                folds = family_folds(cfg.motions, cfg.clips)
+                print("folds by family: " + "; ".join(",".join(f) for f in folds))
+            else:
+                folds = expand_folds(folds, cfg.motions, cfg.clips)
+            leave_out(cfg, folds, args.run_dir, args.also, args.episodes)
+        except (MotionFileError, CheckpointError, OutputError) as error:
+            print(f"error: {error}", file=sys.stderr)
+            return 2
+        return 0
+    if args.command == "ablation":
+        variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+        unknown = [v for v in variants if v not in ABLATION_VARIANTS]
+        if unknown or not variants:
+            parser.error(f"--variants: unknown {unknown or variants}; expected a comma-separated "
+                         f"subset of {', '.join(ABLATION_VARIANTS)}")
+        try:
+            seeds = [int(x) for x in args.seeds.split(",")]
+        except ValueError:
+            parser.error(f"--seeds: expected comma-separated integers, got {args.seeds!r}")
+        if args.eval_every < 1:
+            parser.error(f"--eval-every must be positive, got {args.eval_every}")
+        try:
+            if args.report_only:
+                ablation_report(args.run_dir)
+            else:
+                ablation(cfg, variants, seeds, cfg.steps, args.eval_every, args.run_dir)
+        except (FileNotFoundError, MotionFileError, CheckpointError, OutputError) as error:
+            print(f"error: {error}", file=sys.stderr)
+            return 2
+    elif args.command == "bench":
+        if args.control_steps < 10:
+            parser.error(f"--control-steps must be at least 10, got {args.control_steps}")
+        if args.json:
+            try:
+                check_output(args.json, "--json")
+            except OutputError as error:
+                print(f"error: {error}", file=sys.stderr)
+                return 2
+        bench(cfg, steps=args.control_steps, json_path=args.json,
+              train_updates=args.train_updates)
+    elif args.command == "drives":
+        ahead = measure_joint_tracking(cfg, args.frequency, args.amplitude, aim_ahead=True)
+        behind = measure_joint_tracking(cfg, args.frequency, args.amplitude, aim_ahead=False)
+        print(f"Joint tracking with the pelvis fixed in the air: {args.frequency} Hz sine target "
+              f"(amplitude {args.amplitude} rad or less) on every joint, updated every "
+              f"{cfg.control_dt} s; RMS error in degrees")
+        print(f"  {'joint':22s} {'aim at step end':>16s} {'aim at step start':>18s}")
+        for name in JOINT_NAMES:
+            print(f"  {name:22s} {ahead[name]:16.2f} {behind[name]:18.2f}")
+        print(f"  {'worst joint':22s} {max(ahead.values()):16.2f} {max(behind.values()):18.2f}")
+        print("  (the environment aims each step at the feedforward's value at the step's end)")
+    return 0
+
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="experiments.py", allow_abbrev=False,
+        description="Experiments around instruction learning: the benchmark, the drive check, "
+                    "kinematic playback, watching a policy, the paper's figures, the ablation, "
+                    "leave-out and robustness evaluation, export.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    p = sub.add_parser("bench", allow_abbrev=False, help="physics and environment throughput")
+    p.add_argument("--control-steps", type=int, default=1000,
+                   help="control steps to time per case")
+    p.add_argument("--train-updates", type=int, default=3,
+                   help="PPO updates of a real training run to time (0: skip)")
+    p.add_argument("--json", metavar="PATH", help="also write the figures as JSON to PATH")
+    add_config_flags(p)
+
+    p = sub.add_parser("drives", allow_abbrev=False, help="measure how well the joint servos track a moving target")
+    p.add_argument("--frequency", type=float, default=1.0, help="sine frequency, Hz")
+    p.add_argument("--amplitude", type=float, default=0.5, help="sine amplitude, rad")
+    add_config_flags(p)
+
+    p = sub.add_parser("show", allow_abbrev=False, help="play a clip kinematically on H1 (no physics): GIF video, "
+                       "frames and a plot of the 19 joint angles")
+    p.add_argument("motion", help="a motion name (" + ", ".join(MOTIONS) + ") or the path of "
+                   "an AMASS .npz, an H2O folder or a .clip.npz")
+    p.add_argument("--clips", default=str(CLIPS_DIR), metavar="DIR",
+                   help="where motion names are looked up (default: clips/)")
+    p.add_argument("--video", metavar="PATH.gif", help="write an animated GIF")
+    p.add_argument("--frames", metavar="PATH.png", help="write 8 evenly spaced frames as one image")
+    p.add_argument("--plot", metavar="PATH.png", help="plot the 19 joint trajectories")
+    p.add_argument("--seconds", type=float, default=None, help="only the first SECONDS")
+    p.add_argument("--fps", type=float, default=20.0, help="video frame rate")
+    p.add_argument("--width", type=int, default=320, help="video width in pixels")
+    p.add_argument("--height", type=int, default=240, help="video height in pixels")
+    p.add_argument("--azimuth", type=float, default=150.0, help="camera azimuth, degrees")
+
+    p = sub.add_parser("play", allow_abbrev=False, help="run a checkpoint on a motion with "
+                       "physics, in the viewer or into --video")
+    p.add_argument("checkpoint", help="a checkpoint .pt or a run folder")
+    p.add_argument("--motion", required=True, help="the motion (name or clip path)")
+    p.add_argument("--video", metavar="PATH.gif", help="record a GIF instead of opening the "
+                   "viewer")
+    add_config_flags(p)
+
+    p = sub.add_parser("figures", allow_abbrev=False, help="draw the paper's Figs. 3, 5 and 6 from a run folder "
+                       "and a checkpoint")
+    p.add_argument("run", help="the training run folder (metrics.jsonl)")
+    p.add_argument("--checkpoint", help="checkpoint to evaluate (default: RUN/checkpoint.pt)")
+    p.add_argument("--out", default="figures", help="output folder (default: figures/)")
+    p.add_argument("--episodes", type=int, default=5, help="evaluation episodes per task")
+
+    p = sub.add_parser("ablation", allow_abbrev=False, help="what instruction learning buys: train each variant "
+                       "(k_b sweep, no feedforward) with the same seed and budget, evaluate as "
+                       "it learns, then tabulate and plot (README 'What instruction learning "
+                       "buys')")
+    p.add_argument("--variants", default=",".join(ABLATION_VARIANTS),
+                   help="comma-separated subset of " + ", ".join(ABLATION_VARIANTS))
+    p.add_argument("--seeds", default="1", help="comma-separated seeds, one run each")
+    p.add_argument("--eval-every", type=int, default=100_000,
+                   help="evaluate (10 mean-action episodes) every this many steps")
+    p.add_argument("--run-dir", default="runs/ablation", help="where the runs, ablation.json "
+                   "and ablation.png go (default: runs/ablation)")
+    p.add_argument("--report-only", action="store_true",
+                   help="train nothing: tabulate and plot the runs RUN_DIR holds")
+    add_config_flags(p)
+    p.set_defaults(motions="guitar,golf", steps=1_000_000)   # the budget of each run
+
+    p = sub.add_parser("leaveout", allow_abbrev=False, help="k-fold over motion families: train on all but one "
+                       "family, play the held-out one (and --also) with the policy and replay")
+    p.add_argument("--folds", default="families", help="the held-out families: 'families' "
+                   "(one fold per family of the motions: the paper's seven as swings, "
+                   "instruments, waves; library clips by their family), or motion or family "
+                   "names separated by ',' within a fold and ';' between folds "
+                   "(e.g. 'reach,twist;bend,squat')")
+    p.add_argument("--also", default="", help="a motion set never trained on, evaluated with "
+                   "every fold (e.g. the folder of the real clips)")
+    p.add_argument("--episodes", type=int, default=10, help="evaluation episodes per motion")
+    p.add_argument("--run-dir", default="runs/leaveout", help="where the runs and "
+                   "leaveout.json go")
+    add_config_flags(p)
+
+    p = sub.add_parser("robustness", allow_abbrev=False, help="what each motion withstands, with the policy and "
+                       "with pure replay: the largest push, the mass and friction ranges")
+    p.add_argument("checkpoint", help="a checkpoint .pt or a run folder ('none': replay only)")
+    p.add_argument("--motions", default="all", help="as for training: names, clip paths, "
+                   "folders")
+    p.add_argument("--clips", default=Config.clips, metavar="DIR",
+                   help="where motion names are looked up")
+    p.add_argument("--episodes", type=int, default=10, help="episodes per setting")
+    p.add_argument("--pushes", default="0,5,10,15,20,30,40,60",
+                   help="push impulses to try (N s), comma-separated")
+    p.add_argument("--push-interval", type=float, default=Config.push_interval,
+                   help="seconds between pushes")
+    p.add_argument("--masses", default="0.6,0.7,0.8,0.9,1.0,1.1,1.2,1.3,1.5",
+                   help="body mass scales to try")
+    p.add_argument("--frictions", default="0.1,0.2,0.3,0.5,0.7,1.0,1.5,2.0",
+                   help="friction scales to try")
+    p.add_argument("--min-completed", type=float, default=0.9,
+                   help="a setting passes when at least this share of episodes completes")
+    p.add_argument("--json", metavar="PATH", help="also write the table as JSON")
+
+    p = sub.add_parser("export", allow_abbrev=False, help="write a checkpoint's policy alone (no optimiser), "
+                       "for shipping")
+    p.add_argument("checkpoint", help="a checkpoint .pt or a run folder")
+    p.add_argument("output", help="output .pt path")
+
+    argv = sys.argv[1:] if argv is None else argv
+    args = parser.parse_args(argv)
+    try:
+        return _run(args, argv, parser)
+    except (MotionFileError, CheckpointError, OutputError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
