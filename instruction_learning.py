@@ -7,19 +7,22 @@ clip plus a bounded, low-pass filtered feedback u_fb from a policy network (Eqs.
 reward only asks the robot to stay alive and keep its pelvis near the reference (Eq. 5); an
 episode ends when the pelvis drifts too far (Eq. 6).
 
-The file follows the paper's order:
+The file follows the paper's order, the method first:
   1. configuration (every constant a student may change, settable from the command line)
-  2. motion clips and the feedforward (Sec. 2.1): AMASS reader, SMPL skeleton, retargeting
-     to H1, Eq. (1), already-retargeted H1 clips
+  2. a motion clip: the feedforward u_ff and the reference pelvis pose, per frame
   3. observation (Eq. 2) and action (Eqs. 3-4)
   4. reward (Eq. 5) and the feedforward-switching window (Sec. 2.3)
   5. termination (Eq. 6)
   6. the environment: N copies of H1 stepped together
   7. the curriculum (Sec. 2.5)
   8. PPO (Sec. 2.2)
-  9. training: files and run folders, checkpoints, the training loop
+  9. training: the loop, a function per stage
  10. evaluation (Sec. 3.2)
  11. command line
+and then where the clips come from and the plumbing:
+ 12. motion data (Sec. 2.1): rotations, the AMASS reader, the SMPL skeleton, retargeting to
+     H1, Eq. (1), already-retargeted H1 clips, clip files, the motions by name and path
+ 13. plumbing: the settings' checks, files written whole, run folders, checkpoints
 
 The tools that study the method (watching a policy, the paper's figures, robustness, the
 ablation, leave-out evaluation, the drive check, the benchmark, export) are in
@@ -247,103 +250,1318 @@ class Config:
         return OBS_SIZE + int(self.observe_phase)
 
 
-# What each setting may be: an interval, "[" and "]" ends included, "(" and ")" excluded.
-# check_config tests them whenever a Config is made: from the flags, from a checkpoint, in a
-# notebook, by dataclasses.replace. Settings not listed only need the right type.
-CONFIG_RANGES = {
-    "k_b": "[0, 360]", "k_k": "[0, 1)", "k_r": "[0, inf)", "k_p": "[0, inf)",
-    "switch_window": "[0, inf)", "max_angle_deg": "(0, 180]", "max_pos_err": "(0, inf)",
-    "max_episode_steps": "[1, inf)", "random_start": "[0, 1]",
-    "num_envs": "[1, inf)", "control_dt": "(0, 1]", "physics_dt": "(0, 1]", "threads": "[0, inf)",
-    "seed": "[0, inf)", "planted_tol": "(0, inf)", "slot_seconds": "(0, inf)",
-    "fast_slot_seconds": "(0, inf)", "fast_phase_fraction": "[0, 1)",
-    "steps": "[1, inf)", "buffer_size": "[1, inf)", "minibatch_size": "[1, inf)",
-    "epochs": "[1, inf)", "learning_rate": "(0, inf)", "clip_epsilon": "(0, 1]",
-    "entropy_beta": "[0, inf)", "gamma": "[0, 1]", "gae_lambda": "[0, 1]",
-    "value_coef": "[0, inf)", "max_grad_norm": "(0, inf)", "init_log_std": "[-20, 5]",
-    "action_clip": "(0, inf)", "checkpoint_every": "[1, inf)", "torch_threads": "[0, inf)",
-    "joint_reward_weight": "[0, inf)", "joint_reward_scale": "[0, inf)",
-    "start_noise_deg": "[0, 180]", "ff_noise_deg": "[0, 180]", "ff_shift": "[0, inf)",
-    "ff_posture_deg": "[0, 90]", "push_impulse": "[0, inf)", "push_interval": "(0, inf)",
-    "mass_scale_min": "(0, inf)", "mass_scale_max": "(0, inf)",
-    "friction_scale_min": "(0, inf)", "friction_scale_max": "(0, inf)",
-}
+# =============================================================================================
+# 2. A motion clip: the feedforward u_ff and the reference p_ref, q_ref
+# =============================================================================================
+# Where clips come from (AMASS motion capture retargeted to H1, Sec. 2.1, with Eq. (1);
+# already-retargeted H1 clips) is the second half of this file, section 12.
+
+# --- motion clips
+# A clip is what the robot should do: per frame, the 19 joint angles (this is the feedforward
+# u_ff of Eq. 4) and the pelvis pose (the reference p_ref, q_ref of Eqs. 5-6).
+
+@dataclass
+class Clip:
+    name: str
+    time: np.ndarray        # (T,) seconds, increasing, time[0] = 0
+    joints: np.ndarray      # (T, 19) rad, in JOINT_NAMES order
+    pelvis_pos: np.ndarray  # (T, 3) m, world frame
+    pelvis_quat: np.ndarray  # (T, 4) (w, x, y, z), world frame
+
+    @property
+    def duration(self) -> float:
+        return float(self.time[-1])
+
+    def __post_init__(self):
+        T = len(self.time)
+        shapes = {"time": (T,), "joints": (T, NUM_JOINTS), "pelvis_pos": (T, 3),
+                  "pelvis_quat": (T, 4)}
+        for key, shape in shapes.items():
+            value = np.asarray(getattr(self, key), dtype=np.float64)
+            if value.shape != shape:
+                raise ValueError(f"clip {self.name!r}: {key} has shape {value.shape}, "
+                                 f"expected {shape}")
+            if not np.all(np.isfinite(value)):
+                raise ValueError(f"clip {self.name!r}: {key} contains NaN or infinite values")
+            setattr(self, key, value)
+        if T < 2:
+            raise ValueError(f"clip {self.name!r}: needs at least 2 frames, got {T}")
+        if abs(self.time[0]) > 1e-9 or np.any(np.diff(self.time) <= 0):
+            raise ValueError(f"clip {self.name!r}: time must start at 0 and increase")
+        norms = np.linalg.norm(self.pelvis_quat, axis=1, keepdims=True)
+        if norms.min() < 1e-6:    # not a rotation: normalising would give NaN
+            raise ValueError(f"clip {self.name!r}: pelvis_quat row {int(norms.argmin())} is "
+                             f"zero; a quaternion needs a length > 0")
+        self.pelvis_quat = self.pelvis_quat / norms
 
 
-def in_interval(value: float, interval: str) -> bool:
-    """Whether value lies in an interval written like "[0, 1)"."""
-    low, high = (float(x) for x in interval[1:-1].split(","))
-    return (low <= value if interval[0] == "[" else low < value) and \
-        (value <= high if interval[-1] == "]" else value < high)
+def standing_clip(duration: float = 10.0, name: str = "stand") -> Clip:
+    """A constant clip: H1 standing with bent knees (the scene's 'stand' keyframe)."""
+    model = load_model()
+    key = model.keyframe("stand")
+    T = 2
+    return Clip(name=name, time=np.array([0.0, duration]),
+                joints=np.tile(key.qpos[7:], (T, 1)),
+                pelvis_pos=np.tile(key.qpos[:3], (T, 1)),
+                pelvis_quat=np.tile(key.qpos[3:7], (T, 1)))
 
 
-def check_config(cfg) -> None:
-    """Raise ValueError, naming the setting, its flag and what was expected, for the first
-    setting of cfg that is of the wrong type, not finite or out of its CONFIG_RANGES."""
-    def fail(name: str, expected: str):
-        flag = "--" + name.replace("_", "-")
-        return ValueError(f"{name} ({flag}) must be {expected}, got {getattr(cfg, name)!r}")
-    for f in dataclasses.fields(cfg):
-        value, kind = getattr(cfg, f.name), type(f.default)
-        if kind is bool and not isinstance(value, (bool, np.bool_)):
-            raise fail(f.name, "true or false")
-        if kind in (int, float):
-            whole = kind is int
-            if isinstance(value, (bool, np.bool_)) or not isinstance(
-                    value, numbers.Integral if whole else numbers.Real):
-                raise fail(f.name, "a whole number" if whole else "a number")
-            if not np.isfinite(value):
-                raise fail(f.name, "a finite number")
-            if f.name in CONFIG_RANGES and not in_interval(value, CONFIG_RANGES[f.name]):
-                raise fail(f.name, "in " + CONFIG_RANGES[f.name])
-        if kind is str and not isinstance(value, str):
-            raise fail(f.name, "text")
-    substeps = cfg.control_dt / cfg.physics_dt
-    if abs(substeps - round(substeps)) > 1e-6 or round(substeps) < 1:
-        raise ValueError(f"control_dt ({cfg.control_dt}) must be a whole multiple of "
-                         f"physics_dt ({cfg.physics_dt})")
-    for name in ("mass_scale", "friction_scale"):
-        lo, hi = getattr(cfg, name + "_min"), getattr(cfg, name + "_max")
-        if not lo <= hi:
-            raise ValueError(f"{name}_min/max must satisfy 0 < min <= max, got {lo}, {hi}")
-    if cfg.minibatch_size > cfg.buffer_size:
-        raise ValueError(f"minibatch_size ({cfg.minibatch_size}) must be between 1 and "
-                         f"buffer_size ({cfg.buffer_size})")
-    if cfg.buffer_size < cfg.num_envs:
-        raise ValueError(f"buffer_size ({cfg.buffer_size}) must be at least num_envs "
-                         f"({cfg.num_envs})")
-    if cfg.precision not in ("auto", "bf16", "fp32"):
-        raise ValueError(f"precision must be auto, bf16 or fp32, got {cfg.precision!r}")
-    if not all(item.strip() for item in cfg.motions.split(",")):
-        raise ValueError(f"motions: expected a comma-separated list, got {cfg.motions!r}")
+def sample_clip(clip: Clip, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The clip at times t (clamped to the clip): joints and position interpolated linearly,
+    orientation by slerp. Returns (joints (n,19), pelvis_pos (n,3), pelvis_quat (n,4))."""
+    t = np.clip(np.atleast_1d(np.asarray(t, dtype=np.float64)), 0.0, clip.duration)
+    i = np.clip(np.searchsorted(clip.time, t, side="right") - 1, 0, len(clip.time) - 2)
+    s = (t - clip.time[i]) / (clip.time[i + 1] - clip.time[i])
+    lerp = lambda a: a[i] + s[:, None] * (a[i + 1] - a[i])  # noqa: E731
+    return (lerp(clip.joints), lerp(clip.pelvis_pos),
+            quat_slerp(clip.pelvis_quat[i], clip.pelvis_quat[i + 1], s))
 
 
-def add_config_flags(parser: argparse.ArgumentParser, cls=Config) -> None:
-    """One --flag per field of the dataclass, with the field's help line."""
-    for f in dataclasses.fields(cls):
-        flag = "--" + f.name.replace("_", "-")
-        help_ = f.metadata.get("help", "") + f" (default: {f.default})"
-        if f.type in (bool, "bool"):
-            parser.add_argument(flag, type=_parse_bool, default=f.default, metavar="{true,false}",
-                                help=help_)
-        else:
-            parser.add_argument(flag, type=type(f.default), default=f.default, help=help_)
-
-
-def config_from_args(args: argparse.Namespace, cls=Config):
-    return cls(**{f.name: getattr(args, f.name) for f in dataclasses.fields(cls)})
-
-
-def _parse_bool(text: str) -> bool:
-    if text.lower() in ("1", "true", "yes", "on"):
-        return True
-    if text.lower() in ("0", "false", "no", "off"):
-        return False
-    raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
+def resample_clip(clip: Clip, dt: float) -> Clip:
+    """The clip on a uniform grid of step dt, by interpolation (never one data row per step:
+    the reference played 30 fps data at 50 Hz, 1.67x too fast). The last sample is the clip's
+    last frame, so the duration is kept to within dt."""
+    n = int(np.floor(clip.duration / dt + 1e-9)) + 1
+    t = np.arange(n) * dt
+    joints, pos, quat = sample_clip(clip, t)
+    return Clip(clip.name, t, joints, pos, quat)
 
 
 # =============================================================================================
-# 2. Motion clips and the feedforward (Sec. 2.1)
+# 3. Observation, Eq. (2), and action, Eqs. (3)-(4)
+# =============================================================================================
+
+def observe(qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
+    """Eq. (2): O_t = [roll, pitch, v (3), omega (3), Theta (19), Theta_dot (19)], 46 values
+    (names in OBS_NAMES). v and omega are the pelvis linear and angular velocity in the pelvis
+    (body) frame. MuJoCo's free joint stores the linear velocity in the world frame and the
+    angular velocity in the body frame, so only the linear one needs rotating: v_body = R^T v.
+    (The reference system orders pitch before roll and interleaves each joint's angle and
+    velocity; the order does not matter to an MLP, this one reads like the paper.)"""
+    R = quat_to_matrix(qpos[:, 3:7])
+    obs = np.empty((len(qpos), OBS_SIZE))
+    # roll and pitch of R = Rz(yaw) Ry(pitch) Rx(roll); yaw is not observed (the task does
+    # not depend on heading)
+    obs[:, 0] = np.arctan2(R[:, 2, 1], R[:, 2, 2])                       # roll
+    obs[:, 1] = np.arcsin(np.minimum(np.maximum(-R[:, 2, 0], -1.0), 1.0))   # pitch
+    obs[:, OBS_LIN_VEL] = np.einsum("nji,nj->ni", R, qvel[:, 0:3])       # v, body frame
+    obs[:, OBS_ANG_VEL] = qvel[:, 3:6]                                   # omega, body frame
+    obs[:, OBS_JOINT_POS] = qpos[:, 7:]                                  # joint angles
+    obs[:, OBS_JOINT_VEL] = qvel[:, 6:]                                  # joint velocities
+    return obs
+
+
+def feedback_filter(u_fb_last: np.ndarray, u_nn: np.ndarray, k_k: float) -> np.ndarray:
+    # Eq. (3): u_fb = k_k * u_fb_last + (1 - k_k) * u_nn, with u_nn clipped to [-1, 1]
+    # (the reference clamps the network output the same way), so |u_fb| <= 1 always.
+    return k_k * u_fb_last + (1.0 - k_k) * np.clip(u_nn, -1.0, 1.0)
+
+
+def joint_targets(u_fb: np.ndarray, u_ff: np.ndarray, k_b_deg: float) -> np.ndarray:
+    # Eq. (4): u_total = k_b * u_fb + u_ff. k_b is in degrees as in the paper; MuJoCo's
+    # position servos take radians. k_b = 0 replays the feedforward exactly.
+    return np.radians(k_b_deg) * u_fb + u_ff
+
+
+# =============================================================================================
+# 4. Reward, Eq. (5), and the feedforward-switching window (Sec. 2.3)
+# =============================================================================================
+
+def quat_angle_deg(q_b: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
+    """The angle of the rotation between two orientations, 2 arccos|<q_b, q_ref>|, in degrees.
+    The absolute value makes q and -q (the same orientation) give 0."""
+    dot = np.abs(np.einsum("...i,...i->...", q_b, q_ref))
+    return np.degrees(2.0 * np.arccos(np.minimum(dot, 1.0)))
+
+
+def reward(angle_deg: np.ndarray, pos_err: np.ndarray, k_r: float, k_p: float,
+           in_window: np.ndarray | bool = False, joint_sq_err: np.ndarray | float = 0.0,
+           joint_weight: float = 0.0, joint_scale: float = 2.0) -> np.ndarray:
+    r_alive = 1.0                                 # r_a = 1 at every step before termination
+    r_body = -k_r * angle_deg - k_p * pos_err     # Eq. (5): r_b = -k_r angle - k_p |p_b - p_ref|
+    if joint_weight:  # not in the paper: the ablation's joint-tracking term (DeepMimic's r^p)
+        r_body = r_body + joint_weight * np.exp(-joint_scale * joint_sq_err)
+    # Sec. 2.3: during the switching window only the alive term counts.
+    return r_alive + np.where(in_window, 0.0, r_body)
+
+
+# =============================================================================================
+# 5. Termination, Eq. (6)
+# =============================================================================================
+
+def terminated(angle_deg: np.ndarray, pos_err: np.ndarray, max_angle_deg: float,
+               max_pos_err: float, in_window: np.ndarray | bool = False) -> np.ndarray:
+    # Eq. (6): 2 arccos|<q_b, q_ref>| > 30 deg  or  |p_b - p_ref| > 0.3 m; not checked in the
+    # switching window. No terminal penalty: losing the future alive reward is the penalty.
+    too_far = (angle_deg > max_angle_deg) | (pos_err > max_pos_err)
+    return too_far & ~np.asarray(in_window)
+
+
+# =============================================================================================
+# 6. The environment: N copies of H1 stepped together
+# =============================================================================================
+# Joint drives. Every joint has a MuJoCo position servo, torque = kp (target - q) - kv qdot,
+# clipped at the paper's Table 1 torque limits (hip 220, knee 360, ankle 59, arm 75, torso 220
+# N m). The gains, per group (kp N m/rad, kv N m s/rad): hip, knee, torso 3000/30; ankle 750/8;
+# arm 1000/8. Physics: timestep 0.005 s (4 substeps per 0.02 s control step) with MuJoCo's
+# implicitfast integrator, which treats the servo and joint damping implicitly, so stiff
+# gains stay stable. Why these, measured by `python instruction_learning.py drives`: with the
+# pelvis held fixed in the air and a 1 Hz, 0.5 rad sine target on every joint (amplitude
+# reduced to fit the hip yaw/roll ranges), the RMS error is 0.1-0.6 degrees per joint when
+# each control step aims at the target at the step's end (as this environment does with the
+# feedforward), and 1.8-2.5 degrees when it aims one step behind (most of that is the lag of
+# holding a target for 0.02 s). The test suite checks both stay under 3 degrees. Halving the
+# gains gives 2.5-3.3 degrees one step behind. One stiffness for every joint, as in the
+# reference system, cannot suit both the 0.45 kg foot and the 18 kg torso. A 0.01 s timestep
+# would halve the physics cost; 0.005 s keeps the foot contacts (solref time constant 0.02 s)
+# and the stiffest servo (knee, natural frequency ~120 rad/s) well resolved.
+
+def load_model(physics_dt: float | None = None) -> mujoco.MjModel:
+    model = mujoco.MjModel.from_xml_path(str(SCENE_XML))
+    if physics_dt is not None:
+        model.opt.timestep = physics_dt
+    return model
+
+
+# ff_posture_deg: one degree of "stand more bent" -- knees +1, hip and ankle pitches -1/2 each.
+# H1's hip, knee and ankle pitch about parallel axes, so the foot's pitch (their sum plus the
+# pelvis's) is unchanged and, with thigh and shank of equal length, the ankle stays under the hip.
+POSTURE_DIRECTION = np.array([{"hip_pitch": -0.5, "knee": 1.0, "ankle": -0.5}.get(
+    name.removeprefix("left_").removeprefix("right_"), 0.0) for name in JOINT_NAMES])
+
+
+class InstructionEnv:
+    """N copies of H1 playing clips, with the paper's observation, action, reward and
+    termination. All copies are stepped together by mujoco.batch.Batch on a thread pool, so
+    the per-step Python work is a handful of numpy operations on (N, ...) arrays.
+
+    step(u_nn) applies Eqs. (3)-(4) for one control step and returns
+    (obs, reward, terminated, truncated, info); copies whose episode ended are reset at once
+    (info["final_obs"] holds their last observation, for bootstrapping truncated episodes).
+
+    Time: copy i is at episode step k_i (time k_i * control_dt of its clip). Its action for the
+    step from k to k+1 uses the feedforward at k+1, the pose the robot should reach at the end
+    of the step, and the reward compares the pelvis with the reference at k+1.
+
+    Clips: set_clip(i) chooses the clip that copies play from their next episode start, so a
+    motion switch always coincides with an episode start and the switching window covers it.
+    """
+
+    def __init__(self, cfg: Config, clips: list[Clip] | Clip | None = None):
+        self.cfg = cfg
+        if clips is None:
+            clips = [standing_clip()]
+        if isinstance(clips, Clip):
+            clips = [clips]
+        self.clips = [resample_clip(c, cfg.control_dt) for c in clips]
+        self.rng = np.random.default_rng(cfg.seed)    # random start frames (random_start)
+        # Per clip and control step: [feedforward joints (19) | p_ref (3) | q_ref (4)].
+        self.refs = [np.hstack([c.joints, c.pelvis_pos, c.pelvis_quat]) for c in self.clips]
+        self.clip_last = np.array([len(r) - 1 for r in self.refs])   # last step of each clip
+        self.model = load_model(cfg.physics_dt)
+        self.n = cfg.num_envs
+        self.batch = mujoco.batch.Batch(self.model, self.n, nthread=cfg.threads)
+        # Live (N, ...) views of the batch's state rows: writing them sets the simulation state.
+        self.qpos, self.qvel, self.ctrl = self.batch.qpos, self.batch.qvel, self.batch.ctrl
+        self.eq_active, self.mocap_pos = self.batch.eq_active, self.batch.mocap_pos
+        self.mocap_quat = self.batch.mocap_quat
+        self.next_clip = 0
+        self.motion_weights = None    # mix_motions: each episode's clip drawn with these
+        self.clip_id = np.zeros(self.n, dtype=np.int64)
+        self.step_count = np.zeros(self.n, dtype=np.int64)
+        self.start_step = np.zeros(self.n, dtype=np.int64)     # the frame each episode began at
+        self.u_fb = np.zeros((self.n, NUM_JOINTS))
+        self.episode_steps = np.zeros(self.n, dtype=np.int64)   # when each episode truncates
+        self.faults = 0             # numerical faults (MuJoCo warning or NaN), each reset
+        self.all_ids = np.arange(self.n)
+        self._holding = False
+        self._one_clip = True
+        self._warnings = np.zeros(self.n, dtype=np.int64)
+        # An episode starts from a frame of its clip: that frame's pelvis pose and joint
+        # angles, servo targets = those angles; at the first frame with zero velocity (as the
+        # reference system), at a later one (random_start) with the clip's own velocities.
+        # Build these states once per clip; a reset is then one copy of a state row.
+        self.start_states = [self._start_states(ref) for ref in self.refs]
+        # Robustness perturbations (Config, "robustness"; all off by default).
+        self.ff_offset = np.zeros(self.n, dtype=np.int64)     # feedforward time shift, steps
+        self.ff_posture = np.zeros((self.n, NUM_JOINTS))      # feedforward posture offset, rad
+        self.push_step = np.zeros(self.n, dtype=np.int64)     # episode step of the next push
+        self.pelvis = self.model.body("pelvis").id
+        if cfg.push_impulse:
+            self.xfrc = self.batch.bind("xfrc_applied")       # (N, nbody, 6), part of the state
+        self.random_dynamics = (cfg.mass_scale_min, cfg.mass_scale_max, cfg.friction_scale_min,
+                                cfg.friction_scale_max) != (1.0, 1.0, 1.0, 1.0)
+        if self.random_dynamics:
+            self.sample_dynamics()
+        self._reset()
+
+    def sample_dynamics(self) -> None:
+        """Draw each copy's mass and friction scale (Config mass_scale_*, friction_scale_*):
+        masses and inertias scaled together (the same shape, another density), sliding
+        friction of every geom."""
+        cfg = self.cfg
+        mass = self.rng.uniform(cfg.mass_scale_min, cfg.mass_scale_max, self.n)
+        friction = self.rng.uniform(cfg.friction_scale_min, cfg.friction_scale_max, self.n)
+        self.batch.expand("body_mass")[:] = mass[:, None] * self.model.body_mass
+        self.batch.expand("body_inertia")[:] = mass[:, None, None] * self.model.body_inertia
+        self.batch.expand("geom_friction")[:, :, 0] = friction[:, None] * \
+            self.model.geom_friction[:, 0]
+        self.batch.set_const()          # derived constants (subtree masses, ...) follow
+        self.mass_scale, self.friction_scale = mass, friction
+
+    def _start_states(self, ref: np.ndarray) -> np.ndarray:
+        """(K, nstate): the simulation state at each frame k of a clip (ref, per control step)."""
+        dt = self.cfg.control_dt
+        joint_vel = np.gradient(ref[:, :19], dt, axis=0)
+        pelvis_vel = np.gradient(ref[:, 19:22], dt, axis=0)          # world frame
+        q, q_next = ref[:, 22:], np.vstack([ref[1:, 22:], ref[-1:, 22:]])
+        # angular velocity in the body frame from q^-1 q_next, the small rotation over dt
+        dq = quat_multiply(q * [1, -1, -1, -1], q_next)
+        dq *= np.sign(dq[:, :1] + 1e-12)
+        omega = 2.0 * dq[:, 1:] / dt
+        states = np.empty((len(ref), self.batch.nstate))
+        for k in range(len(ref)):
+            self.batch.reset([0], stage=mujoco.mjtStage.mjSTAGE_NONE)
+            self.qpos[0, 7:], self.qpos[0, 0:3], self.qpos[0, 3:7] = ref[k, :19], ref[k, 19:22], \
+                ref[k, 22:]
+            if k > 0:
+                self.qvel[0, 6:], self.qvel[0, 0:3], self.qvel[0, 3:6] = joint_vel[k], \
+                    pelvis_vel[k], omega[k]
+            self.ctrl[0] = ref[k, :19]
+            states[k] = self.batch.state[0]
+        return states
+
+    # ------------------------------------------------------------------ clip bookkeeping
+    def set_clip(self, index: int) -> None:
+        """Play clip `index` from each copy's next episode start."""
+        if not 0 <= index < len(self.clips):
+            raise IndexError(f"clip index {index} out of range (have {len(self.clips)} clips)")
+        self.next_clip = index
+
+    def reference(self, k: np.ndarray):
+        """Feedforward joints, p_ref and q_ref of every copy at its clip step k."""
+        if self._one_clip:                     # the usual case: every copy on the same clip
+            ref = self.refs[self.clip_id[0]][k]
+        else:                                  # just after a motion switch: two clips
+            ref = np.stack([self.refs[c][kk] for c, kk in zip(self.clip_id, k)])
+        return ref[:, :19], ref[:, 19:22], ref[:, 22:]
+
+    # ------------------------------------------------------------------ reset
+    def reset(self, ids: np.ndarray | None = None) -> np.ndarray:
+        """Reset copies ids (all by default) to their clip's first frame: pelvis pose and joint
+        angles from the clip, zero velocity, zero feedback. Returns the observation of all."""
+        self._reset(ids)
+        return self.observation()
+
+    def observation(self) -> np.ndarray:
+        """The observation of every copy's current state (Eq. 2, plus the phase if asked)."""
+        return self._with_phase(observe(self.qpos, self.qvel))
+
+    def _with_phase(self, obs: np.ndarray) -> np.ndarray:
+        """The observation, with the clip phase k / K appended if cfg.observe_phase."""
+        if not self.cfg.observe_phase:
+            return obs
+        return np.hstack([obs, (self.step_count / self.episode_steps)[:, None]])
+
+    def _reset(self, ids: np.ndarray | None = None) -> None:
+        ids = self.all_ids if ids is None else np.asarray(ids)
+        if self.motion_weights is None:             # every copy: the curriculum's clip
+            c = np.full(len(ids), self.next_clip)
+        else:                                       # mix_motions: each copy draws its own
+            c = self.rng.choice(len(self.clips), size=len(ids), p=self.motion_weights)
+        last = self.clip_last[c]
+        start = np.zeros(len(ids), dtype=np.int64)
+        if self.cfg.random_start:       # some episodes start at a random frame (not the last)
+            late = self.rng.random(len(ids)) < self.cfg.random_start
+            start[late] = self.rng.integers(0, last[late])
+        self.clip_id[ids] = c
+        self.step_count[ids] = self.start_step[ids] = start
+        # The last step of a clip ends on its last frame; the step cap may come first.
+        self.episode_steps[ids] = np.minimum(last, start + self.cfg.max_episode_steps)
+        self.u_fb[ids] = 0.0
+        for clip in np.unique(c):
+            mine = c == clip
+            self.batch.state[ids[mine]] = self.start_states[clip][start[mine]]
+        self._one_clip = bool((self.clip_id == self.clip_id[0]).all())
+        cfg = self.cfg
+        if cfg.start_noise_deg:
+            self.qpos[ids, 7:] += np.radians(cfg.start_noise_deg) * \
+                self.rng.uniform(-1, 1, (len(ids), NUM_JOINTS))
+        if cfg.ff_shift:
+            most = int(round(cfg.ff_shift / cfg.control_dt))
+            self.ff_offset[ids] = self.rng.integers(-most, most + 1, len(ids))
+        if cfg.ff_posture_deg:    # knees d, hips and ankles -d/2: pitches still sum to 0
+            d = np.radians(cfg.ff_posture_deg) * self.rng.uniform(-1, 1, len(ids))
+            self.ff_posture[ids] = d[:, None] * POSTURE_DIRECTION
+        if cfg.push_impulse:
+            every = max(1, int(round(cfg.push_interval / cfg.control_dt)))
+            self.push_step[ids] = cfg.switch_window + self.rng.integers(1, every + 1, len(ids))
+
+    # ------------------------------------------------------------------ step
+    def step(self, u_nn: np.ndarray):
+        cfg = self.cfg
+        k_next = self.step_count + 1
+        u_ff, ref_pos, ref_quat = self.reference(k_next)
+        if cfg.ff_shift:      # robustness: the feedforward early or late, the reference not
+            last = self.clip_last[self.clip_id]
+            u_ff = self.reference(np.clip(k_next + self.ff_offset, 0, last))[0]
+        if cfg.ff_noise_deg:
+            u_ff = u_ff + np.radians(cfg.ff_noise_deg) * self.rng.standard_normal(u_ff.shape)
+        if cfg.ff_posture_deg:
+            u_ff = u_ff + self.ff_posture
+
+        self.u_fb = feedback_filter(self.u_fb, u_nn, cfg.k_k)             # Eq. (3)
+        self.ctrl[:] = joint_targets(self.u_fb, u_ff if cfg.feedforward else 0.0, cfg.k_b)  # Eq. (4)
+        # (MuJoCo clamps each target to its joint's range: ctrlrange = joint range.)
+
+        in_window = k_next - self.start_step <= cfg.switch_window         # Sec. 2.3
+        if cfg.hold_pelvis and (self._holding or in_window.any()):
+            self.eq_active[:, 0] = in_window           # weld the pelvis to the anchor ...
+            self.mocap_pos[:, 0], self.mocap_quat[:, 0] = ref_pos, ref_quat  # ... at p_ref, q_ref
+            self._holding = bool(in_window.any())
+
+        if cfg.push_impulse:  # robustness: F = J / control_dt over this step, horizontal
+            self.xfrc[:, self.pelvis, :] = 0.0
+            pushed = np.flatnonzero(k_next - self.start_step == self.push_step)
+            if len(pushed):
+                angle = self.rng.uniform(0, 2 * np.pi, len(pushed))
+                force = cfg.push_impulse / cfg.control_dt
+                self.xfrc[pushed, self.pelvis, 0] = force * np.cos(angle)
+                self.xfrc[pushed, self.pelvis, 1] = force * np.sin(angle)
+                self.push_step[pushed] += max(1, int(round(cfg.push_interval / cfg.control_dt)))
+
+        fault = np.zeros(self.n, dtype=bool)
+        try:
+            self.batch.step(nstep=cfg.substeps)                           # physics
+        except mujoco.batch.SimulationError as error:                     # a copy raised
+            fault[error.ids] = True
+        self.step_count = k_next
+
+        obs = observe(self.qpos, self.qvel)
+        angle = quat_angle_deg(self.qpos[:, 3:7], ref_quat)
+        offset = self.qpos[:, 0:3] - ref_pos
+        pos_err = np.sqrt(np.einsum("ij,ij->i", offset, offset))
+
+        # A numerical fault resets that copy, is counted, and never stops the run. MuJoCo
+        # itself resets a copy whose state or accelerations blow up, with a warning; a NaN or
+        # an infinity anywhere in the observation makes their sum non-finite.
+        warning_counts = self.batch.warning[:, :, 1].sum(axis=1)   # (lastinfo, number) per kind
+        fault |= (warning_counts != self._warnings) | ~np.isfinite(obs.sum(axis=1) + pos_err)
+        self._warnings = warning_counts
+        any_fault = fault.any()
+        if any_fault:
+            self.faults += int(fault.sum())
+            obs[fault], angle[fault], pos_err[fault] = 0.0, 0.0, 0.0
+
+        joint_sq_err = 0.0
+        if cfg.joint_reward_weight:
+            joint_sq_err = np.sum((self.qpos[:, 7:] - u_ff) ** 2, axis=1)
+        rew = reward(angle, pos_err, cfg.k_r, cfg.k_p, in_window, joint_sq_err,  # Eq. (5)
+                     cfg.joint_reward_weight, cfg.joint_reward_scale)
+        term = terminated(angle, pos_err, cfg.max_angle_deg, cfg.max_pos_err, in_window) \
+            | fault                                                       # Eq. (6)
+        # Truncated, not terminated, at the clip's end and at the step cap: the value of the
+        # state that was reached still counts (the learner bootstraps from final_obs).
+        trunc = ~term & (k_next >= self.episode_steps)
+        if any_fault:
+            rew[fault] = 0.0
+
+        final_obs = self._with_phase(obs)
+        info = {"angle_deg": angle, "pos_err": pos_err, "fault": fault, "in_window": in_window,
+                "final_obs": final_obs}
+        done = np.flatnonzero(term | trunc)
+        if len(done):
+            info["final_obs"] = final_obs.copy()
+            self._reset(done)
+            obs[done] = observe(self.qpos[done], self.qvel[done])
+        return self._with_phase(obs), rew, term, trunc, info
+
+
+# =============================================================================================
+# 7. Curriculum (Sec. 2.5)
+# =============================================================================================
+# All copies play the same motion; the motion changes slot by slot in this 13-slot order
+# (the paper's table in Sec. 3.2, harder motions repeated). Phase 1: 300 s of simulated time
+# per slot (per copy); phase 2, the last 2 M of 12 M steps: 30 s per slot, switching 10x more
+# often to reduce forgetting. The phase changes by itself (the reference needed a code edit).
+CURRICULUM = ("golf", "golf", "tennis", "tennis", "guitar", "violin", "wave_both",
+              "golf", "golf", "tennis", "tennis", "wave_left", "wave_right")
+
+
+@dataclass
+class Curriculum:
+    slots: tuple            # the slot pattern, restricted to the motions being trained
+    phase2_start: int       # step (summed over copies) where phase 2 begins
+    slot_steps: tuple       # steps per slot in phase 1 and phase 2 (summed over copies)
+    scaled: bool            # slots shortened so each phase visits every motion
+
+
+def curriculum_pattern(motions: list[str], hard: set[str]) -> tuple:
+    """The paper's slot pattern, generalised to any motion set: every motion gets a slot, in
+    the given order, and each `hard` motion (one that pure replay cannot play to the end) gets
+    two slots in a row, twice per cycle, as the paper gave golf and tennis. The easy motions
+    are split between the two halves of the cycle. For the paper's seven with hard = {golf,
+    tennis} this is exactly the paper's 13 slots (a test checks it)."""
+    twice = tuple(m for m in motions if m in hard for _ in range(2))
+    easy = [m for m in motions if m not in hard]
+    half = (len(easy) + 1) // 2
+    return twice + tuple(easy[:half]) + twice + tuple(easy[half:])
+
+
+def make_curriculum(cfg: Config) -> Curriculum:
+    """The slot schedule for cfg.steps: the pattern cfg.curriculum if set, else the paper's
+    13 slots restricted to cfg.motions (paper names only: a subset keeps the pattern's order
+    and repeats, golf, guitar -> golf, golf, guitar, golf, golf; train() builds a pattern for
+    any other set). When a phase is too short for one full cycle at the paper's slot length,
+    its slots are shortened so that the phase visits every motion once (and `scaled` says
+    so)."""
+    if cfg.curriculum:
+        slots = tuple(m.strip() for m in cfg.curriculum.split(","))
+    else:
+        motions = parse_motions(cfg.motions)
+        slots = tuple(m for m in CURRICULUM if m in motions)
+    phase2_start = int(round(cfg.steps * (1.0 - cfg.fast_phase_fraction)))
+    slot_steps = [int(round(seconds / cfg.control_dt)) * cfg.num_envs
+                  for seconds in (cfg.slot_seconds, cfg.fast_slot_seconds)]
+    scaled = False
+    for phase, length in enumerate((phase2_start, cfg.steps - phase2_start)):
+        if 0 < length < slot_steps[phase] * len(slots):
+            slot_steps[phase] = max(cfg.num_envs, length // len(slots))
+            scaled = True
+    return Curriculum(slots, phase2_start, tuple(slot_steps), scaled)
+
+
+def plan_curriculum(cfg: Config, clips: dict[str, Clip], log=print) -> tuple:
+    """The slot pattern of a run: the paper's 13 slots for the paper's motions (a subset of
+    them keeps its order and repeats); for any other set, curriculum_pattern with the motions
+    that pure replay cannot play to the end as the hard ones (one replay from each clip's
+    start, k_b = 0), as the paper repeated the two motions that need the feedback most."""
+    if set(clips) <= set(MOTIONS):
+        return make_curriculum(dataclasses.replace(cfg, motions=",".join(clips))).slots
+    replay = dataclasses.replace(cfg, k_b=0.0, threads=1, **TRAINING_PERTURBATIONS)
+    hard = {name for name, clip in clips.items()
+            if not evaluate_clip(replay, clip, episodes=1)["completed"]}
+    log(f"curriculum: pure replay cannot play {sorted(hard) or 'none'} to the end: "
+        f"{'they get' if hard else 'a hard motion would get'} two slots in a row, twice a "
+        f"cycle (as the paper's golf and tennis); the others one slot each")
+    return curriculum_pattern(list(clips), hard)
+
+
+def curriculum_slot(cur: Curriculum, step: int) -> tuple[int, str, int]:
+    """(slot index, motion, phase) at a step count. As in the reference,
+    slot = floor((t mod 13 T_slot) / T_slot), t the simulated time per copy."""
+    if step < cur.phase2_start:
+        phase, k = 1, step // cur.slot_steps[0]
+    else:
+        phase, k = 2, (step - cur.phase2_start) // cur.slot_steps[1]
+    index = int(k % len(cur.slots))
+    return index, cur.slots[index], phase
+
+
+# =============================================================================================
+# 8. PPO (Sec. 2.2), written out
+# =============================================================================================
+# Actor: MLP 46 -> 512 -> 512 -> 512 -> 19, the mean of a Gaussian over u_nn, with a learned
+# state-independent log std; critic: a separate MLP 46 -> 128 -> 128 -> 1 (paper Sec. 2.2 B).
+# SiLU (swish) activations, as ML-Agents, which the paper used.
+
+class RunningNorm:
+    """Running mean and variance of the observations (ML-Agents' `normalize: true`):
+    x -> clip((x - mean) / std, -5, 5). Updated with every batch collected."""
+
+    def __init__(self, size: int, clip: float = 5.0):
+        self.mean, self.var, self.count, self.clip = np.zeros(size), np.ones(size), 1e-4, clip
+
+    def update(self, x: np.ndarray) -> None:
+        # Chan et al.'s parallel update of mean and variance with a batch
+        b_mean, b_var, b_count = x.mean(axis=0), x.var(axis=0), len(x)
+        delta, total = b_mean - self.mean, self.count + b_count
+        self.mean = self.mean + delta * b_count / total
+        self.var = (self.var * self.count + b_var * b_count
+                    + delta ** 2 * self.count * b_count / total) / total
+        self.count = total
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        return np.clip((x - self.mean) / np.sqrt(self.var + 1e-8), -self.clip, self.clip)
+
+
+def mlp(sizes: list[int]):
+    import torch.nn as nn
+    layers = []
+    for i in range(len(sizes) - 1):
+        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
+        if i < len(sizes) - 2:
+            layers.append(nn.SiLU())
+    return nn.Sequential(*layers)
+
+
+def make_agent(cfg: Config):
+    """The actor-critic as a torch ModuleDict: actor (mean), log_std, critic."""
+    import torch
+    import torch.nn as nn
+    actor = mlp([cfg.obs_size, 512, 512, 512, NUM_JOINTS])
+    with torch.no_grad():       # small initial actions: start from the feedforward's replay
+        actor[-1].weight.mul_(0.01)
+        actor[-1].bias.zero_()
+    agent = nn.ModuleDict({"actor": actor, "critic": mlp([cfg.obs_size, 128, 128, 1])})
+    agent.log_std = nn.Parameter(torch.full((NUM_JOINTS,), cfg.init_log_std))
+    return agent
+
+
+HALF_LOG_2PI = 0.5 * float(np.log(2 * np.pi))
+
+
+def use_bf16(cfg: Config) -> bool:
+    """Whether the actor's matrix products run in bfloat16 (Config.precision)."""
+    import torch
+    if cfg.precision == "auto":
+        return cpu_has_bf16() and bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    return cfg.precision == "bf16"
+
+
+def cpu_has_bf16() -> bool:
+    """Whether the CPU multiplies bfloat16 in hardware (x86: the avx512_bf16 or amx_bf16
+    flags; ARM: bf16). oneDNN also reports bf16 as supported on plain AVX-512, where it is
+    emulated and 5-10x slower than float32 (seen on an Intel Xeon without avx512_bf16)."""
+    try:
+        flags = Path("/proc/cpuinfo").read_text().split()
+    except OSError:          # not Linux: trust oneDNN
+        return True
+    return any(f in flags for f in ("avx512_bf16", "amx_bf16", "bf16"))
+
+
+def actor_mean(agent, obs, bf16: bool = False):
+    """The actor's output. bf16: mixed precision (torch.autocast): the weights stay float32
+    and Adam updates them in float32, the matrix products take bfloat16 inputs (8 bits of
+    mantissa) and sum in float32. The critic stays float32: it is 1/25 of the arithmetic
+    and its targets (returns ~100) would lose their last digits."""
+    import torch
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        return agent["actor"](obs).float()
+
+
+def policy(agent, obs, bf16: bool = False):
+    """The Gaussian policy pi(u_nn | o) and the value V(o), for normalised observations."""
+    import torch
+    mean = actor_mean(agent, obs, bf16)
+    return torch.distributions.Normal(mean, agent.log_std.exp().expand_as(mean)), \
+        agent["critic"](obs).squeeze(-1)
+
+
+def gae(rewards, values, next_values, dones, gamma: float, lam: float):
+    """Generalised advantage estimation (Schulman et al. 2016), arrays (T, N):
+    delta_t = r_t + gamma V(s_t+1) - V(s_t);  A_t = delta_t + gamma lam (1 - done_t) A_t+1.
+    next_values holds V(s_t+1): 0 where the episode terminated (no future), V(final
+    observation) where it was truncated (the future still counts), else V of the next obs."""
+    advantages = np.zeros_like(rewards)
+    last = np.zeros(rewards.shape[1:], dtype=rewards.dtype)
+    for t in reversed(range(len(rewards))):
+        delta = rewards[t] + gamma * next_values[t] - values[t]
+        last = delta + gamma * lam * (1.0 - dones[t]) * last
+        advantages[t] = last
+    return advantages, advantages + values
+
+
+def clipped_surrogate(ratio, advantages, epsilon: float):
+    """L^CLIP per sample (Schulman et al. 2017, Eq. 7):
+    min(r_t A_t, clip(r_t, 1 - epsilon, 1 + epsilon) A_t), r_t = pi(a|s) / pi_old(a|s).
+    Once the ratio has moved more than epsilon in the direction the advantage favours, the
+    objective is flat: no incentive to move the policy further from the one that collected
+    the data."""
+    import torch
+    return torch.min(ratio * advantages, torch.clamp(ratio, 1 - epsilon, 1 + epsilon) * advantages)
+
+
+def ppo_loss(agent, obs, actions, old_logp, advantages, returns, epsilon: float, beta: float,
+             value_coef: float, bf16: bool = False):
+    """The PPO objective on one minibatch (Schulman et al. 2017), to be minimised."""
+    import torch
+    dist, value = policy(agent, obs, bf16)
+    logp = dist.log_prob(actions).sum(-1)
+    ratio = torch.exp(logp - old_logp)                                 # r_t = pi / pi_old
+    adv = (advantages - advantages.mean()) / (advantages.std() + 1e-8)  # normalised A_t
+    policy_loss = -clipped_surrogate(ratio, adv, epsilon).mean()       # -L^CLIP
+    value_loss = 0.5 * (value - returns).pow(2).mean()                 # (V - R)^2 / 2
+    entropy = dist.entropy().sum(-1).mean()                            # H[pi], exploration
+    loss = policy_loss + value_coef * value_loss - beta * entropy
+    return loss, {"policy_loss": policy_loss.item(), "value_loss": value_loss.item(),
+                  "entropy": entropy.item(),
+                  "clip_fraction": ((ratio - 1).abs() > epsilon).float().mean().item()}
+
+
+def network_to_u_nn(a: np.ndarray, action_clip: float) -> np.ndarray:
+    """The network's output a as u_nn of Eq. (3): clip(a, -c, c) / c, in [-1, 1]."""
+    return np.clip(a, -action_clip, action_clip) / action_clip
+
+
+def schedule(start: float, end: float, progress: float) -> float:
+    """Linear decay from start (progress 0) to end (progress 1), as ML-Agents' 'linear'."""
+    return start + (end - start) * min(max(progress, 0.0), 1.0)
+
+
+# =============================================================================================
+# 9. Training: `python instruction_learning.py --motions all`
+# =============================================================================================
+
+# What may change when a run is resumed: how it uses the machine, and its length (--steps, to
+# extend a run: the schedules of the learning rate, epsilon and beta then stretch to the new end).
+RESUME_OVERRIDES = ("threads", "torch_threads", "checkpoint_every", "steps")
+
+
+@dataclass
+class Run:
+    """A training run between two PPO updates: what the loop carries from one to the next
+    and what a checkpoint saves."""
+    cfg: Config
+    run_dir: Path
+    env: InstructionEnv
+    cur: Curriculum
+    motions: list[str]      # the clip names, in the environment's clip order
+    agent: object           # torch ModuleDict: actor, critic, log_std (make_agent)
+    optimizer: object       # torch.optim.Adam
+    norm: RunningNorm
+    rng: np.random.Generator
+    obs: np.ndarray         # (N, obs_size): the copies' current observations
+    step: int = 0           # environment steps so far, summed over the copies
+    iteration: int = 0      # PPO updates so far
+    wall_before: float = 0.0       # seconds of training before this process
+    started: float = 0.0           # time.perf_counter() when this process started training
+    first_step: int = 0            # the step this process started at (for its steps/s)
+    last_checkpoint: int = 0
+    last_print: float = 0.0
+    episodes: list = field(default_factory=list)    # (return, length, completed), last 100
+    episodes_before: int = 0       # episodes that have left that list
+    row: dict = field(default_factory=dict)         # the last metrics row
+    ep_return: np.ndarray = None   # (N,) return and length of each copy's current episode
+    ep_length: np.ndarray = None
+    stop: str = ""                 # the name of the signal that asked the run to stop
+
+    @property
+    def end(self) -> int:
+        """The step training stops at: cfg.steps rounded up to whole updates."""
+        per_update = self.cfg.buffer_size // self.cfg.num_envs * self.cfg.num_envs
+        return -(-self.cfg.steps // per_update) * per_update
+
+
+def start_run(cfg: Config, run_dir: Path, resume: bool = False, log=print,
+              resume_overrides: dict | None = None) -> Run:
+    """Everything a run needs before its first update: the clips, the curriculum (planned
+    from replay when not given), the environment, the networks; from the checkpoint when
+    resuming (its config wins, except the RESUME_OVERRIDES given)."""
+    import torch
+    state, resume_overrides = None, resume_overrides or {}
+    if resume:
+        state = load_checkpoint(run_dir / "checkpoint.pt", for_training=True)
+        if resume_overrides.get("steps", np.inf) < state["step"]:
+            raise CheckpointError(f"{run_dir}: --steps {resume_overrides['steps']:,} is below "
+                                  f"the step the run has reached ({state['step']:,})")
+        cfg = config_from_checkpoint(state, **resume_overrides)
+        changed = {k: (state["config"].get(k), resume_overrides[k]) for k in RESUME_OVERRIDES
+                   if k in resume_overrides and state["config"].get(k) != resume_overrides[k]}
+        if changed:
+            log("resume: applied " + ", ".join(f"--{k.replace('_', '-')} {old} -> {new}"
+                                               for k, (old, new) in changed.items()))
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    clips = load_motions(cfg)
+    motions = list(clips)
+    if not cfg.curriculum:
+        cfg = dataclasses.replace(cfg, curriculum=",".join(plan_curriculum(cfg, clips, log)))
+    unknown = set(cfg.curriculum.split(",")) - set(motions)
+    if unknown:
+        raise MotionFileError(f"curriculum: {sorted(unknown)} are not among the motions "
+                              f"{motions}")
+    env = InstructionEnv(cfg, list(clips.values()))
+    cur = make_curriculum(cfg)
+    log(f"curriculum ({len(cur.slots)} slots per cycle): {', '.join(cur.slots)}")
+    if cfg.mix_motions:     # the slots become weights: each episode draws its motion
+        counts = np.array([cur.slots.count(m) for m in motions], dtype=float)
+        env.motion_weights = counts / counts.sum()
+        log(f"mix_motions: each copy draws its motion at every episode start, "
+            f"{len(cur.slots)} slots -> weights " +
+            ", ".join(f"{m} {int(c)}/{len(cur.slots)}" for m, c in zip(motions, counts)))
+    agent = make_agent(cfg)
+    optimizer = torch.optim.Adam(agent.parameters(), lr=cfg.learning_rate, eps=1e-5)
+    run = Run(cfg, run_dir, env, cur, motions, agent, optimizer, RunningNorm(cfg.obs_size),
+              rng, obs=None, ep_return=np.zeros(cfg.num_envs),
+              ep_length=np.zeros(cfg.num_envs, dtype=np.int64))
+    if state is not None:
+        try:
+            _restore(agent, optimizer, run.norm, state)
+            rng.bit_generator.state = state["numpy_rng"]
+            torch.set_rng_state(state["torch_rng"])
+        except (CheckpointError, KeyError, TypeError, ValueError, RuntimeError) as error:
+            raise CheckpointError(f"{run_dir / 'checkpoint.pt'}: cannot resume from it "
+                                  f"({error})") from None
+        run.step = run.first_step = run.last_checkpoint = int(state["step"])
+        run.iteration, run.wall_before = int(state["iteration"]), float(state["wall_seconds"])
+        log(f"resuming {run_dir} at step {run.step:,} of {cfg.steps:,}")
+        # rows logged after the checkpoint are of updates about to be redone, and a row
+        # torn by a crash would swallow the next one: drop both
+        repair_jsonl(run_dir / "metrics.jsonl", run.step, log)
+    write_json_atomic(run_dir / "config.json", dataclasses.asdict(cfg))
+    if cur.scaled:
+        log(f"note: {cfg.steps:,} steps are too few for the paper's slot lengths; slots "
+            f"shortened to {cur.slot_steps[0] // cfg.num_envs * cfg.control_dt:.0f} s "
+            f"(phase 1) and {cur.slot_steps[1] // cfg.num_envs * cfg.control_dt:.0f} s "
+            f"(phase 2) of simulated time so every motion is visited")
+    if run.end != cfg.steps:
+        log(f"note: training runs whole PPO updates of "
+            f"{cfg.buffer_size // cfg.num_envs * cfg.num_envs:,} steps; it ends at step "
+            f"{run.end:,}")
+    run.started = run.last_print = time.perf_counter()
+    if state is None:
+        save_run(run)       # a run killed at any time can be resumed, even before update 1
+    slot, motion, phase = curriculum_slot(cur, run.step)
+    env.set_clip(motions.index(motion))
+    run.obs = env.reset()
+    return run
+
+
+def save_run(run: Run, tag: str = "", log=print) -> None:
+    """The run's checkpoint: networks, optimiser, observation statistics, random states."""
+    import torch
+    save_checkpoint(run.run_dir / "checkpoint.pt", {
+        "format": "instruction-learning-1", "config": dataclasses.asdict(run.cfg),
+        "agent": run.agent.state_dict(), "optimizer": run.optimizer.state_dict(),
+        "obs_mean": torch.tensor(run.norm.mean), "obs_var": torch.tensor(run.norm.var),
+        "obs_count": float(run.norm.count), "step": run.step, "iteration": run.iteration,
+        "wall_seconds": run.wall_before + time.perf_counter() - run.started,
+        "numpy_rng": run.rng.bit_generator.state, "torch_rng": torch.get_rng_state()})
+    run.last_checkpoint = run.step
+    if tag:
+        log(f"checkpoint saved ({tag}) at step {run.step:,}: {run.run_dir / 'checkpoint.pt'}")
+
+
+def collect_rollout(run: Run) -> dict[str, np.ndarray]:
+    """T = buffer_size / N steps of each of the N copies with the current policy: arrays
+    (T, N, ...) of observations (normalised), actions, log-probabilities, values, rewards,
+    dones and next values V(s_t+1) (0 after a termination: there is no next state)."""
+    import torch
+    cfg, env, norm = run.cfg, run.env, run.norm
+    T, N = cfg.buffer_size // cfg.num_envs, cfg.num_envs
+    buf = {k: np.zeros((T, N) + shape, dtype=np.float32) for k, shape in (
+        ("obs", (cfg.obs_size,)), ("actions", (NUM_JOINTS,)), ("logp", ()), ("values", ()),
+        ("rewards", ()), ("dones", ()), ("next_values", ()))}
+    # One torch thread here: a 24-row forward pass gains nothing from more, and idle torch
+    # worker threads spin-wait on the core that MuJoCo's second thread needs.
+    torch.set_num_threads(1)
+    # The actor that acts: in bf16 a bfloat16 copy of its weights, cast once here (the
+    # update's autocast rounds them the same way), not at every step.
+    bf16 = use_bf16(cfg)
+    act_dtype = torch.bfloat16 if bf16 else torch.float32
+    acting = copy.deepcopy(run.agent["actor"]).to(act_dtype) if bf16 else run.agent["actor"]
+    critic = run.agent["critic"]
+    if env.random_dynamics:            # robustness: new masses and frictions
+        env.sample_dynamics()
+    log_std = run.agent.log_std.detach().numpy().copy()
+    std = np.exp(log_std)
+    obs = run.obs
+    for t in range(T):
+        if not cfg.mix_motions:        # the curriculum's clip, from each next episode start
+            env.set_clip(run.motions.index(curriculum_slot(run.cur, run.step)[1]))
+        norm.update(obs)
+        o = norm(obs).astype(np.float32)
+        with torch.inference_mode():
+            x = torch.from_numpy(o)
+            mean = acting(x.to(act_dtype)).float().numpy()
+            value = critic(x).squeeze(-1).numpy()
+        # a ~ N(mean, std), and log pi(a) = sum -(a - mean)^2 / 2 std^2 - log std
+        # - log(2 pi) / 2: written out in numpy, as torch.distributions costs more than the
+        # network itself on 24 rows
+        noise = run.rng.standard_normal(mean.shape, dtype=np.float32)
+        action = mean + std * noise
+        logp = (-0.5 * noise ** 2 - log_std - HALF_LOG_2PI).sum(-1)
+        obs, reward, term, trunc, info = env.step(
+            network_to_u_nn(action.astype(np.float64), cfg.action_clip))
+        buf["obs"][t], buf["actions"][t], buf["logp"][t] = o, action, logp
+        buf["values"][t], buf["rewards"][t] = value, reward
+        done = term | trunc
+        buf["dones"][t] = done
+        # V(s_t+1) of a truncated copy: the value of its final observation (the reset obs
+        # is another episode's); of a continuing copy: filled from the next step's value
+        if trunc.any():
+            with torch.no_grad():
+                fo = torch.from_numpy(norm(info["final_obs"][trunc]).astype(np.float32))
+                buf["next_values"][t][trunc] = critic(fo).squeeze(-1).numpy()
+        run.ep_return += reward
+        run.ep_length += 1
+        for i in np.flatnonzero(done):    # (return, length, reached the end)
+            run.episodes.append((run.ep_return[i], run.ep_length[i], bool(trunc[i])))
+            run.ep_return[i], run.ep_length[i] = 0.0, 0
+        run.step += N
+    run.obs = obs
+    with torch.no_grad():
+        last_value = critic(torch.from_numpy(norm(obs).astype(np.float32))).numpy()
+    following = np.concatenate([buf["values"][1:], last_value.T], axis=0)
+    buf["next_values"] += (1.0 - buf["dones"]) * following
+    return buf
+
+
+# Where the decaying clip range and entropy bonus end (as in the reference trainer); the
+# learning rate ends at 0.
+EPSILON_END, BETA_END = 0.1, 1e-5
+
+
+def ppo_update(run: Run, buf: dict[str, np.ndarray]) -> dict:
+    """`epochs` passes of PPO over the rollout in minibatches; the learning rate, epsilon and
+    beta decay linearly over the run. Returns the schedule's values and the mean losses."""
+    import torch
+    cfg = run.cfg
+    T, N = buf["rewards"].shape
+    torch.set_num_threads(cfg.torch_threads or os.cpu_count())
+    progress = run.step / cfg.steps
+    lr = schedule(cfg.learning_rate, 0.0, progress)
+    epsilon = schedule(cfg.clip_epsilon, EPSILON_END, progress)
+    beta = schedule(cfg.entropy_beta, BETA_END, progress)
+    for group in run.optimizer.param_groups:
+        group["lr"] = lr
+    advantages, returns = gae(buf["rewards"], buf["values"], buf["next_values"], buf["dones"],
+                              cfg.gamma, cfg.gae_lambda)
+    flat = {k: torch.from_numpy(v.reshape(T * N, *v.shape[2:])) for k, v in (
+        ("obs", buf["obs"]), ("actions", buf["actions"]), ("logp", buf["logp"]),
+        ("advantages", advantages), ("returns", returns))}
+    stats = []
+    for _ in range(cfg.epochs):
+        order = torch.from_numpy(run.rng.permutation(T * N))
+        for lo in range(0, T * N - cfg.minibatch_size + 1, cfg.minibatch_size):
+            idx = order[lo:lo + cfg.minibatch_size]
+            loss, info = ppo_loss(run.agent, flat["obs"][idx], flat["actions"][idx],
+                                  flat["logp"][idx], flat["advantages"][idx],
+                                  flat["returns"][idx], epsilon, beta, cfg.value_coef,
+                                  use_bf16(cfg))
+            run.optimizer.zero_grad()
+            loss.backward()
+            # clip the actor's and the critic's gradients separately: the value loss is on
+            # the scale of returns (~100) and would swamp the policy's
+            for part in ("actor", "critic"):
+                torch.nn.utils.clip_grad_norm_(run.agent[part].parameters(), cfg.max_grad_norm)
+            run.optimizer.step()
+            stats.append(info)
+    run.iteration += 1
+    return {"lr": lr, "epsilon": epsilon, "beta": beta,
+            **{k: float(np.mean([s[k] for s in stats])) for k in stats[0]}}
+
+
+# How many of the latest episodes the logged episode reward, length and completion average.
+EPISODE_WINDOW = 100
+
+
+def log_update(run: Run, update: dict, log=print) -> dict:
+    """Append the update's metrics row to metrics.jsonl (and print a progress line every
+    30 s): the curriculum's slot, the mean return, length and completion of the last
+    EPISODE_WINDOW episodes, the schedule and the losses."""
+    cfg = run.cfg
+    slot, motion, phase = curriculum_slot(run.cur, run.step - cfg.num_envs)  # the last step's
+    if cfg.mix_motions:
+        slot, motion = 0, "mixed"
+    recent = run.episodes[-EPISODE_WINDOW:]
+    mean = lambda i: float(np.mean([e[i] for e in recent])) if recent else None  # noqa: E731
+    row = {"step": run.step, "iteration": run.iteration,
+           "wall_seconds": round(run.wall_before + time.perf_counter() - run.started, 1),
+           "motion": motion, "slot": slot, "phase": phase, "episode_reward": mean(0),
+           "episode_length": mean(1), "completed": mean(2),
+           "episodes": run.episodes_before + len(run.episodes), "faults": run.env.faults,
+           **update}
+    run.episodes_before += max(0, len(run.episodes) - EPISODE_WINDOW)
+    run.episodes = recent
+    try:
+        append_jsonl(run.run_dir / "metrics.jsonl", row)
+    except OSError as error:
+        raise OutputError(f"{run.run_dir / 'metrics.jsonl'}: could not append "
+                          f"({error.strerror or error})") from None
+    now = time.perf_counter()
+    if now - run.last_print >= 30 or run.step >= cfg.steps or run.iteration == 1:
+        run.last_print = now
+        rate = (run.step - run.first_step) / (now - run.started)
+        log(f"step {run.step:>11,}/{run.end:,}  {rate:6.0f} steps/s  ETA "
+            f"{(run.end - run.step) / max(rate, 1e-9) / 60:6.1f} min  reward "
+            f"{row['episode_reward'] or 0:7.2f}  length {row['episode_length'] or 0:6.1f}  " +
+            (f"motions mixed ({len(run.motions)})" if cfg.mix_motions else
+             f"motion {motion} (slot {slot + 1}/{len(run.cur.slots)}, phase {phase})"))
+    run.row = row
+    return row
+
+
+def train_one_update(run: Run, log=print) -> dict:
+    """Collect a rollout, update the networks, log; a checkpoint every checkpoint_every."""
+    rollout = collect_rollout(run)
+    row = log_update(run, ppo_update(run, rollout), log)
+    if run.step - run.last_checkpoint >= run.cfg.checkpoint_every:
+        save_run(run)
+    return row
+
+
+@contextlib.contextmanager
+def training_run(cfg: Config, run_dir: str | os.PathLike, resume: bool = False, log=print,
+                 resume_overrides: dict | None = None):
+    """with training_run(...) as run: the run folder claimed (claim_run_dir), the run
+    started (start_run); Ctrl-C and SIGTERM set run.stop instead of killing the process, so
+    the loop can finish its update; on the way out a checkpoint is saved (unless the disk
+    just refused one) and the folder released."""
+    import signal
+    run_dir = Path(run_dir)
+    lock, created = claim_run_dir(run_dir, resume, log)
+    previous = {}
+    try:
+        run = start_run(cfg, run_dir, resume, log, resume_overrides)
+
+        def on_signal(signum, frame):
+            run.stop = signal.Signals(signum).name
+        previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        write_failed = False
+        try:
+            yield run
+        except OutputError:          # a checkpoint or metrics row could not be written
+            write_failed = True
+            raise
+        finally:
+            if not write_failed:
+                save_run(run, f"interrupted by {run.stop}" if run.stop else "end", log)
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        release_run_dir(lock, created)
+
+
+def train(cfg: Config, run_dir: str | os.PathLike, resume: bool = False, log=print,
+          resume_overrides: dict | None = None) -> dict:
+    """PPO with the curriculum, `python instruction_learning.py --motions all`. Writes
+    run_dir/config.json, metrics.jsonl (a row per update) and checkpoint.pt (at the start,
+    every checkpoint_every steps, at the end, on Ctrl-C / SIGTERM). resume: continue from
+    run_dir/checkpoint.pt. Returns the last metrics row."""
+    with training_run(cfg, run_dir, resume, log, resume_overrides) as run:
+        while run.step < run.cfg.steps and not run.stop:
+            train_one_update(run, log)
+    return run.row
+
+
+def _resolve(folder: str) -> Path:
+    """A clips folder relative to the working directory, or else to this file."""
+    path = Path(folder)
+    return path if path.is_dir() or path.is_absolute() else HERE / path
+
+
+# =============================================================================================
+# 10. Evaluation (Sec. 3.2)
+# =============================================================================================
+
+# What a run may have trained with to make the policy robust; evaluation turns them off
+# (a flag such as --push-impulse turns one on again).
+TRAINING_PERTURBATIONS = {"random_start": 0.0, "start_noise_deg": 0.0, "ff_noise_deg": 0.0,
+                          "ff_shift": 0.0, "ff_posture_deg": 0.0, "push_impulse": 0.0, "mass_scale_min": 1.0,
+                          "mass_scale_max": 1.0, "friction_scale_min": 1.0,
+                          "friction_scale_max": 1.0}
+
+
+def load_policy(checkpoint: str | os.PathLike):
+    """(agent, normaliser, config) of a checkpoint, ready to act; the config is the run's,
+    without its training perturbations (TRAINING_PERTURBATIONS)."""
+    state = load_checkpoint(checkpoint)
+    cfg = config_from_checkpoint(state, **TRAINING_PERTURBATIONS)
+    agent, norm = make_agent(cfg), RunningNorm(cfg.obs_size)
+    _restore(agent, None, norm, state)
+    agent.eval()
+    return agent, norm, cfg
+
+
+def mean_action(agent, norm: RunningNorm, obs: np.ndarray, action_clip: float) -> np.ndarray:
+    """u_nn of the policy's mean action (deterministic play, as evaluation in the paper)."""
+    import torch
+    with torch.no_grad():
+        a = agent["actor"](torch.from_numpy(norm(obs).astype(np.float32))).numpy()
+    return network_to_u_nn(a.astype(np.float64), action_clip)
+
+
+def evaluate_clip(cfg: Config, clip: Clip, agent=None, norm=None, episodes: int = 10,
+                  start_noise_deg: float = 1.0, seed: int = 0, trace: bool = False) -> dict:
+    """Play a clip from its start `episodes` times at once (one copy each) with the policy's
+    mean action (agent None: u_nn = 0, which with k_b = 0 is pure replay), until each
+    episode ends. Physics and policy are deterministic, so copies after the first start with
+    the joints perturbed by a small random offset (start_noise_deg, uniform) to make the
+    episodes differ. Per step: pelvis position error (m), orientation error (deg) and the
+    mean |joint angle - feedforward| (deg) over the 19 joints. trace: also return the first
+    episode's errors step by step (result["trace"])."""
+    cfg = dataclasses.replace(cfg, num_envs=episodes, threads=min(cfg.threads or 0, episodes),
+                              random_start=0.0)
+    env = InstructionEnv(cfg, clip)
+    rng = np.random.default_rng(seed)
+    obs = env.reset()
+    noise = rng.uniform(-1, 1, (episodes, NUM_JOINTS)) * np.radians(start_noise_deg)
+    noise[0] = 0.0
+    env.qpos[:, 7:] += noise
+    obs = env.observation()
+    alive = np.ones(episodes, dtype=bool)
+    completed = np.zeros(episodes, dtype=bool)
+    pos_err, rot_err, joint_dev = [], [], []     # per step, of the copies still playing
+    length = np.zeros(episodes, dtype=np.int64)
+    first = {"pos_err": [], "rot_err_deg": []}      # episode 0, step by step
+    while alive.any():
+        u_nn = np.zeros((episodes, NUM_JOINTS)) if agent is None \
+            else mean_action(agent, norm, obs, cfg.action_clip)
+        u_ff, _, _ = env.reference(env.step_count + 1)
+        obs, _, term, trunc, info = env.step(u_nn)
+        q = info["final_obs"][:, OBS_JOINT_POS]
+        pos_err.append(info["pos_err"][alive])
+        rot_err.append(info["angle_deg"][alive])
+        joint_dev.append(np.degrees(np.abs(q - u_ff).mean(axis=1))[alive])
+        if alive[0]:
+            first["pos_err"].append(info["pos_err"][0])
+            first["rot_err_deg"].append(info["angle_deg"][0])
+        length[alive] += 1
+        completed |= alive & trunc
+        alive &= ~(term | trunc)
+    pos_err, rot_err, joint_dev = (np.concatenate(x) for x in (pos_err, rot_err, joint_dev))
+    result = {"episodes": episodes, "completed": int(completed.sum()),
+            "terminated": int(episodes - completed.sum()),
+            "clip_steps": int(len(env.refs[0]) - 1), "mean_length": float(length.mean()),
+            "pos_err_mean": float(pos_err.mean()), "pos_err_max": float(pos_err.max()),
+            "rot_err_mean_deg": float(rot_err.mean()), "rot_err_max_deg": float(rot_err.max()),
+            "joint_dev_mean_deg": float(joint_dev.mean())}
+    if trace:
+        result["trace"] = {k: np.array(v) for k, v in first.items()}
+        result["trace"]["time"] = np.arange(1, length[0] + 1) * cfg.control_dt
+        result["trace"]["completed"] = bool(completed[0])
+    return result
+
+
+def tracking_trace(cfg: Config, clip: Clip, agent=None, norm=None) -> dict[str, np.ndarray]:
+    """One episode from the clip's start with the mean action: time, pelvis position error
+    and orientation error per step (for Fig. 6), and whether it completed."""
+    return evaluate_clip(dataclasses.replace(cfg, threads=1), clip, agent, norm, episodes=1,
+                         trace=True)["trace"]
+
+
+def evaluate(checkpoint: str | None, motions: str | list[str], clips_dir: str, episodes: int,
+             overrides: dict, json_path: str | None = None, log=print) -> dict:
+    """Evaluate a checkpoint (None: no policy, u_nn = 0) on a motion set (as --motions: names,
+    clip paths, folders; a string or a list). overrides: config values to change for the
+    evaluation (e.g. k_b = 0 for pure replay)."""
+    motions = motions if isinstance(motions, str) else ",".join(map(str, motions))
+    if checkpoint is None:
+        agent = norm = None
+        cfg = Config(**overrides)
+    else:
+        agent, norm, cfg = load_policy(checkpoint)
+        cfg = dataclasses.replace(cfg, **overrides)
+    cfg = dataclasses.replace(cfg, clips=clips_dir)
+    paths = motion_paths(motions, clips_dir)
+    results = {}
+    log(f"{'motion':30s} {'done':>7s} {'pos err mean/max (m)':>21s} "
+        f"{'rot err mean/max (deg)':>23s} {'joint dev (deg)':>15s}")
+    for name, clip in load_motions(cfg, motions).items():
+        r = evaluate_clip(cfg, clip, agent, norm, episodes)
+        r["clip"] = str(paths[name])
+        results[name] = r
+        log(f"{name:30s} {r['completed']:>3d}/{r['episodes']:<3d} {r['pos_err_mean']:10.3f} / "
+            f"{r['pos_err_max']:.3f} {r['rot_err_mean_deg']:11.2f} / {r['rot_err_max_deg']:6.2f} "
+            f"{r['joint_dev_mean_deg']:15.2f}")
+    report = {"checkpoint": checkpoint, "k_b": cfg.k_b, "prepare_clips": cfg.prepare_clips,
+              "motions": results}
+    if json_path:
+        write_json_atomic(json_path, report)
+    return report
+
+
+# =============================================================================================
+# 11. Command line
+# =============================================================================================
+
+def _motion_command(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    model = load_model()
+    if args.command == "clips":
+        if args.json:
+            check_output(args.json, "--json")
+        paths = motion_paths(args.motions, args.clips)
+        report = {}
+        print(f"{'motion':11s} {'clip':34s} {'frames':>6s} {'s':>5s} {'keypoint err (m)':>16s} "
+              f"{'clamped':>8s} {'foot slide (m)':>14s} {'balance shift (m)':>17s} "
+              f"{'one foot':>8s} {'CoM beside it':>13s}")
+        for name, path in paths.items():
+            clip, rep = load_motion(path, model)
+            row = {"path": str(path), "frames": len(clip.time), "seconds": clip.duration}
+            notes, played = "", clip                     # played: as the environment plays it
+            if rep is not None:
+                row.update(dataclasses.asdict(rep))
+                columns = f"{rep.mean_keypoint_error:16.3f} {rep.clamped_fraction:8.1%} " \
+                    f"{rep.foot_slide:14.3f} {rep.balance_shift_max:17.3f}"
+            else:     # an imported H1 clip: where its soles are, what prepare_clip moves
+                _, lowest = h1_kinematics(clip.joints, clip.pelvis_pos, clip.pelvis_quat, model)
+                row["lower_sole_min"], row["lower_sole_max"] = (
+                    float(f(lowest.min(axis=1))) for f in (np.min, np.max))
+                _, row["feet_turn_deg"], row["feet_slide_m"] = anchor_planted_feet(
+                    clip, standing_feet(lowest, args.planted_tol), model)
+                played, row["balance_shift_max"] = prepare_clip(clip, model, args.planted_tol)
+                for key, c in (("", played), ("_data", clip)):     # the largest step per frame
+                    row["pelvis_step_max" + key] = float(np.linalg.norm(
+                        np.diff(c.pelvis_pos, axis=0), axis=1).max())
+                    row["joint_step_max" + key] = float(np.abs(np.diff(c.joints, axis=0)).max())
+                columns = f"{'(H1 clip)':>16s} {'':8s} {row['feet_slide_m']:14.3f} " \
+                    f"{row['balance_shift_max']:17.3f}"
+                notes = f"  lower sole {100 * row['lower_sole_min']:+.1f} to " \
+                    f"{100 * row['lower_sole_max']:+.1f} cm, standing feet turn " \
+                    f"{row['feet_turn_deg']:.0f} deg; largest step per frame prepared (data): " \
+                    f"pelvis {100 * row['pelvis_step_max']:.1f} " \
+                    f"({100 * row['pelvis_step_max_data']:.1f}) cm, joint " \
+                    f"{row['joint_step_max']:.2f} ({row['joint_step_max_data']:.2f}) rad"
+            row["one_foot_share"], row["one_foot_com_beside_max"] = one_foot_support(
+                played, model, args.planted_tol)
+            report[name] = row
+            print(f"{name:11s} {path.name:34s} {len(clip.time):6d} {clip.duration:5.1f} "
+                  f"{columns} {row['one_foot_share']:8.0%} "
+                  f"{100 * row['one_foot_com_beside_max']:10.1f} cm{notes}")
+        print("keypoint err: mean distance between H1's and the (scaled) human's knees, ankles, "
+              "elbows and hands, relative to the middle of the hips; H1 clips: how far and "
+              "how much the standing feet slide and turn on the floor, the pelvis shift of "
+              "prepare_clip, the height of the lower sole above the floor, and the largest "
+              "pelvis and joint step from one frame to the next, prepared and in the data; "
+              "one foot: the share of frames on one foot, and how far beside that foot's "
+              "centre line the centre of mass is there, sideways, at most (H1's foot carries "
+              "it within ~2 cm: one_foot_support)")
+        if args.json:
+            write_json_atomic(args.json, report)
+        return 0
+    # convert
+    if not args.output.endswith(".clip.npz"):
+        parser.error(f"the output must end in .clip.npz, got {args.output}")
+    check_output(args.output, "output")
+    clip, rep = load_motion(args.input, model)
+    save_clip(clip, args.output, source=str(args.input))
+    print(f"wrote {args.output}: {len(clip.time)} frames, {clip.duration:.2f} s")
+    if rep is not None:
+        print(f"retargeting: mean keypoint error {rep.mean_keypoint_error:.3f} m, "
+              f"{rep.clamped_fraction:.1%} of joint values clamped, stance-foot slide "
+              f"{rep.foot_slide:.3f} m")
+    return 0
+
+
+def _learning_command(args: argparse.Namespace, argv: list[str],
+                      parser: argparse.ArgumentParser) -> int:
+    """Train (default), resume, evaluate or play."""
+    given = {a[2:].split("=")[0].replace("-", "_") for a in argv if a.startswith("--")}
+    config_names = {f.name for f in dataclasses.fields(Config)}
+    overrides = {k: getattr(args, k) for k in given & config_names
+                 if k not in ("motions", "clips")}
+    if sum(bool(x) for x in (args.eval, args.play, args.resume)) > 1:
+        parser.error("give only one of --eval, --play and --resume")
+    try:
+        Config(**overrides)    # validate the flags given before any work
+    except ValueError as error:
+        parser.error(str(error))
+    if args.eval:
+        if args.episodes < 1:
+            parser.error(f"--episodes must be at least 1, got {args.episodes}")
+        if args.json:
+            check_output(args.json, "--json")
+        motion_paths(args.motions, args.clips)      # a clear error before loading anything
+        checkpoint = None if args.eval.lower() == "none" else args.eval
+        evaluate(checkpoint, args.motions, args.clips, args.episodes, overrides, args.json)
+        return 0
+    if args.play:
+        if not args.motion:
+            parser.error("--play needs --motion NAME (or a clip path)")
+        if args.video and not args.video.lower().endswith(".gif"):
+            parser.error(f"--video must end in .gif, got {args.video}")
+        if args.video:
+            check_output(args.video, "--video")
+        from experiments import play      # watching a policy is tooling: experiments.py
+        play(args.play, args.motion, args.clips, args.video, overrides)
+        return 0
+    if args.resume:
+        other = sorted((given & config_names) - set(RESUME_OVERRIDES)) + \
+            (["run_dir"] if args.run_dir else [])
+        if other:
+            flags = lambda names: ", ".join("--" + k.replace("_", "-") for k in names)  # noqa
+            parser.error(f"--resume continues the run with its own config; only "
+                         f"{flags(RESUME_OVERRIDES)} may be given with it, not {flags(other)}")
+        train(Config(), args.resume, resume=True, resume_overrides=overrides)
+        return 0
+    try:
+        cfg = config_from_args(args)
+    except ValueError as error:
+        parser.error(str(error))
+    names = list(motion_paths(cfg.motions, cfg.clips))   # a clear error before training
+    unknown = sorted(set(cfg.curriculum.split(",")) - set(names)) if cfg.curriculum else []
+    if unknown:
+        parser.error(f"--curriculum: {unknown} are not among the motions {names}")
+    label = "all" if cfg.motions == "all" else "+".join(names[:3]) + \
+        (f"+{len(names) - 3}" if len(names) > 3 else "")
+    run_dir = args.run_dir or str(HERE / "runs" / (label + "-" + time.strftime("%Y%m%d-%H%M%S")))
+    print(f"training {cfg.motions} for {cfg.steps:,} steps with {cfg.num_envs} copies; "
+          f"run folder {run_dir}")
+    train(cfg, run_dir)
+    return 0
+
+
+# The tools around the method live in experiments.py; these commands are forwarded there.
+EXPERIMENT_COMMANDS = ("bench", "drives", "show", "play", "figures", "ablation", "leaveout",
+                       "robustness", "export")
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv and argv[0] in EXPERIMENT_COMMANDS:
+        import experiments
+        return experiments.main(argv)
+    parser = argparse.ArgumentParser(
+        prog="instruction_learning.py", allow_abbrev=False,   # --step is not --steps
+        description="Instruction learning for Unitree H1 whole-body motion (Xu et al.).")
+    parser.epilog = ("Train: instruction_learning.py --motions all [--steps N] [--run-dir DIR]; "
+                     "resume: --resume RUN_DIR; evaluate: --eval CHECKPOINT [--motions ...] "
+                     "[--episodes E] [--json PATH]; watch: --play CHECKPOINT --motion NAME "
+                     "[--video PATH.gif]. Every constant of the method is a flag (below). "
+                     "The tools (" + ", ".join(EXPERIMENT_COMMANDS) + ") are in "
+                     "experiments.py: instruction_learning.py COMMAND --help works too.")
+    mode = parser.add_argument_group("what to do (default: train)")
+    mode.add_argument("--run-dir", metavar="DIR", help="training: where the config, metrics and "
+                      "checkpoints go (default: runs/<motions>-<date-time>)")
+    mode.add_argument("--resume", metavar="RUN_DIR", help="continue the training run in RUN_DIR "
+                      "from its checkpoint (its config is used)")
+    mode.add_argument("--eval", metavar="CHECKPOINT", help="evaluate a checkpoint (a .pt file or "
+                      "a run folder; 'none' for no policy, u_nn = 0) on --motions, which may "
+                      "also be paths of clips")
+    mode.add_argument("--episodes", type=int, default=10, help="evaluation episodes per motion")
+    mode.add_argument("--json", metavar="PATH", help="evaluation: also write the table as JSON")
+    mode.add_argument("--play", metavar="CHECKPOINT", help="run a checkpoint on --motion with "
+                      "physics, in the viewer or into --video")
+    mode.add_argument("--motion", help="the motion (name or clip path) for --play")
+    mode.add_argument("--video", metavar="PATH.gif", help="--play: record a GIF instead of "
+                      "opening the viewer")
+    add_config_flags(parser)
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    p = sub.add_parser("clips", allow_abbrev=False, help="find the motion clips, retarget them to H1 and report "
+                       "the retargeting's quality")
+    p.add_argument("--clips", default=str(CLIPS_DIR), metavar="DIR",
+                   help="folder of clips: AMASS .npz files, H2O folders or .clip.npz "
+                        "(default: the project's clips/)")
+    p.add_argument("--motions", default="all", help="as for training: 'all', motion names "
+                   "(" + ", ".join(MOTIONS) + "), clip paths and folders, comma-separated")
+    p.add_argument("--planted-tol", type=float, default=Config.planted_tol,
+                   help="H1 clips: prepare_clip's planted-foot tolerance (m)")
+    p.add_argument("--json", metavar="PATH", help="also write the report as JSON to PATH")
+
+    p = sub.add_parser("convert", allow_abbrev=False, help="convert an AMASS file or an H2O folder into the "
+                       "project's clip format (.clip.npz, H1 joint angles and pelvis pose)")
+    p.add_argument("input", help="AMASS *_poses.npz / *_stageii.npz, or an H2O clip folder")
+    p.add_argument("output", help="output path, ending in .clip.npz")
+
+    args = parser.parse_args(argv)
+    if args.command is None and not argv:
+        parser.print_help()
+        return 0
+    try:
+        if args.command in ("clips", "convert"):
+            return _motion_command(args, parser)
+        if args.command is None:
+            return _learning_command(args, argv, parser)
+    except (MotionFileError, CheckpointError, OutputError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+
+
+# =============================================================================================
+# 12. Motion data (Sec. 2.1): from human motion capture to an H1 clip, and where clips are
 # =============================================================================================
 # --- rotations (used throughout). Quaternions are (w, x, y, z), matrices act on column vectors.
 
@@ -445,56 +1663,6 @@ def euler_from_matrix(R: np.ndarray, axes: str) -> np.ndarray:
     return np.stack([t0, t1, t2], axis=-1)
 
 
-# --- motion clips
-# A clip is what the robot should do: per frame, the 19 joint angles (this is the feedforward
-# u_ff of Eq. 4) and the pelvis pose (the reference p_ref, q_ref of Eqs. 5-6).
-
-@dataclass
-class Clip:
-    name: str
-    time: np.ndarray        # (T,) seconds, increasing, time[0] = 0
-    joints: np.ndarray      # (T, 19) rad, in JOINT_NAMES order
-    pelvis_pos: np.ndarray  # (T, 3) m, world frame
-    pelvis_quat: np.ndarray  # (T, 4) (w, x, y, z), world frame
-
-    @property
-    def duration(self) -> float:
-        return float(self.time[-1])
-
-    def __post_init__(self):
-        T = len(self.time)
-        shapes = {"time": (T,), "joints": (T, NUM_JOINTS), "pelvis_pos": (T, 3),
-                  "pelvis_quat": (T, 4)}
-        for key, shape in shapes.items():
-            value = np.asarray(getattr(self, key), dtype=np.float64)
-            if value.shape != shape:
-                raise ValueError(f"clip {self.name!r}: {key} has shape {value.shape}, "
-                                 f"expected {shape}")
-            if not np.all(np.isfinite(value)):
-                raise ValueError(f"clip {self.name!r}: {key} contains NaN or infinite values")
-            setattr(self, key, value)
-        if T < 2:
-            raise ValueError(f"clip {self.name!r}: needs at least 2 frames, got {T}")
-        if abs(self.time[0]) > 1e-9 or np.any(np.diff(self.time) <= 0):
-            raise ValueError(f"clip {self.name!r}: time must start at 0 and increase")
-        norms = np.linalg.norm(self.pelvis_quat, axis=1, keepdims=True)
-        if norms.min() < 1e-6:    # not a rotation: normalising would give NaN
-            raise ValueError(f"clip {self.name!r}: pelvis_quat row {int(norms.argmin())} is "
-                             f"zero; a quaternion needs a length > 0")
-        self.pelvis_quat = self.pelvis_quat / norms
-
-
-def standing_clip(duration: float = 10.0, name: str = "stand") -> Clip:
-    """A constant clip: H1 standing with bent knees (the scene's 'stand' keyframe)."""
-    model = load_model()
-    key = model.keyframe("stand")
-    T = 2
-    return Clip(name=name, time=np.array([0.0, duration]),
-                joints=np.tile(key.qpos[7:], (T, 1)),
-                pelvis_pos=np.tile(key.qpos[:3], (T, 1)),
-                pelvis_quat=np.tile(key.qpos[3:7], (T, 1)))
-
-
 def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """The Hamilton product a b of (w, x, y, z) quaternions, row by row."""
     aw, ax, ay, az = np.moveaxis(a, -1, 0)
@@ -518,27 +1686,6 @@ def quat_slerp(q0: np.ndarray, q1: np.ndarray, s: np.ndarray) -> np.ndarray:
     w1 = np.where(near, s, np.sin(s * theta) / safe)
     q = w0 * q0 + w1 * q1
     return q / np.linalg.norm(q, axis=-1, keepdims=True)
-
-
-def sample_clip(clip: Clip, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The clip at times t (clamped to the clip): joints and position interpolated linearly,
-    orientation by slerp. Returns (joints (n,19), pelvis_pos (n,3), pelvis_quat (n,4))."""
-    t = np.clip(np.atleast_1d(np.asarray(t, dtype=np.float64)), 0.0, clip.duration)
-    i = np.clip(np.searchsorted(clip.time, t, side="right") - 1, 0, len(clip.time) - 2)
-    s = (t - clip.time[i]) / (clip.time[i + 1] - clip.time[i])
-    lerp = lambda a: a[i] + s[:, None] * (a[i + 1] - a[i])  # noqa: E731
-    return (lerp(clip.joints), lerp(clip.pelvis_pos),
-            quat_slerp(clip.pelvis_quat[i], clip.pelvis_quat[i + 1], s))
-
-
-def resample_clip(clip: Clip, dt: float) -> Clip:
-    """The clip on a uniform grid of step dt, by interpolation (never one data row per step:
-    the reference played 30 fps data at 50 Hz, 1.67x too fast). The last sample is the clip's
-    last frame, so the duration is kept to within dt."""
-    n = int(np.floor(clip.duration / dt + 1e-9)) + 1
-    t = np.arange(n) * dt
-    joints, pos, quat = sample_clip(clip, t)
-    return Clip(clip.name, t, joints, pos, quat)
 
 
 # --- AMASS human motion files
@@ -1422,580 +2569,103 @@ def load_motions(cfg: Config, spec: str | None = None, model: mujoco.MjModel | N
 
 
 # =============================================================================================
-# 3. Observation, Eq. (2), and action, Eqs. (3)-(4)
+# 13. Plumbing: settings checks, files written whole, run folders, checkpoints
 # =============================================================================================
 
-def observe(qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
-    """Eq. (2): O_t = [roll, pitch, v (3), omega (3), Theta (19), Theta_dot (19)], 46 values
-    (names in OBS_NAMES). v and omega are the pelvis linear and angular velocity in the pelvis
-    (body) frame. MuJoCo's free joint stores the linear velocity in the world frame and the
-    angular velocity in the body frame, so only the linear one needs rotating: v_body = R^T v.
-    (The reference system orders pitch before roll and interleaves each joint's angle and
-    velocity; the order does not matter to an MLP, this one reads like the paper.)"""
-    R = quat_to_matrix(qpos[:, 3:7])
-    obs = np.empty((len(qpos), OBS_SIZE))
-    # roll and pitch of R = Rz(yaw) Ry(pitch) Rx(roll); yaw is not observed (the task does
-    # not depend on heading)
-    obs[:, 0] = np.arctan2(R[:, 2, 1], R[:, 2, 2])                       # roll
-    obs[:, 1] = np.arcsin(np.minimum(np.maximum(-R[:, 2, 0], -1.0), 1.0))   # pitch
-    obs[:, OBS_LIN_VEL] = np.einsum("nji,nj->ni", R, qvel[:, 0:3])       # v, body frame
-    obs[:, OBS_ANG_VEL] = qvel[:, 3:6]                                   # omega, body frame
-    obs[:, OBS_JOINT_POS] = qpos[:, 7:]                                  # joint angles
-    obs[:, OBS_JOINT_VEL] = qvel[:, 6:]                                  # joint velocities
-    return obs
-
-
-def feedback_filter(u_fb_last: np.ndarray, u_nn: np.ndarray, k_k: float) -> np.ndarray:
-    # Eq. (3): u_fb = k_k * u_fb_last + (1 - k_k) * u_nn, with u_nn clipped to [-1, 1]
-    # (the reference clamps the network output the same way), so |u_fb| <= 1 always.
-    return k_k * u_fb_last + (1.0 - k_k) * np.clip(u_nn, -1.0, 1.0)
-
-
-def joint_targets(u_fb: np.ndarray, u_ff: np.ndarray, k_b_deg: float) -> np.ndarray:
-    # Eq. (4): u_total = k_b * u_fb + u_ff. k_b is in degrees as in the paper; MuJoCo's
-    # position servos take radians. k_b = 0 replays the feedforward exactly.
-    return np.radians(k_b_deg) * u_fb + u_ff
-
-
-# =============================================================================================
-# 4. Reward, Eq. (5), and the feedforward-switching window (Sec. 2.3)
-# =============================================================================================
-
-def quat_angle_deg(q_b: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
-    """The angle of the rotation between two orientations, 2 arccos|<q_b, q_ref>|, in degrees.
-    The absolute value makes q and -q (the same orientation) give 0."""
-    dot = np.abs(np.einsum("...i,...i->...", q_b, q_ref))
-    return np.degrees(2.0 * np.arccos(np.minimum(dot, 1.0)))
-
-
-def reward(angle_deg: np.ndarray, pos_err: np.ndarray, k_r: float, k_p: float,
-           in_window: np.ndarray | bool = False, joint_sq_err: np.ndarray | float = 0.0,
-           joint_weight: float = 0.0, joint_scale: float = 2.0) -> np.ndarray:
-    r_alive = 1.0                                 # r_a = 1 at every step before termination
-    r_body = -k_r * angle_deg - k_p * pos_err     # Eq. (5): r_b = -k_r angle - k_p |p_b - p_ref|
-    if joint_weight:  # not in the paper: the ablation's joint-tracking term (DeepMimic's r^p)
-        r_body = r_body + joint_weight * np.exp(-joint_scale * joint_sq_err)
-    # Sec. 2.3: during the switching window only the alive term counts.
-    return r_alive + np.where(in_window, 0.0, r_body)
-
-
-# =============================================================================================
-# 5. Termination, Eq. (6)
-# =============================================================================================
-
-def terminated(angle_deg: np.ndarray, pos_err: np.ndarray, max_angle_deg: float,
-               max_pos_err: float, in_window: np.ndarray | bool = False) -> np.ndarray:
-    # Eq. (6): 2 arccos|<q_b, q_ref>| > 30 deg  or  |p_b - p_ref| > 0.3 m; not checked in the
-    # switching window. No terminal penalty: losing the future alive reward is the penalty.
-    too_far = (angle_deg > max_angle_deg) | (pos_err > max_pos_err)
-    return too_far & ~np.asarray(in_window)
-
-
-# =============================================================================================
-# 6. The environment: N copies of H1 stepped together
-# =============================================================================================
-# Joint drives. Every joint has a MuJoCo position servo, torque = kp (target - q) - kv qdot,
-# clipped at the paper's Table 1 torque limits (hip 220, knee 360, ankle 59, arm 75, torso 220
-# N m). The gains, per group (kp N m/rad, kv N m s/rad): hip, knee, torso 3000/30; ankle 750/8;
-# arm 1000/8. Physics: timestep 0.005 s (4 substeps per 0.02 s control step) with MuJoCo's
-# implicitfast integrator, which treats the servo and joint damping implicitly, so stiff
-# gains stay stable. Why these, measured by `python instruction_learning.py drives`: with the
-# pelvis held fixed in the air and a 1 Hz, 0.5 rad sine target on every joint (amplitude
-# reduced to fit the hip yaw/roll ranges), the RMS error is 0.1-0.6 degrees per joint when
-# each control step aims at the target at the step's end (as this environment does with the
-# feedforward), and 1.8-2.5 degrees when it aims one step behind (most of that is the lag of
-# holding a target for 0.02 s). The test suite checks both stay under 3 degrees. Halving the
-# gains gives 2.5-3.3 degrees one step behind. One stiffness for every joint, as in the
-# reference system, cannot suit both the 0.45 kg foot and the 18 kg torso. A 0.01 s timestep
-# would halve the physics cost; 0.005 s keeps the foot contacts (solref time constant 0.02 s)
-# and the stiffest servo (knee, natural frequency ~120 rad/s) well resolved.
-
-def load_model(physics_dt: float | None = None) -> mujoco.MjModel:
-    model = mujoco.MjModel.from_xml_path(str(SCENE_XML))
-    if physics_dt is not None:
-        model.opt.timestep = physics_dt
-    return model
-
-
-# ff_posture_deg: one degree of "stand more bent" -- knees +1, hip and ankle pitches -1/2 each.
-# H1's hip, knee and ankle pitch about parallel axes, so the foot's pitch (their sum plus the
-# pelvis's) is unchanged and, with thigh and shank of equal length, the ankle stays under the hip.
-POSTURE_DIRECTION = np.array([{"hip_pitch": -0.5, "knee": 1.0, "ankle": -0.5}.get(
-    name.removeprefix("left_").removeprefix("right_"), 0.0) for name in JOINT_NAMES])
-
-
-class InstructionEnv:
-    """N copies of H1 playing clips, with the paper's observation, action, reward and
-    termination. All copies are stepped together by mujoco.batch.Batch on a thread pool, so
-    the per-step Python work is a handful of numpy operations on (N, ...) arrays.
-
-    step(u_nn) applies Eqs. (3)-(4) for one control step and returns
-    (obs, reward, terminated, truncated, info); copies whose episode ended are reset at once
-    (info["final_obs"] holds their last observation, for bootstrapping truncated episodes).
-
-    Time: copy i is at episode step k_i (time k_i * control_dt of its clip). Its action for the
-    step from k to k+1 uses the feedforward at k+1, the pose the robot should reach at the end
-    of the step, and the reward compares the pelvis with the reference at k+1.
-
-    Clips: set_clip(i) chooses the clip that copies play from their next episode start, so a
-    motion switch always coincides with an episode start and the switching window covers it.
-    """
-
-    def __init__(self, cfg: Config, clips: list[Clip] | Clip | None = None):
-        self.cfg = cfg
-        if clips is None:
-            clips = [standing_clip()]
-        if isinstance(clips, Clip):
-            clips = [clips]
-        self.clips = [resample_clip(c, cfg.control_dt) for c in clips]
-        self.rng = np.random.default_rng(cfg.seed)    # random start frames (random_start)
-        # Per clip and control step: [feedforward joints (19) | p_ref (3) | q_ref (4)].
-        self.refs = [np.hstack([c.joints, c.pelvis_pos, c.pelvis_quat]) for c in self.clips]
-        self.clip_last = np.array([len(r) - 1 for r in self.refs])   # last step of each clip
-        self.model = load_model(cfg.physics_dt)
-        self.n = cfg.num_envs
-        self.batch = mujoco.batch.Batch(self.model, self.n, nthread=cfg.threads)
-        # Live (N, ...) views of the batch's state rows: writing them sets the simulation state.
-        self.qpos, self.qvel, self.ctrl = self.batch.qpos, self.batch.qvel, self.batch.ctrl
-        self.eq_active, self.mocap_pos = self.batch.eq_active, self.batch.mocap_pos
-        self.mocap_quat = self.batch.mocap_quat
-        self.next_clip = 0
-        self.motion_weights = None    # mix_motions: each episode's clip drawn with these
-        self.clip_id = np.zeros(self.n, dtype=np.int64)
-        self.step_count = np.zeros(self.n, dtype=np.int64)
-        self.start_step = np.zeros(self.n, dtype=np.int64)     # the frame each episode began at
-        self.u_fb = np.zeros((self.n, NUM_JOINTS))
-        self.episode_steps = np.zeros(self.n, dtype=np.int64)   # when each episode truncates
-        self.faults = 0             # numerical faults (MuJoCo warning or NaN), each reset
-        self.all_ids = np.arange(self.n)
-        self._holding = False
-        self._one_clip = True
-        self._warnings = np.zeros(self.n, dtype=np.int64)
-        # An episode starts from a frame of its clip: that frame's pelvis pose and joint
-        # angles, servo targets = those angles; at the first frame with zero velocity (as the
-        # reference system), at a later one (random_start) with the clip's own velocities.
-        # Build these states once per clip; a reset is then one copy of a state row.
-        self.start_states = [self._start_states(ref) for ref in self.refs]
-        # Robustness perturbations (Config, "robustness"; all off by default).
-        self.ff_offset = np.zeros(self.n, dtype=np.int64)     # feedforward time shift, steps
-        self.ff_posture = np.zeros((self.n, NUM_JOINTS))      # feedforward posture offset, rad
-        self.push_step = np.zeros(self.n, dtype=np.int64)     # episode step of the next push
-        self.pelvis = self.model.body("pelvis").id
-        if cfg.push_impulse:
-            self.xfrc = self.batch.bind("xfrc_applied")       # (N, nbody, 6), part of the state
-        self.random_dynamics = (cfg.mass_scale_min, cfg.mass_scale_max, cfg.friction_scale_min,
-                                cfg.friction_scale_max) != (1.0, 1.0, 1.0, 1.0)
-        if self.random_dynamics:
-            self.sample_dynamics()
-        self._reset()
-
-    def sample_dynamics(self) -> None:
-        """Draw each copy's mass and friction scale (Config mass_scale_*, friction_scale_*):
-        masses and inertias scaled together (the same shape, another density), sliding
-        friction of every geom."""
-        cfg = self.cfg
-        mass = self.rng.uniform(cfg.mass_scale_min, cfg.mass_scale_max, self.n)
-        friction = self.rng.uniform(cfg.friction_scale_min, cfg.friction_scale_max, self.n)
-        self.batch.expand("body_mass")[:] = mass[:, None] * self.model.body_mass
-        self.batch.expand("body_inertia")[:] = mass[:, None, None] * self.model.body_inertia
-        self.batch.expand("geom_friction")[:, :, 0] = friction[:, None] * \
-            self.model.geom_friction[:, 0]
-        self.batch.set_const()          # derived constants (subtree masses, ...) follow
-        self.mass_scale, self.friction_scale = mass, friction
-
-    def _start_states(self, ref: np.ndarray) -> np.ndarray:
-        """(K, nstate): the simulation state at each frame k of a clip (ref, per control step)."""
-        dt = self.cfg.control_dt
-        joint_vel = np.gradient(ref[:, :19], dt, axis=0)
-        pelvis_vel = np.gradient(ref[:, 19:22], dt, axis=0)          # world frame
-        q, q_next = ref[:, 22:], np.vstack([ref[1:, 22:], ref[-1:, 22:]])
-        # angular velocity in the body frame from q^-1 q_next, the small rotation over dt
-        dq = quat_multiply(q * [1, -1, -1, -1], q_next)
-        dq *= np.sign(dq[:, :1] + 1e-12)
-        omega = 2.0 * dq[:, 1:] / dt
-        states = np.empty((len(ref), self.batch.nstate))
-        for k in range(len(ref)):
-            self.batch.reset([0], stage=mujoco.mjtStage.mjSTAGE_NONE)
-            self.qpos[0, 7:], self.qpos[0, 0:3], self.qpos[0, 3:7] = ref[k, :19], ref[k, 19:22], \
-                ref[k, 22:]
-            if k > 0:
-                self.qvel[0, 6:], self.qvel[0, 0:3], self.qvel[0, 3:6] = joint_vel[k], \
-                    pelvis_vel[k], omega[k]
-            self.ctrl[0] = ref[k, :19]
-            states[k] = self.batch.state[0]
-        return states
-
-    # ------------------------------------------------------------------ clip bookkeeping
-    def set_clip(self, index: int) -> None:
-        """Play clip `index` from each copy's next episode start."""
-        if not 0 <= index < len(self.clips):
-            raise IndexError(f"clip index {index} out of range (have {len(self.clips)} clips)")
-        self.next_clip = index
-
-    def reference(self, k: np.ndarray):
-        """Feedforward joints, p_ref and q_ref of every copy at its clip step k."""
-        if self._one_clip:                     # the usual case: every copy on the same clip
-            ref = self.refs[self.clip_id[0]][k]
-        else:                                  # just after a motion switch: two clips
-            ref = np.stack([self.refs[c][kk] for c, kk in zip(self.clip_id, k)])
-        return ref[:, :19], ref[:, 19:22], ref[:, 22:]
-
-    # ------------------------------------------------------------------ reset
-    def reset(self, ids: np.ndarray | None = None) -> np.ndarray:
-        """Reset copies ids (all by default) to their clip's first frame: pelvis pose and joint
-        angles from the clip, zero velocity, zero feedback. Returns the observation of all."""
-        self._reset(ids)
-        return self.observation()
-
-    def observation(self) -> np.ndarray:
-        """The observation of every copy's current state (Eq. 2, plus the phase if asked)."""
-        return self._with_phase(observe(self.qpos, self.qvel))
-
-    def _with_phase(self, obs: np.ndarray) -> np.ndarray:
-        """The observation, with the clip phase k / K appended if cfg.observe_phase."""
-        if not self.cfg.observe_phase:
-            return obs
-        return np.hstack([obs, (self.step_count / self.episode_steps)[:, None]])
-
-    def _reset(self, ids: np.ndarray | None = None) -> None:
-        ids = self.all_ids if ids is None else np.asarray(ids)
-        if self.motion_weights is None:             # every copy: the curriculum's clip
-            c = np.full(len(ids), self.next_clip)
-        else:                                       # mix_motions: each copy draws its own
-            c = self.rng.choice(len(self.clips), size=len(ids), p=self.motion_weights)
-        last = self.clip_last[c]
-        start = np.zeros(len(ids), dtype=np.int64)
-        if self.cfg.random_start:       # some episodes start at a random frame (not the last)
-            late = self.rng.random(len(ids)) < self.cfg.random_start
-            start[late] = self.rng.integers(0, last[late])
-        self.clip_id[ids] = c
-        self.step_count[ids] = self.start_step[ids] = start
-        # The last step of a clip ends on its last frame; the step cap may come first.
-        self.episode_steps[ids] = np.minimum(last, start + self.cfg.max_episode_steps)
-        self.u_fb[ids] = 0.0
-        for clip in np.unique(c):
-            mine = c == clip
-            self.batch.state[ids[mine]] = self.start_states[clip][start[mine]]
-        self._one_clip = bool((self.clip_id == self.clip_id[0]).all())
-        cfg = self.cfg
-        if cfg.start_noise_deg:
-            self.qpos[ids, 7:] += np.radians(cfg.start_noise_deg) * \
-                self.rng.uniform(-1, 1, (len(ids), NUM_JOINTS))
-        if cfg.ff_shift:
-            most = int(round(cfg.ff_shift / cfg.control_dt))
-            self.ff_offset[ids] = self.rng.integers(-most, most + 1, len(ids))
-        if cfg.ff_posture_deg:    # knees d, hips and ankles -d/2: pitches still sum to 0
-            d = np.radians(cfg.ff_posture_deg) * self.rng.uniform(-1, 1, len(ids))
-            self.ff_posture[ids] = d[:, None] * POSTURE_DIRECTION
-        if cfg.push_impulse:
-            every = max(1, int(round(cfg.push_interval / cfg.control_dt)))
-            self.push_step[ids] = cfg.switch_window + self.rng.integers(1, every + 1, len(ids))
-
-    # ------------------------------------------------------------------ step
-    def step(self, u_nn: np.ndarray):
-        cfg = self.cfg
-        k_next = self.step_count + 1
-        u_ff, ref_pos, ref_quat = self.reference(k_next)
-        if cfg.ff_shift:      # robustness: the feedforward early or late, the reference not
-            last = self.clip_last[self.clip_id]
-            u_ff = self.reference(np.clip(k_next + self.ff_offset, 0, last))[0]
-        if cfg.ff_noise_deg:
-            u_ff = u_ff + np.radians(cfg.ff_noise_deg) * self.rng.standard_normal(u_ff.shape)
-        if cfg.ff_posture_deg:
-            u_ff = u_ff + self.ff_posture
-
-        self.u_fb = feedback_filter(self.u_fb, u_nn, cfg.k_k)             # Eq. (3)
-        self.ctrl[:] = joint_targets(self.u_fb, u_ff if cfg.feedforward else 0.0, cfg.k_b)  # Eq. (4)
-        # (MuJoCo clamps each target to its joint's range: ctrlrange = joint range.)
-
-        in_window = k_next - self.start_step <= cfg.switch_window         # Sec. 2.3
-        if cfg.hold_pelvis and (self._holding or in_window.any()):
-            self.eq_active[:, 0] = in_window           # weld the pelvis to the anchor ...
-            self.mocap_pos[:, 0], self.mocap_quat[:, 0] = ref_pos, ref_quat  # ... at p_ref, q_ref
-            self._holding = bool(in_window.any())
-
-        if cfg.push_impulse:  # robustness: F = J / control_dt over this step, horizontal
-            self.xfrc[:, self.pelvis, :] = 0.0
-            pushed = np.flatnonzero(k_next - self.start_step == self.push_step)
-            if len(pushed):
-                angle = self.rng.uniform(0, 2 * np.pi, len(pushed))
-                force = cfg.push_impulse / cfg.control_dt
-                self.xfrc[pushed, self.pelvis, 0] = force * np.cos(angle)
-                self.xfrc[pushed, self.pelvis, 1] = force * np.sin(angle)
-                self.push_step[pushed] += max(1, int(round(cfg.push_interval / cfg.control_dt)))
-
-        fault = np.zeros(self.n, dtype=bool)
-        try:
-            self.batch.step(nstep=cfg.substeps)                           # physics
-        except mujoco.batch.SimulationError as error:                     # a copy raised
-            fault[error.ids] = True
-        self.step_count = k_next
-
-        obs = observe(self.qpos, self.qvel)
-        angle = quat_angle_deg(self.qpos[:, 3:7], ref_quat)
-        offset = self.qpos[:, 0:3] - ref_pos
-        pos_err = np.sqrt(np.einsum("ij,ij->i", offset, offset))
-
-        # A numerical fault resets that copy, is counted, and never stops the run. MuJoCo
-        # itself resets a copy whose state or accelerations blow up, with a warning; a NaN or
-        # an infinity anywhere in the observation makes their sum non-finite.
-        warning_counts = self.batch.warning[:, :, 1].sum(axis=1)   # (lastinfo, number) per kind
-        fault |= (warning_counts != self._warnings) | ~np.isfinite(obs.sum(axis=1) + pos_err)
-        self._warnings = warning_counts
-        any_fault = fault.any()
-        if any_fault:
-            self.faults += int(fault.sum())
-            obs[fault], angle[fault], pos_err[fault] = 0.0, 0.0, 0.0
-
-        joint_sq_err = 0.0
-        if cfg.joint_reward_weight:
-            joint_sq_err = np.sum((self.qpos[:, 7:] - u_ff) ** 2, axis=1)
-        rew = reward(angle, pos_err, cfg.k_r, cfg.k_p, in_window, joint_sq_err,  # Eq. (5)
-                     cfg.joint_reward_weight, cfg.joint_reward_scale)
-        term = terminated(angle, pos_err, cfg.max_angle_deg, cfg.max_pos_err, in_window) \
-            | fault                                                       # Eq. (6)
-        # Truncated, not terminated, at the clip's end and at the step cap: the value of the
-        # state that was reached still counts (the learner bootstraps from final_obs).
-        trunc = ~term & (k_next >= self.episode_steps)
-        if any_fault:
-            rew[fault] = 0.0
-
-        final_obs = self._with_phase(obs)
-        info = {"angle_deg": angle, "pos_err": pos_err, "fault": fault, "in_window": in_window,
-                "final_obs": final_obs}
-        done = np.flatnonzero(term | trunc)
-        if len(done):
-            info["final_obs"] = final_obs.copy()
-            self._reset(done)
-            obs[done] = observe(self.qpos[done], self.qvel[done])
-        return self._with_phase(obs), rew, term, trunc, info
-
-
-# =============================================================================================
-# 7. Curriculum (Sec. 2.5)
-# =============================================================================================
-# All copies play the same motion; the motion changes slot by slot in this 13-slot order
-# (the paper's table in Sec. 3.2, harder motions repeated). Phase 1: 300 s of simulated time
-# per slot (per copy); phase 2, the last 2 M of 12 M steps: 30 s per slot, switching 10x more
-# often to reduce forgetting. The phase changes by itself (the reference needed a code edit).
-CURRICULUM = ("golf", "golf", "tennis", "tennis", "guitar", "violin", "wave_both",
-              "golf", "golf", "tennis", "tennis", "wave_left", "wave_right")
-
-
-@dataclass
-class Curriculum:
-    slots: tuple            # the slot pattern, restricted to the motions being trained
-    phase2_start: int       # step (summed over copies) where phase 2 begins
-    slot_steps: tuple       # steps per slot in phase 1 and phase 2 (summed over copies)
-    scaled: bool            # slots shortened so each phase visits every motion
-
-
-def curriculum_pattern(motions: list[str], hard: set[str]) -> tuple:
-    """The paper's slot pattern, generalised to any motion set: every motion gets a slot, in
-    the given order, and each `hard` motion (one that pure replay cannot play to the end) gets
-    two slots in a row, twice per cycle, as the paper gave golf and tennis. The easy motions
-    are split between the two halves of the cycle. For the paper's seven with hard = {golf,
-    tennis} this is exactly the paper's 13 slots (a test checks it)."""
-    twice = tuple(m for m in motions if m in hard for _ in range(2))
-    easy = [m for m in motions if m not in hard]
-    half = (len(easy) + 1) // 2
-    return twice + tuple(easy[:half]) + twice + tuple(easy[half:])
-
-
-def make_curriculum(cfg: Config) -> Curriculum:
-    """The slot schedule for cfg.steps: the pattern cfg.curriculum if set, else the paper's
-    13 slots restricted to cfg.motions (paper names only: a subset keeps the pattern's order
-    and repeats, golf, guitar -> golf, golf, guitar, golf, golf; train() builds a pattern for
-    any other set). When a phase is too short for one full cycle at the paper's slot length,
-    its slots are shortened so that the phase visits every motion once (and `scaled` says
-    so)."""
-    if cfg.curriculum:
-        slots = tuple(m.strip() for m in cfg.curriculum.split(","))
-    else:
-        motions = parse_motions(cfg.motions)
-        slots = tuple(m for m in CURRICULUM if m in motions)
-    phase2_start = int(round(cfg.steps * (1.0 - cfg.fast_phase_fraction)))
-    slot_steps = [int(round(seconds / cfg.control_dt)) * cfg.num_envs
-                  for seconds in (cfg.slot_seconds, cfg.fast_slot_seconds)]
-    scaled = False
-    for phase, length in enumerate((phase2_start, cfg.steps - phase2_start)):
-        if 0 < length < slot_steps[phase] * len(slots):
-            slot_steps[phase] = max(cfg.num_envs, length // len(slots))
-            scaled = True
-    return Curriculum(slots, phase2_start, tuple(slot_steps), scaled)
-
-
-def plan_curriculum(cfg: Config, clips: dict[str, Clip], log=print) -> tuple:
-    """The slot pattern of a run: the paper's 13 slots for the paper's motions (a subset of
-    them keeps its order and repeats); for any other set, curriculum_pattern with the motions
-    that pure replay cannot play to the end as the hard ones (one replay from each clip's
-    start, k_b = 0), as the paper repeated the two motions that need the feedback most."""
-    if set(clips) <= set(MOTIONS):
-        return make_curriculum(dataclasses.replace(cfg, motions=",".join(clips))).slots
-    replay = dataclasses.replace(cfg, k_b=0.0, threads=1, **TRAINING_PERTURBATIONS)
-    hard = {name for name, clip in clips.items()
-            if not evaluate_clip(replay, clip, episodes=1)["completed"]}
-    log(f"curriculum: pure replay cannot play {sorted(hard) or 'none'} to the end: "
-        f"{'they get' if hard else 'a hard motion would get'} two slots in a row, twice a "
-        f"cycle (as the paper's golf and tennis); the others one slot each")
-    return curriculum_pattern(list(clips), hard)
-
-
-def curriculum_slot(cur: Curriculum, step: int) -> tuple[int, str, int]:
-    """(slot index, motion, phase) at a step count. As in the reference,
-    slot = floor((t mod 13 T_slot) / T_slot), t the simulated time per copy."""
-    if step < cur.phase2_start:
-        phase, k = 1, step // cur.slot_steps[0]
-    else:
-        phase, k = 2, (step - cur.phase2_start) // cur.slot_steps[1]
-    index = int(k % len(cur.slots))
-    return index, cur.slots[index], phase
-
-
-# =============================================================================================
-# 8. PPO (Sec. 2.2), written out
-# =============================================================================================
-# Actor: MLP 46 -> 512 -> 512 -> 512 -> 19, the mean of a Gaussian over u_nn, with a learned
-# state-independent log std; critic: a separate MLP 46 -> 128 -> 128 -> 1 (paper Sec. 2.2 B).
-# SiLU (swish) activations, as ML-Agents, which the paper used.
-
-class RunningNorm:
-    """Running mean and variance of the observations (ML-Agents' `normalize: true`):
-    x -> clip((x - mean) / std, -5, 5). Updated with every batch collected."""
-
-    def __init__(self, size: int, clip: float = 5.0):
-        self.mean, self.var, self.count, self.clip = np.zeros(size), np.ones(size), 1e-4, clip
-
-    def update(self, x: np.ndarray) -> None:
-        # Chan et al.'s parallel update of mean and variance with a batch
-        b_mean, b_var, b_count = x.mean(axis=0), x.var(axis=0), len(x)
-        delta, total = b_mean - self.mean, self.count + b_count
-        self.mean = self.mean + delta * b_count / total
-        self.var = (self.var * self.count + b_var * b_count
-                    + delta ** 2 * self.count * b_count / total) / total
-        self.count = total
-
-    def __call__(self, x: np.ndarray) -> np.ndarray:
-        return np.clip((x - self.mean) / np.sqrt(self.var + 1e-8), -self.clip, self.clip)
-
-
-def mlp(sizes: list[int]):
-    import torch.nn as nn
-    layers = []
-    for i in range(len(sizes) - 1):
-        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
-        if i < len(sizes) - 2:
-            layers.append(nn.SiLU())
-    return nn.Sequential(*layers)
-
-
-def make_agent(cfg: Config):
-    """The actor-critic as a torch ModuleDict: actor (mean), log_std, critic."""
-    import torch
-    import torch.nn as nn
-    actor = mlp([cfg.obs_size, 512, 512, 512, NUM_JOINTS])
-    with torch.no_grad():       # small initial actions: start from the feedforward's replay
-        actor[-1].weight.mul_(0.01)
-        actor[-1].bias.zero_()
-    agent = nn.ModuleDict({"actor": actor, "critic": mlp([cfg.obs_size, 128, 128, 1])})
-    agent.log_std = nn.Parameter(torch.full((NUM_JOINTS,), cfg.init_log_std))
-    return agent
-
-
-HALF_LOG_2PI = 0.5 * float(np.log(2 * np.pi))
-
-
-def use_bf16(cfg: Config) -> bool:
-    """Whether the actor's matrix products run in bfloat16 (Config.precision)."""
-    import torch
-    if cfg.precision == "auto":
-        return cpu_has_bf16() and bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
-    return cfg.precision == "bf16"
-
-
-def cpu_has_bf16() -> bool:
-    """Whether the CPU multiplies bfloat16 in hardware (x86: the avx512_bf16 or amx_bf16
-    flags; ARM: bf16). oneDNN also reports bf16 as supported on plain AVX-512, where it is
-    emulated and 5-10x slower than float32 (seen on an Intel Xeon without avx512_bf16)."""
-    try:
-        flags = Path("/proc/cpuinfo").read_text().split()
-    except OSError:          # not Linux: trust oneDNN
+# What each setting may be: an interval, "[" and "]" ends included, "(" and ")" excluded.
+# check_config tests them whenever a Config is made: from the flags, from a checkpoint, in a
+# notebook, by dataclasses.replace. Settings not listed only need the right type.
+CONFIG_RANGES = {
+    "k_b": "[0, 360]", "k_k": "[0, 1)", "k_r": "[0, inf)", "k_p": "[0, inf)",
+    "switch_window": "[0, inf)", "max_angle_deg": "(0, 180]", "max_pos_err": "(0, inf)",
+    "max_episode_steps": "[1, inf)", "random_start": "[0, 1]",
+    "num_envs": "[1, inf)", "control_dt": "(0, 1]", "physics_dt": "(0, 1]", "threads": "[0, inf)",
+    "seed": "[0, inf)", "planted_tol": "(0, inf)", "slot_seconds": "(0, inf)",
+    "fast_slot_seconds": "(0, inf)", "fast_phase_fraction": "[0, 1)",
+    "steps": "[1, inf)", "buffer_size": "[1, inf)", "minibatch_size": "[1, inf)",
+    "epochs": "[1, inf)", "learning_rate": "(0, inf)", "clip_epsilon": "(0, 1]",
+    "entropy_beta": "[0, inf)", "gamma": "[0, 1]", "gae_lambda": "[0, 1]",
+    "value_coef": "[0, inf)", "max_grad_norm": "(0, inf)", "init_log_std": "[-20, 5]",
+    "action_clip": "(0, inf)", "checkpoint_every": "[1, inf)", "torch_threads": "[0, inf)",
+    "joint_reward_weight": "[0, inf)", "joint_reward_scale": "[0, inf)",
+    "start_noise_deg": "[0, 180]", "ff_noise_deg": "[0, 180]", "ff_shift": "[0, inf)",
+    "ff_posture_deg": "[0, 90]", "push_impulse": "[0, inf)", "push_interval": "(0, inf)",
+    "mass_scale_min": "(0, inf)", "mass_scale_max": "(0, inf)",
+    "friction_scale_min": "(0, inf)", "friction_scale_max": "(0, inf)",
+}
+
+
+def in_interval(value: float, interval: str) -> bool:
+    """Whether value lies in an interval written like "[0, 1)"."""
+    low, high = (float(x) for x in interval[1:-1].split(","))
+    return (low <= value if interval[0] == "[" else low < value) and \
+        (value <= high if interval[-1] == "]" else value < high)
+
+
+def check_config(cfg) -> None:
+    """Raise ValueError, naming the setting, its flag and what was expected, for the first
+    setting of cfg that is of the wrong type, not finite or out of its CONFIG_RANGES."""
+    def fail(name: str, expected: str):
+        flag = "--" + name.replace("_", "-")
+        return ValueError(f"{name} ({flag}) must be {expected}, got {getattr(cfg, name)!r}")
+    for f in dataclasses.fields(cfg):
+        value, kind = getattr(cfg, f.name), type(f.default)
+        if kind is bool and not isinstance(value, (bool, np.bool_)):
+            raise fail(f.name, "true or false")
+        if kind in (int, float):
+            whole = kind is int
+            if isinstance(value, (bool, np.bool_)) or not isinstance(
+                    value, numbers.Integral if whole else numbers.Real):
+                raise fail(f.name, "a whole number" if whole else "a number")
+            if not np.isfinite(value):
+                raise fail(f.name, "a finite number")
+            if f.name in CONFIG_RANGES and not in_interval(value, CONFIG_RANGES[f.name]):
+                raise fail(f.name, "in " + CONFIG_RANGES[f.name])
+        if kind is str and not isinstance(value, str):
+            raise fail(f.name, "text")
+    substeps = cfg.control_dt / cfg.physics_dt
+    if abs(substeps - round(substeps)) > 1e-6 or round(substeps) < 1:
+        raise ValueError(f"control_dt ({cfg.control_dt}) must be a whole multiple of "
+                         f"physics_dt ({cfg.physics_dt})")
+    for name in ("mass_scale", "friction_scale"):
+        lo, hi = getattr(cfg, name + "_min"), getattr(cfg, name + "_max")
+        if not lo <= hi:
+            raise ValueError(f"{name}_min/max must satisfy 0 < min <= max, got {lo}, {hi}")
+    if cfg.minibatch_size > cfg.buffer_size:
+        raise ValueError(f"minibatch_size ({cfg.minibatch_size}) must be between 1 and "
+                         f"buffer_size ({cfg.buffer_size})")
+    if cfg.buffer_size < cfg.num_envs:
+        raise ValueError(f"buffer_size ({cfg.buffer_size}) must be at least num_envs "
+                         f"({cfg.num_envs})")
+    if cfg.precision not in ("auto", "bf16", "fp32"):
+        raise ValueError(f"precision must be auto, bf16 or fp32, got {cfg.precision!r}")
+    if not all(item.strip() for item in cfg.motions.split(",")):
+        raise ValueError(f"motions: expected a comma-separated list, got {cfg.motions!r}")
+
+
+def add_config_flags(parser: argparse.ArgumentParser, cls=Config) -> None:
+    """One --flag per field of the dataclass, with the field's help line."""
+    for f in dataclasses.fields(cls):
+        flag = "--" + f.name.replace("_", "-")
+        help_ = f.metadata.get("help", "") + f" (default: {f.default})"
+        if f.type in (bool, "bool"):
+            parser.add_argument(flag, type=_parse_bool, default=f.default, metavar="{true,false}",
+                                help=help_)
+        else:
+            parser.add_argument(flag, type=type(f.default), default=f.default, help=help_)
+
+
+def config_from_args(args: argparse.Namespace, cls=Config):
+    return cls(**{f.name: getattr(args, f.name) for f in dataclasses.fields(cls)})
+
+
+def _parse_bool(text: str) -> bool:
+    if text.lower() in ("1", "true", "yes", "on"):
         return True
-    return any(f in flags for f in ("avx512_bf16", "amx_bf16", "bf16"))
+    if text.lower() in ("0", "false", "no", "off"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
 
-
-def actor_mean(agent, obs, bf16: bool = False):
-    """The actor's output. bf16: mixed precision (torch.autocast): the weights stay float32
-    and Adam updates them in float32, the matrix products take bfloat16 inputs (8 bits of
-    mantissa) and sum in float32. The critic stays float32: it is 1/25 of the arithmetic
-    and its targets (returns ~100) would lose their last digits."""
-    import torch
-    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-        return agent["actor"](obs).float()
-
-
-def policy(agent, obs, bf16: bool = False):
-    """The Gaussian policy pi(u_nn | o) and the value V(o), for normalised observations."""
-    import torch
-    mean = actor_mean(agent, obs, bf16)
-    return torch.distributions.Normal(mean, agent.log_std.exp().expand_as(mean)), \
-        agent["critic"](obs).squeeze(-1)
-
-
-def gae(rewards, values, next_values, dones, gamma: float, lam: float):
-    """Generalised advantage estimation (Schulman et al. 2016), arrays (T, N):
-    delta_t = r_t + gamma V(s_t+1) - V(s_t);  A_t = delta_t + gamma lam (1 - done_t) A_t+1.
-    next_values holds V(s_t+1): 0 where the episode terminated (no future), V(final
-    observation) where it was truncated (the future still counts), else V of the next obs."""
-    advantages = np.zeros_like(rewards)
-    last = np.zeros(rewards.shape[1:], dtype=rewards.dtype)
-    for t in reversed(range(len(rewards))):
-        delta = rewards[t] + gamma * next_values[t] - values[t]
-        last = delta + gamma * lam * (1.0 - dones[t]) * last
-        advantages[t] = last
-    return advantages, advantages + values
-
-
-def clipped_surrogate(ratio, advantages, epsilon: float):
-    """L^CLIP per sample (Schulman et al. 2017, Eq. 7):
-    min(r_t A_t, clip(r_t, 1 - epsilon, 1 + epsilon) A_t), r_t = pi(a|s) / pi_old(a|s).
-    Once the ratio has moved more than epsilon in the direction the advantage favours, the
-    objective is flat: no incentive to move the policy further from the one that collected
-    the data."""
-    import torch
-    return torch.min(ratio * advantages, torch.clamp(ratio, 1 - epsilon, 1 + epsilon) * advantages)
-
-
-def ppo_loss(agent, obs, actions, old_logp, advantages, returns, epsilon: float, beta: float,
-             value_coef: float, bf16: bool = False):
-    """The PPO objective on one minibatch (Schulman et al. 2017), to be minimised."""
-    import torch
-    dist, value = policy(agent, obs, bf16)
-    logp = dist.log_prob(actions).sum(-1)
-    ratio = torch.exp(logp - old_logp)                                 # r_t = pi / pi_old
-    adv = (advantages - advantages.mean()) / (advantages.std() + 1e-8)  # normalised A_t
-    policy_loss = -clipped_surrogate(ratio, adv, epsilon).mean()       # -L^CLIP
-    value_loss = 0.5 * (value - returns).pow(2).mean()                 # (V - R)^2 / 2
-    entropy = dist.entropy().sum(-1).mean()                            # H[pi], exploration
-    loss = policy_loss + value_coef * value_loss - beta * entropy
-    return loss, {"policy_loss": policy_loss.item(), "value_loss": value_loss.item(),
-                  "entropy": entropy.item(),
-                  "clip_fraction": ((ratio - 1).abs() > epsilon).float().mean().item()}
-
-
-def network_to_u_nn(a: np.ndarray, action_clip: float) -> np.ndarray:
-    """The network's output a as u_nn of Eq. (3): clip(a, -c, c) / c, in [-1, 1]."""
-    return np.clip(a, -action_clip, action_clip) / action_clip
-
-
-def schedule(start: float, end: float, progress: float) -> float:
-    """Linear decay from start (progress 0) to end (progress 1), as ML-Agents' 'linear'."""
-    return start + (end - start) * min(max(progress, 0.0), 1.0)
-
-
-# =============================================================================================
-# 9. Training: `python instruction_learning.py --motions all`
-# =============================================================================================
 
 # --- files: written whole or not at all
 # Every file the program writes goes to a temporary file beside it, renamed onto it when
@@ -2268,664 +2938,6 @@ def config_from_checkpoint(state: dict, **overrides) -> Config:
     values = {k: v for k, v in state["config"].items() if k in known}
     values.update(overrides)
     return Config(**values)
-
-
-# What may change when a run is resumed: how it uses the machine, and its length (--steps, to
-# extend a run: the schedules of the learning rate, epsilon and beta then stretch to the new end).
-RESUME_OVERRIDES = ("threads", "torch_threads", "checkpoint_every", "steps")
-
-
-@dataclass
-class Run:
-    """A training run between two PPO updates: what the loop carries from one to the next
-    and what a checkpoint saves."""
-    cfg: Config
-    run_dir: Path
-    env: InstructionEnv
-    cur: Curriculum
-    motions: list[str]      # the clip names, in the environment's clip order
-    agent: object           # torch ModuleDict: actor, critic, log_std (make_agent)
-    optimizer: object       # torch.optim.Adam
-    norm: RunningNorm
-    rng: np.random.Generator
-    obs: np.ndarray         # (N, obs_size): the copies' current observations
-    step: int = 0           # environment steps so far, summed over the copies
-    iteration: int = 0      # PPO updates so far
-    wall_before: float = 0.0       # seconds of training before this process
-    started: float = 0.0           # time.perf_counter() when this process started training
-    first_step: int = 0            # the step this process started at (for its steps/s)
-    last_checkpoint: int = 0
-    last_print: float = 0.0
-    episodes: list = field(default_factory=list)    # (return, length, completed), last 100
-    episodes_before: int = 0       # episodes that have left that list
-    row: dict = field(default_factory=dict)         # the last metrics row
-    ep_return: np.ndarray = None   # (N,) return and length of each copy's current episode
-    ep_length: np.ndarray = None
-    stop: str = ""                 # the name of the signal that asked the run to stop
-
-    @property
-    def end(self) -> int:
-        """The step training stops at: cfg.steps rounded up to whole updates."""
-        per_update = self.cfg.buffer_size // self.cfg.num_envs * self.cfg.num_envs
-        return -(-self.cfg.steps // per_update) * per_update
-
-
-def start_run(cfg: Config, run_dir: Path, resume: bool = False, log=print,
-              resume_overrides: dict | None = None) -> Run:
-    """Everything a run needs before its first update: the clips, the curriculum (planned
-    from replay when not given), the environment, the networks; from the checkpoint when
-    resuming (its config wins, except the RESUME_OVERRIDES given)."""
-    import torch
-    state, resume_overrides = None, resume_overrides or {}
-    if resume:
-        state = load_checkpoint(run_dir / "checkpoint.pt", for_training=True)
-        if resume_overrides.get("steps", np.inf) < state["step"]:
-            raise CheckpointError(f"{run_dir}: --steps {resume_overrides['steps']:,} is below "
-                                  f"the step the run has reached ({state['step']:,})")
-        cfg = config_from_checkpoint(state, **resume_overrides)
-        changed = {k: (state["config"].get(k), resume_overrides[k]) for k in RESUME_OVERRIDES
-                   if k in resume_overrides and state["config"].get(k) != resume_overrides[k]}
-        if changed:
-            log("resume: applied " + ", ".join(f"--{k.replace('_', '-')} {old} -> {new}"
-                                               for k, (old, new) in changed.items()))
-    torch.manual_seed(cfg.seed)
-    rng = np.random.default_rng(cfg.seed)
-    clips = load_motions(cfg)
-    motions = list(clips)
-    if not cfg.curriculum:
-        cfg = dataclasses.replace(cfg, curriculum=",".join(plan_curriculum(cfg, clips, log)))
-    unknown = set(cfg.curriculum.split(",")) - set(motions)
-    if unknown:
-        raise MotionFileError(f"curriculum: {sorted(unknown)} are not among the motions "
-                              f"{motions}")
-    env = InstructionEnv(cfg, list(clips.values()))
-    cur = make_curriculum(cfg)
-    log(f"curriculum ({len(cur.slots)} slots per cycle): {', '.join(cur.slots)}")
-    if cfg.mix_motions:     # the slots become weights: each episode draws its motion
-        counts = np.array([cur.slots.count(m) for m in motions], dtype=float)
-        env.motion_weights = counts / counts.sum()
-        log(f"mix_motions: each copy draws its motion at every episode start, "
-            f"{len(cur.slots)} slots -> weights " +
-            ", ".join(f"{m} {int(c)}/{len(cur.slots)}" for m, c in zip(motions, counts)))
-    agent = make_agent(cfg)
-    optimizer = torch.optim.Adam(agent.parameters(), lr=cfg.learning_rate, eps=1e-5)
-    run = Run(cfg, run_dir, env, cur, motions, agent, optimizer, RunningNorm(cfg.obs_size),
-              rng, obs=None, ep_return=np.zeros(cfg.num_envs),
-              ep_length=np.zeros(cfg.num_envs, dtype=np.int64))
-    if state is not None:
-        try:
-            _restore(agent, optimizer, run.norm, state)
-            rng.bit_generator.state = state["numpy_rng"]
-            torch.set_rng_state(state["torch_rng"])
-        except (CheckpointError, KeyError, TypeError, ValueError, RuntimeError) as error:
-            raise CheckpointError(f"{run_dir / 'checkpoint.pt'}: cannot resume from it "
-                                  f"({error})") from None
-        run.step = run.first_step = run.last_checkpoint = int(state["step"])
-        run.iteration, run.wall_before = int(state["iteration"]), float(state["wall_seconds"])
-        log(f"resuming {run_dir} at step {run.step:,} of {cfg.steps:,}")
-        # rows logged after the checkpoint are of updates about to be redone, and a row
-        # torn by a crash would swallow the next one: drop both
-        repair_jsonl(run_dir / "metrics.jsonl", run.step, log)
-    write_json_atomic(run_dir / "config.json", dataclasses.asdict(cfg))
-    if cur.scaled:
-        log(f"note: {cfg.steps:,} steps are too few for the paper's slot lengths; slots "
-            f"shortened to {cur.slot_steps[0] // cfg.num_envs * cfg.control_dt:.0f} s "
-            f"(phase 1) and {cur.slot_steps[1] // cfg.num_envs * cfg.control_dt:.0f} s "
-            f"(phase 2) of simulated time so every motion is visited")
-    if run.end != cfg.steps:
-        log(f"note: training runs whole PPO updates of "
-            f"{cfg.buffer_size // cfg.num_envs * cfg.num_envs:,} steps; it ends at step "
-            f"{run.end:,}")
-    run.started = run.last_print = time.perf_counter()
-    if state is None:
-        save_run(run)       # a run killed at any time can be resumed, even before update 1
-    slot, motion, phase = curriculum_slot(cur, run.step)
-    env.set_clip(motions.index(motion))
-    run.obs = env.reset()
-    return run
-
-
-def save_run(run: Run, tag: str = "", log=print) -> None:
-    """The run's checkpoint: networks, optimiser, observation statistics, random states."""
-    import torch
-    save_checkpoint(run.run_dir / "checkpoint.pt", {
-        "format": "instruction-learning-1", "config": dataclasses.asdict(run.cfg),
-        "agent": run.agent.state_dict(), "optimizer": run.optimizer.state_dict(),
-        "obs_mean": torch.tensor(run.norm.mean), "obs_var": torch.tensor(run.norm.var),
-        "obs_count": float(run.norm.count), "step": run.step, "iteration": run.iteration,
-        "wall_seconds": run.wall_before + time.perf_counter() - run.started,
-        "numpy_rng": run.rng.bit_generator.state, "torch_rng": torch.get_rng_state()})
-    run.last_checkpoint = run.step
-    if tag:
-        log(f"checkpoint saved ({tag}) at step {run.step:,}: {run.run_dir / 'checkpoint.pt'}")
-
-
-def collect_rollout(run: Run) -> dict[str, np.ndarray]:
-    """T = buffer_size / N steps of each of the N copies with the current policy: arrays
-    (T, N, ...) of observations (normalised), actions, log-probabilities, values, rewards,
-    dones and next values V(s_t+1) (0 after a termination: there is no next state)."""
-    import torch
-    cfg, env, norm = run.cfg, run.env, run.norm
-    T, N = cfg.buffer_size // cfg.num_envs, cfg.num_envs
-    buf = {k: np.zeros((T, N) + shape, dtype=np.float32) for k, shape in (
-        ("obs", (cfg.obs_size,)), ("actions", (NUM_JOINTS,)), ("logp", ()), ("values", ()),
-        ("rewards", ()), ("dones", ()), ("next_values", ()))}
-    # One torch thread here: a 24-row forward pass gains nothing from more, and idle torch
-    # worker threads spin-wait on the core that MuJoCo's second thread needs.
-    torch.set_num_threads(1)
-    # The actor that acts: in bf16 a bfloat16 copy of its weights, cast once here (the
-    # update's autocast rounds them the same way), not at every step.
-    bf16 = use_bf16(cfg)
-    act_dtype = torch.bfloat16 if bf16 else torch.float32
-    acting = copy.deepcopy(run.agent["actor"]).to(act_dtype) if bf16 else run.agent["actor"]
-    critic = run.agent["critic"]
-    if env.random_dynamics:            # robustness: new masses and frictions
-        env.sample_dynamics()
-    log_std = run.agent.log_std.detach().numpy().copy()
-    std = np.exp(log_std)
-    obs = run.obs
-    for t in range(T):
-        if not cfg.mix_motions:        # the curriculum's clip, from each next episode start
-            env.set_clip(run.motions.index(curriculum_slot(run.cur, run.step)[1]))
-        norm.update(obs)
-        o = norm(obs).astype(np.float32)
-        with torch.inference_mode():
-            x = torch.from_numpy(o)
-            mean = acting(x.to(act_dtype)).float().numpy()
-            value = critic(x).squeeze(-1).numpy()
-        # a ~ N(mean, std), and log pi(a) = sum -(a - mean)^2 / 2 std^2 - log std
-        # - log(2 pi) / 2: written out in numpy, as torch.distributions costs more than the
-        # network itself on 24 rows
-        noise = run.rng.standard_normal(mean.shape, dtype=np.float32)
-        action = mean + std * noise
-        logp = (-0.5 * noise ** 2 - log_std - HALF_LOG_2PI).sum(-1)
-        obs, reward, term, trunc, info = env.step(
-            network_to_u_nn(action.astype(np.float64), cfg.action_clip))
-        buf["obs"][t], buf["actions"][t], buf["logp"][t] = o, action, logp
-        buf["values"][t], buf["rewards"][t] = value, reward
-        done = term | trunc
-        buf["dones"][t] = done
-        # V(s_t+1) of a truncated copy: the value of its final observation (the reset obs
-        # is another episode's); of a continuing copy: filled from the next step's value
-        if trunc.any():
-            with torch.no_grad():
-                fo = torch.from_numpy(norm(info["final_obs"][trunc]).astype(np.float32))
-                buf["next_values"][t][trunc] = critic(fo).squeeze(-1).numpy()
-        run.ep_return += reward
-        run.ep_length += 1
-        for i in np.flatnonzero(done):    # (return, length, reached the end)
-            run.episodes.append((run.ep_return[i], run.ep_length[i], bool(trunc[i])))
-            run.ep_return[i], run.ep_length[i] = 0.0, 0
-        run.step += N
-    run.obs = obs
-    with torch.no_grad():
-        last_value = critic(torch.from_numpy(norm(obs).astype(np.float32))).numpy()
-    following = np.concatenate([buf["values"][1:], last_value.T], axis=0)
-    buf["next_values"] += (1.0 - buf["dones"]) * following
-    return buf
-
-
-# Where the decaying clip range and entropy bonus end (as in the reference trainer); the
-# learning rate ends at 0.
-EPSILON_END, BETA_END = 0.1, 1e-5
-
-
-def ppo_update(run: Run, buf: dict[str, np.ndarray]) -> dict:
-    """`epochs` passes of PPO over the rollout in minibatches; the learning rate, epsilon and
-    beta decay linearly over the run. Returns the schedule's values and the mean losses."""
-    import torch
-    cfg = run.cfg
-    T, N = buf["rewards"].shape
-    torch.set_num_threads(cfg.torch_threads or os.cpu_count())
-    progress = run.step / cfg.steps
-    lr = schedule(cfg.learning_rate, 0.0, progress)
-    epsilon = schedule(cfg.clip_epsilon, EPSILON_END, progress)
-    beta = schedule(cfg.entropy_beta, BETA_END, progress)
-    for group in run.optimizer.param_groups:
-        group["lr"] = lr
-    advantages, returns = gae(buf["rewards"], buf["values"], buf["next_values"], buf["dones"],
-                              cfg.gamma, cfg.gae_lambda)
-    flat = {k: torch.from_numpy(v.reshape(T * N, *v.shape[2:])) for k, v in (
-        ("obs", buf["obs"]), ("actions", buf["actions"]), ("logp", buf["logp"]),
-        ("advantages", advantages), ("returns", returns))}
-    stats = []
-    for _ in range(cfg.epochs):
-        order = torch.from_numpy(run.rng.permutation(T * N))
-        for lo in range(0, T * N - cfg.minibatch_size + 1, cfg.minibatch_size):
-            idx = order[lo:lo + cfg.minibatch_size]
-            loss, info = ppo_loss(run.agent, flat["obs"][idx], flat["actions"][idx],
-                                  flat["logp"][idx], flat["advantages"][idx],
-                                  flat["returns"][idx], epsilon, beta, cfg.value_coef,
-                                  use_bf16(cfg))
-            run.optimizer.zero_grad()
-            loss.backward()
-            # clip the actor's and the critic's gradients separately: the value loss is on
-            # the scale of returns (~100) and would swamp the policy's
-            for part in ("actor", "critic"):
-                torch.nn.utils.clip_grad_norm_(run.agent[part].parameters(), cfg.max_grad_norm)
-            run.optimizer.step()
-            stats.append(info)
-    run.iteration += 1
-    return {"lr": lr, "epsilon": epsilon, "beta": beta,
-            **{k: float(np.mean([s[k] for s in stats])) for k in stats[0]}}
-
-
-# How many of the latest episodes the logged episode reward, length and completion average.
-EPISODE_WINDOW = 100
-
-
-def log_update(run: Run, update: dict, log=print) -> dict:
-    """Append the update's metrics row to metrics.jsonl (and print a progress line every
-    30 s): the curriculum's slot, the mean return, length and completion of the last
-    EPISODE_WINDOW episodes, the schedule and the losses."""
-    cfg = run.cfg
-    slot, motion, phase = curriculum_slot(run.cur, run.step - cfg.num_envs)  # the last step's
-    if cfg.mix_motions:
-        slot, motion = 0, "mixed"
-    recent = run.episodes[-EPISODE_WINDOW:]
-    mean = lambda i: float(np.mean([e[i] for e in recent])) if recent else None  # noqa: E731
-    row = {"step": run.step, "iteration": run.iteration,
-           "wall_seconds": round(run.wall_before + time.perf_counter() - run.started, 1),
-           "motion": motion, "slot": slot, "phase": phase, "episode_reward": mean(0),
-           "episode_length": mean(1), "completed": mean(2),
-           "episodes": run.episodes_before + len(run.episodes), "faults": run.env.faults,
-           **update}
-    run.episodes_before += max(0, len(run.episodes) - EPISODE_WINDOW)
-    run.episodes = recent
-    try:
-        append_jsonl(run.run_dir / "metrics.jsonl", row)
-    except OSError as error:
-        raise OutputError(f"{run.run_dir / 'metrics.jsonl'}: could not append "
-                          f"({error.strerror or error})") from None
-    now = time.perf_counter()
-    if now - run.last_print >= 30 or run.step >= cfg.steps or run.iteration == 1:
-        run.last_print = now
-        rate = (run.step - run.first_step) / (now - run.started)
-        log(f"step {run.step:>11,}/{run.end:,}  {rate:6.0f} steps/s  ETA "
-            f"{(run.end - run.step) / max(rate, 1e-9) / 60:6.1f} min  reward "
-            f"{row['episode_reward'] or 0:7.2f}  length {row['episode_length'] or 0:6.1f}  " +
-            (f"motions mixed ({len(run.motions)})" if cfg.mix_motions else
-             f"motion {motion} (slot {slot + 1}/{len(run.cur.slots)}, phase {phase})"))
-    run.row = row
-    return row
-
-
-def train_one_update(run: Run, log=print) -> dict:
-    """Collect a rollout, update the networks, log; a checkpoint every checkpoint_every."""
-    rollout = collect_rollout(run)
-    row = log_update(run, ppo_update(run, rollout), log)
-    if run.step - run.last_checkpoint >= run.cfg.checkpoint_every:
-        save_run(run)
-    return row
-
-
-@contextlib.contextmanager
-def training_run(cfg: Config, run_dir: str | os.PathLike, resume: bool = False, log=print,
-                 resume_overrides: dict | None = None):
-    """with training_run(...) as run: the run folder claimed (claim_run_dir), the run
-    started (start_run); Ctrl-C and SIGTERM set run.stop instead of killing the process, so
-    the loop can finish its update; on the way out a checkpoint is saved (unless the disk
-    just refused one) and the folder released."""
-    import signal
-    run_dir = Path(run_dir)
-    lock, created = claim_run_dir(run_dir, resume, log)
-    previous = {}
-    try:
-        run = start_run(cfg, run_dir, resume, log, resume_overrides)
-
-        def on_signal(signum, frame):
-            run.stop = signal.Signals(signum).name
-        previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-        write_failed = False
-        try:
-            yield run
-        except OutputError:          # a checkpoint or metrics row could not be written
-            write_failed = True
-            raise
-        finally:
-            if not write_failed:
-                save_run(run, f"interrupted by {run.stop}" if run.stop else "end", log)
-    finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
-        release_run_dir(lock, created)
-
-
-def train(cfg: Config, run_dir: str | os.PathLike, resume: bool = False, log=print,
-          resume_overrides: dict | None = None) -> dict:
-    """PPO with the curriculum, `python instruction_learning.py --motions all`. Writes
-    run_dir/config.json, metrics.jsonl (a row per update) and checkpoint.pt (at the start,
-    every checkpoint_every steps, at the end, on Ctrl-C / SIGTERM). resume: continue from
-    run_dir/checkpoint.pt. Returns the last metrics row."""
-    with training_run(cfg, run_dir, resume, log, resume_overrides) as run:
-        while run.step < run.cfg.steps and not run.stop:
-            train_one_update(run, log)
-    return run.row
-
-
-def _resolve(folder: str) -> Path:
-    """A clips folder relative to the working directory, or else to this file."""
-    path = Path(folder)
-    return path if path.is_dir() or path.is_absolute() else HERE / path
-
-
-# =============================================================================================
-# 10. Evaluation (Sec. 3.2)
-# =============================================================================================
-
-# What a run may have trained with to make the policy robust; evaluation turns them off
-# (a flag such as --push-impulse turns one on again).
-TRAINING_PERTURBATIONS = {"random_start": 0.0, "start_noise_deg": 0.0, "ff_noise_deg": 0.0,
-                          "ff_shift": 0.0, "ff_posture_deg": 0.0, "push_impulse": 0.0, "mass_scale_min": 1.0,
-                          "mass_scale_max": 1.0, "friction_scale_min": 1.0,
-                          "friction_scale_max": 1.0}
-
-
-def load_policy(checkpoint: str | os.PathLike):
-    """(agent, normaliser, config) of a checkpoint, ready to act; the config is the run's,
-    without its training perturbations (TRAINING_PERTURBATIONS)."""
-    state = load_checkpoint(checkpoint)
-    cfg = config_from_checkpoint(state, **TRAINING_PERTURBATIONS)
-    agent, norm = make_agent(cfg), RunningNorm(cfg.obs_size)
-    _restore(agent, None, norm, state)
-    agent.eval()
-    return agent, norm, cfg
-
-
-def mean_action(agent, norm: RunningNorm, obs: np.ndarray, action_clip: float) -> np.ndarray:
-    """u_nn of the policy's mean action (deterministic play, as evaluation in the paper)."""
-    import torch
-    with torch.no_grad():
-        a = agent["actor"](torch.from_numpy(norm(obs).astype(np.float32))).numpy()
-    return network_to_u_nn(a.astype(np.float64), action_clip)
-
-
-def evaluate_clip(cfg: Config, clip: Clip, agent=None, norm=None, episodes: int = 10,
-                  start_noise_deg: float = 1.0, seed: int = 0, trace: bool = False) -> dict:
-    """Play a clip from its start `episodes` times at once (one copy each) with the policy's
-    mean action (agent None: u_nn = 0, which with k_b = 0 is pure replay), until each
-    episode ends. Physics and policy are deterministic, so copies after the first start with
-    the joints perturbed by a small random offset (start_noise_deg, uniform) to make the
-    episodes differ. Per step: pelvis position error (m), orientation error (deg) and the
-    mean |joint angle - feedforward| (deg) over the 19 joints. trace: also return the first
-    episode's errors step by step (result["trace"])."""
-    cfg = dataclasses.replace(cfg, num_envs=episodes, threads=min(cfg.threads or 0, episodes),
-                              random_start=0.0)
-    env = InstructionEnv(cfg, clip)
-    rng = np.random.default_rng(seed)
-    obs = env.reset()
-    noise = rng.uniform(-1, 1, (episodes, NUM_JOINTS)) * np.radians(start_noise_deg)
-    noise[0] = 0.0
-    env.qpos[:, 7:] += noise
-    obs = env.observation()
-    alive = np.ones(episodes, dtype=bool)
-    completed = np.zeros(episodes, dtype=bool)
-    pos_err, rot_err, joint_dev = [], [], []     # per step, of the copies still playing
-    length = np.zeros(episodes, dtype=np.int64)
-    first = {"pos_err": [], "rot_err_deg": []}      # episode 0, step by step
-    while alive.any():
-        u_nn = np.zeros((episodes, NUM_JOINTS)) if agent is None \
-            else mean_action(agent, norm, obs, cfg.action_clip)
-        u_ff, _, _ = env.reference(env.step_count + 1)
-        obs, _, term, trunc, info = env.step(u_nn)
-        q = info["final_obs"][:, OBS_JOINT_POS]
-        pos_err.append(info["pos_err"][alive])
-        rot_err.append(info["angle_deg"][alive])
-        joint_dev.append(np.degrees(np.abs(q - u_ff).mean(axis=1))[alive])
-        if alive[0]:
-            first["pos_err"].append(info["pos_err"][0])
-            first["rot_err_deg"].append(info["angle_deg"][0])
-        length[alive] += 1
-        completed |= alive & trunc
-        alive &= ~(term | trunc)
-    pos_err, rot_err, joint_dev = (np.concatenate(x) for x in (pos_err, rot_err, joint_dev))
-    result = {"episodes": episodes, "completed": int(completed.sum()),
-            "terminated": int(episodes - completed.sum()),
-            "clip_steps": int(len(env.refs[0]) - 1), "mean_length": float(length.mean()),
-            "pos_err_mean": float(pos_err.mean()), "pos_err_max": float(pos_err.max()),
-            "rot_err_mean_deg": float(rot_err.mean()), "rot_err_max_deg": float(rot_err.max()),
-            "joint_dev_mean_deg": float(joint_dev.mean())}
-    if trace:
-        result["trace"] = {k: np.array(v) for k, v in first.items()}
-        result["trace"]["time"] = np.arange(1, length[0] + 1) * cfg.control_dt
-        result["trace"]["completed"] = bool(completed[0])
-    return result
-
-
-def tracking_trace(cfg: Config, clip: Clip, agent=None, norm=None) -> dict[str, np.ndarray]:
-    """One episode from the clip's start with the mean action: time, pelvis position error
-    and orientation error per step (for Fig. 6), and whether it completed."""
-    return evaluate_clip(dataclasses.replace(cfg, threads=1), clip, agent, norm, episodes=1,
-                         trace=True)["trace"]
-
-
-def evaluate(checkpoint: str | None, motions: str | list[str], clips_dir: str, episodes: int,
-             overrides: dict, json_path: str | None = None, log=print) -> dict:
-    """Evaluate a checkpoint (None: no policy, u_nn = 0) on a motion set (as --motions: names,
-    clip paths, folders; a string or a list). overrides: config values to change for the
-    evaluation (e.g. k_b = 0 for pure replay)."""
-    motions = motions if isinstance(motions, str) else ",".join(map(str, motions))
-    if checkpoint is None:
-        agent = norm = None
-        cfg = Config(**overrides)
-    else:
-        agent, norm, cfg = load_policy(checkpoint)
-        cfg = dataclasses.replace(cfg, **overrides)
-    cfg = dataclasses.replace(cfg, clips=clips_dir)
-    paths = motion_paths(motions, clips_dir)
-    results = {}
-    log(f"{'motion':30s} {'done':>7s} {'pos err mean/max (m)':>21s} "
-        f"{'rot err mean/max (deg)':>23s} {'joint dev (deg)':>15s}")
-    for name, clip in load_motions(cfg, motions).items():
-        r = evaluate_clip(cfg, clip, agent, norm, episodes)
-        r["clip"] = str(paths[name])
-        results[name] = r
-        log(f"{name:30s} {r['completed']:>3d}/{r['episodes']:<3d} {r['pos_err_mean']:10.3f} / "
-            f"{r['pos_err_max']:.3f} {r['rot_err_mean_deg']:11.2f} / {r['rot_err_max_deg']:6.2f} "
-            f"{r['joint_dev_mean_deg']:15.2f}")
-    report = {"checkpoint": checkpoint, "k_b": cfg.k_b, "prepare_clips": cfg.prepare_clips,
-              "motions": results}
-    if json_path:
-        write_json_atomic(json_path, report)
-    return report
-
-
-# =============================================================================================
-# 11. Command line
-# =============================================================================================
-
-def _motion_command(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
-    model = load_model()
-    if args.command == "clips":
-        if args.json:
-            check_output(args.json, "--json")
-        paths = motion_paths(args.motions, args.clips)
-        report = {}
-        print(f"{'motion':11s} {'clip':34s} {'frames':>6s} {'s':>5s} {'keypoint err (m)':>16s} "
-              f"{'clamped':>8s} {'foot slide (m)':>14s} {'balance shift (m)':>17s} "
-              f"{'one foot':>8s} {'CoM beside it':>13s}")
-        for name, path in paths.items():
-            clip, rep = load_motion(path, model)
-            row = {"path": str(path), "frames": len(clip.time), "seconds": clip.duration}
-            notes, played = "", clip                     # played: as the environment plays it
-            if rep is not None:
-                row.update(dataclasses.asdict(rep))
-                columns = f"{rep.mean_keypoint_error:16.3f} {rep.clamped_fraction:8.1%} " \
-                    f"{rep.foot_slide:14.3f} {rep.balance_shift_max:17.3f}"
-            else:     # an imported H1 clip: where its soles are, what prepare_clip moves
-                _, lowest = h1_kinematics(clip.joints, clip.pelvis_pos, clip.pelvis_quat, model)
-                row["lower_sole_min"], row["lower_sole_max"] = (
-                    float(f(lowest.min(axis=1))) for f in (np.min, np.max))
-                _, row["feet_turn_deg"], row["feet_slide_m"] = anchor_planted_feet(
-                    clip, standing_feet(lowest, args.planted_tol), model)
-                played, row["balance_shift_max"] = prepare_clip(clip, model, args.planted_tol)
-                for key, c in (("", played), ("_data", clip)):     # the largest step per frame
-                    row["pelvis_step_max" + key] = float(np.linalg.norm(
-                        np.diff(c.pelvis_pos, axis=0), axis=1).max())
-                    row["joint_step_max" + key] = float(np.abs(np.diff(c.joints, axis=0)).max())
-                columns = f"{'(H1 clip)':>16s} {'':8s} {row['feet_slide_m']:14.3f} " \
-                    f"{row['balance_shift_max']:17.3f}"
-                notes = f"  lower sole {100 * row['lower_sole_min']:+.1f} to " \
-                    f"{100 * row['lower_sole_max']:+.1f} cm, standing feet turn " \
-                    f"{row['feet_turn_deg']:.0f} deg; largest step per frame prepared (data): " \
-                    f"pelvis {100 * row['pelvis_step_max']:.1f} " \
-                    f"({100 * row['pelvis_step_max_data']:.1f}) cm, joint " \
-                    f"{row['joint_step_max']:.2f} ({row['joint_step_max_data']:.2f}) rad"
-            row["one_foot_share"], row["one_foot_com_beside_max"] = one_foot_support(
-                played, model, args.planted_tol)
-            report[name] = row
-            print(f"{name:11s} {path.name:34s} {len(clip.time):6d} {clip.duration:5.1f} "
-                  f"{columns} {row['one_foot_share']:8.0%} "
-                  f"{100 * row['one_foot_com_beside_max']:10.1f} cm{notes}")
-        print("keypoint err: mean distance between H1's and the (scaled) human's knees, ankles, "
-              "elbows and hands, relative to the middle of the hips; H1 clips: how far and "
-              "how much the standing feet slide and turn on the floor, the pelvis shift of "
-              "prepare_clip, the height of the lower sole above the floor, and the largest "
-              "pelvis and joint step from one frame to the next, prepared and in the data; "
-              "one foot: the share of frames on one foot, and how far beside that foot's "
-              "centre line the centre of mass is there, sideways, at most (H1's foot carries "
-              "it within ~2 cm: one_foot_support)")
-        if args.json:
-            write_json_atomic(args.json, report)
-        return 0
-    # convert
-    if not args.output.endswith(".clip.npz"):
-        parser.error(f"the output must end in .clip.npz, got {args.output}")
-    check_output(args.output, "output")
-    clip, rep = load_motion(args.input, model)
-    save_clip(clip, args.output, source=str(args.input))
-    print(f"wrote {args.output}: {len(clip.time)} frames, {clip.duration:.2f} s")
-    if rep is not None:
-        print(f"retargeting: mean keypoint error {rep.mean_keypoint_error:.3f} m, "
-              f"{rep.clamped_fraction:.1%} of joint values clamped, stance-foot slide "
-              f"{rep.foot_slide:.3f} m")
-    return 0
-
-
-def _learning_command(args: argparse.Namespace, argv: list[str],
-                      parser: argparse.ArgumentParser) -> int:
-    """Train (default), resume, evaluate or play."""
-    given = {a[2:].split("=")[0].replace("-", "_") for a in argv if a.startswith("--")}
-    config_names = {f.name for f in dataclasses.fields(Config)}
-    overrides = {k: getattr(args, k) for k in given & config_names
-                 if k not in ("motions", "clips")}
-    if sum(bool(x) for x in (args.eval, args.play, args.resume)) > 1:
-        parser.error("give only one of --eval, --play and --resume")
-    try:
-        Config(**overrides)    # validate the flags given before any work
-    except ValueError as error:
-        parser.error(str(error))
-    if args.eval:
-        if args.episodes < 1:
-            parser.error(f"--episodes must be at least 1, got {args.episodes}")
-        if args.json:
-            check_output(args.json, "--json")
-        motion_paths(args.motions, args.clips)      # a clear error before loading anything
-        checkpoint = None if args.eval.lower() == "none" else args.eval
-        evaluate(checkpoint, args.motions, args.clips, args.episodes, overrides, args.json)
-        return 0
-    if args.play:
-        if not args.motion:
-            parser.error("--play needs --motion NAME (or a clip path)")
-        if args.video and not args.video.lower().endswith(".gif"):
-            parser.error(f"--video must end in .gif, got {args.video}")
-        if args.video:
-            check_output(args.video, "--video")
-        from experiments import play      # watching a policy is tooling: experiments.py
-        play(args.play, args.motion, args.clips, args.video, overrides)
-        return 0
-    if args.resume:
-        other = sorted((given & config_names) - set(RESUME_OVERRIDES)) + \
-            (["run_dir"] if args.run_dir else [])
-        if other:
-            flags = lambda names: ", ".join("--" + k.replace("_", "-") for k in names)  # noqa
-            parser.error(f"--resume continues the run with its own config; only "
-                         f"{flags(RESUME_OVERRIDES)} may be given with it, not {flags(other)}")
-        train(Config(), args.resume, resume=True, resume_overrides=overrides)
-        return 0
-    try:
-        cfg = config_from_args(args)
-    except ValueError as error:
-        parser.error(str(error))
-    names = list(motion_paths(cfg.motions, cfg.clips))   # a clear error before training
-    unknown = sorted(set(cfg.curriculum.split(",")) - set(names)) if cfg.curriculum else []
-    if unknown:
-        parser.error(f"--curriculum: {unknown} are not among the motions {names}")
-    label = "all" if cfg.motions == "all" else "+".join(names[:3]) + \
-        (f"+{len(names) - 3}" if len(names) > 3 else "")
-    run_dir = args.run_dir or str(HERE / "runs" / (label + "-" + time.strftime("%Y%m%d-%H%M%S")))
-    print(f"training {cfg.motions} for {cfg.steps:,} steps with {cfg.num_envs} copies; "
-          f"run folder {run_dir}")
-    train(cfg, run_dir)
-    return 0
-
-
-# The tools around the method live in experiments.py; these commands are forwarded there.
-EXPERIMENT_COMMANDS = ("bench", "drives", "show", "play", "figures", "ablation", "leaveout",
-                       "robustness", "export")
-
-
-def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    if argv and argv[0] in EXPERIMENT_COMMANDS:
-        import experiments
-        return experiments.main(argv)
-    parser = argparse.ArgumentParser(
-        prog="instruction_learning.py", allow_abbrev=False,   # --step is not --steps
-        description="Instruction learning for Unitree H1 whole-body motion (Xu et al.).")
-    parser.epilog = ("Train: instruction_learning.py --motions all [--steps N] [--run-dir DIR]; "
-                     "resume: --resume RUN_DIR; evaluate: --eval CHECKPOINT [--motions ...] "
-                     "[--episodes E] [--json PATH]; watch: --play CHECKPOINT --motion NAME "
-                     "[--video PATH.gif]. Every constant of the method is a flag (below). "
-                     "The tools (" + ", ".join(EXPERIMENT_COMMANDS) + ") are in "
-                     "experiments.py: instruction_learning.py COMMAND --help works too.")
-    mode = parser.add_argument_group("what to do (default: train)")
-    mode.add_argument("--run-dir", metavar="DIR", help="training: where the config, metrics and "
-                      "checkpoints go (default: runs/<motions>-<date-time>)")
-    mode.add_argument("--resume", metavar="RUN_DIR", help="continue the training run in RUN_DIR "
-                      "from its checkpoint (its config is used)")
-    mode.add_argument("--eval", metavar="CHECKPOINT", help="evaluate a checkpoint (a .pt file or "
-                      "a run folder; 'none' for no policy, u_nn = 0) on --motions, which may "
-                      "also be paths of clips")
-    mode.add_argument("--episodes", type=int, default=10, help="evaluation episodes per motion")
-    mode.add_argument("--json", metavar="PATH", help="evaluation: also write the table as JSON")
-    mode.add_argument("--play", metavar="CHECKPOINT", help="run a checkpoint on --motion with "
-                      "physics, in the viewer or into --video")
-    mode.add_argument("--motion", help="the motion (name or clip path) for --play")
-    mode.add_argument("--video", metavar="PATH.gif", help="--play: record a GIF instead of "
-                      "opening the viewer")
-    add_config_flags(parser)
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-
-    p = sub.add_parser("clips", allow_abbrev=False, help="find the motion clips, retarget them to H1 and report "
-                       "the retargeting's quality")
-    p.add_argument("--clips", default=str(CLIPS_DIR), metavar="DIR",
-                   help="folder of clips: AMASS .npz files, H2O folders or .clip.npz "
-                        "(default: the project's clips/)")
-    p.add_argument("--motions", default="all", help="as for training: 'all', motion names "
-                   "(" + ", ".join(MOTIONS) + "), clip paths and folders, comma-separated")
-    p.add_argument("--planted-tol", type=float, default=Config.planted_tol,
-                   help="H1 clips: prepare_clip's planted-foot tolerance (m)")
-    p.add_argument("--json", metavar="PATH", help="also write the report as JSON to PATH")
-
-    p = sub.add_parser("convert", allow_abbrev=False, help="convert an AMASS file or an H2O folder into the "
-                       "project's clip format (.clip.npz, H1 joint angles and pelvis pose)")
-    p.add_argument("input", help="AMASS *_poses.npz / *_stageii.npz, or an H2O clip folder")
-    p.add_argument("output", help="output path, ending in .clip.npz")
-
-    args = parser.parse_args(argv)
-    if args.command is None and not argv:
-        parser.print_help()
-        return 0
-    try:
-        if args.command in ("clips", "convert"):
-            return _motion_command(args, parser)
-        if args.command is None:
-            return _learning_command(args, argv, parser)
-    except (MotionFileError, CheckpointError, OutputError) as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
-
 
 if __name__ == "__main__":
     sys.exit(main())
