@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+from dataclasses import dataclass, field
 import json
 import os
 import sys
@@ -28,6 +29,7 @@ import mujoco
 import numpy as np
 
 from instruction_learning import (  # noqa: F401  (the method's public functions)
+    OBS_JOINT_POS, OBS_SIZE, in_interval,
     CLIPS_DIR, CheckpointError, Clip, Config, InstructionEnv, JOINT_NAMES, MOTIONS,
     MotionFileError, NUM_JOINTS, OutputError, PAPER_FAMILY, POLICY_KEYS, SCENE_XML,
     TRAINING_PERTURBATIONS, add_config_flags, append_jsonl, atomic_path, check_output,
@@ -257,14 +259,81 @@ def paper_figures(run_dir: str | os.PathLike, checkpoint: str | os.PathLike | No
 # Criterion: at least 9 of 10 evaluation episodes complete the clip with a mean pelvis
 # position error under 0.1 m.
 
+@dataclass
+class AblationConfig(Config):
+    """Config with the settings of the ablation's variants (not the paper's method)."""
+    feedforward: bool = field(default=True, metadata={"help": "add u_ff in Eq. (4); false: "
+                              "u_total = k_b u_fb, the policy outputs the whole joint target "
+                              "(pure RL; give it a large k_b and the joint reward)"})
+    joint_reward_weight: float = field(default=0.0, metadata={"help": "w_j of a DeepMimic-style "
+                                       "joint-tracking term added to Eq. (5): "
+                                       "w_j exp(-k_j sum_i (theta_i - u_ff,i)^2), radians"})
+    joint_reward_scale: float = field(default=2.0, metadata={"help": "k_j of that term, per "
+                                      "rad^2 (DeepMimic: 2)"})
+    observe_phase: bool = field(default=False, metadata={"help": "append the clip phase "
+                                "k / K in [0, 1] to the observation (47 values): without the "
+                                "feedforward the policy needs it to know where in the motion "
+                                "it is"})
+
+    def __post_init__(self):
+        super().__post_init__()
+        for name in ("joint_reward_weight", "joint_reward_scale"):
+            if not in_interval(getattr(self, name), "[0, inf)"):
+                raise ValueError(f"{name} must be in [0, inf), got {getattr(self, name)!r}")
+
+    @property
+    def obs_size(self) -> int:
+        return OBS_SIZE + int(self.observe_phase)
+
+
+class AblationEnv(InstructionEnv):
+    """InstructionEnv with the variants' three changes, each off by default: no feedforward
+    in Eq. (4) (u_ff = 0, so u_total = k_b u_fb), a joint-
+    tracking term in the reward, and the clip phase k / K in the observation. (Evaluation
+    still measures the joints against the clip's angles, env.reference.)"""
+    config_class = AblationConfig
+
+    def feedforward(self, k: np.ndarray) -> np.ndarray:
+        u_ff = super().feedforward(k)
+        return u_ff if self.cfg.feedforward else np.zeros_like(u_ff)
+
+    def observation(self) -> np.ndarray:
+        return self._with_phase(super().observation())
+
+    def _with_phase(self, obs: np.ndarray) -> np.ndarray:
+        if not self.cfg.observe_phase:
+            return obs
+        return np.hstack([obs, (self.step_count / self.episode_steps)[:, None]])
+
+    def step(self, u_nn: np.ndarray):
+        cfg = self.cfg
+        k_next = self.step_count + 1
+        phase = k_next / self.episode_steps             # the episodes' phases before any reset
+        u_ff = self.reference(k_next)[0]                # the motion's joint angles, always
+        obs, rew, term, trunc, info = super().step(u_nn)
+        if cfg.joint_reward_weight:   # Eq. (5) with w_j exp(-k_j |theta - u_ff|^2) in r_body
+            theta = info["final_obs"][:, OBS_JOINT_POS]
+            r_body = -cfg.k_r * info["angle_deg"] - cfg.k_p * info["pos_err"] + \
+                cfg.joint_reward_weight * np.exp(-cfg.joint_reward_scale *
+                                                 np.sum((theta - u_ff) ** 2, axis=1))
+            rew = 1.0 + np.where(info["in_window"], 0.0, r_body)
+            rew[info["fault"]] = 0.0
+        if cfg.observe_phase:
+            info["final_obs"] = np.hstack([info["final_obs"], phase[:, None]])
+            obs = self._with_phase(obs)
+        return obs, rew, term, trunc, info
+
+
 ABLATION_VARIANTS = ("kb0", "kb10", "kb30", "kb60", "no_ff")
 ABLATION_LABELS = {"kb0": "k_b = 0 (replay)", "kb10": "k_b = 10", "kb30": "k_b = 30 (paper)",
                    "kb60": "k_b = 60", "no_ff": "no feedforward (pure RL)"}
 
 
 def ablation_config(base: Config, variant: str, motion: str, clip: Clip, seed: int,
-                    steps: int) -> Config:
+                    steps: int) -> AblationConfig:
     """The training config of one ablation run."""
+    if not isinstance(base, AblationConfig):
+        base = AblationConfig(**dataclasses.asdict(base))
     cfg = dataclasses.replace(base, motions=motion, seed=seed, steps=steps)
     if variant == "no_ff":
         k_b = float(np.ceil(np.degrees(np.abs(clip.joints)).max() / 10.0) * 10.0)
@@ -284,7 +353,7 @@ def ablation_run(cfg: Config, clip: Clip, run_dir: Path, eval_every: int, episod
     evals_path = run_dir / "evals.jsonl"
     resume = (run_dir / "checkpoint.pt").is_file()
     if resume:
-        state = load_checkpoint(run_dir, for_training=True)
+        state = load_checkpoint(run_dir, True, AblationConfig)
         # a folder left by another experiment (another budget, say) is not resumed as this one
         ignore = ("threads", "torch_threads", "checkpoint_every", "curriculum")
         differ = {k: (v, getattr(cfg, k)) for k, v in state["config"].items()
@@ -301,7 +370,7 @@ def ablation_run(cfg: Config, clip: Clip, run_dir: Path, eval_every: int, episod
         if not (last is None or step >= last + eval_every or (step >= cfg.steps and step != last)):
             return
         result = evaluate_clip(dataclasses.replace(cfg, **TRAINING_PERTURBATIONS), clip, agent,
-                               norm, episodes)
+                               norm, episodes, env_class=AblationEnv)
         row = {"step": step, **{k: result[k] for k in (
             "completed", "episodes", "mean_length", "clip_steps", "pos_err_mean",
             "rot_err_mean_deg", "joint_dev_mean_deg")}}
@@ -321,7 +390,7 @@ def ablation_run(cfg: Config, clip: Clip, run_dir: Path, eval_every: int, episod
     if not finished():       # train's loop, evaluating before the first update and after each
         tagged = lambda msg: log(f"  [{run_dir.parent.parent.name}/{run_dir.parent.name}/"  # noqa
                                  f"{run_dir.name}] {msg}")
-        with training_run(cfg, run_dir, resume, tagged) as run:
+        with training_run(cfg, run_dir, resume, tagged, env_class=AblationEnv) as run:
             evaluate_now(run.step, run.agent, run.norm)
             while run.step < cfg.steps and not run.stop:
                 train_one_update(run, tagged)
@@ -992,7 +1061,7 @@ def _run(args: argparse.Namespace, argv: list[str], parser: argparse.ArgumentPar
         play(args.checkpoint, args.motion, args.clips, args.video, overrides)
         return 0
     try:
-        cfg = config_from_args(args)
+        cfg = config_from_args(args, AblationConfig if args.command == "ablation" else Config)
     except ValueError as error:
         parser.error(str(error))
     if args.command == "leaveout":
@@ -1121,7 +1190,7 @@ def main(argv: list[str] | None = None) -> int:
                    "and ablation.png go (default: runs/ablation)")
     p.add_argument("--report-only", action="store_true",
                    help="train nothing: tabulate and plot the runs RUN_DIR holds")
-    add_config_flags(p)
+    add_config_flags(p, AblationConfig)
     p.set_defaults(motions="guitar,golf", steps=1_000_000)   # the budget of each run
 
     p = sub.add_parser("leaveout", allow_abbrev=False, help="k-fold over motion families: train on all but one "

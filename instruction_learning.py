@@ -191,19 +191,6 @@ class Config:
                            "products: 'bf16' (bfloat16, float32 weights and sums: 2.4x faster "
                            "where the CPU has bf16 instructions), 'fp32', or 'auto' (bf16 if "
                            "the CPU has them)"})
-    # --- the ablation (README "What instruction learning buys"): not in the paper
-    feedforward: bool = field(default=True, metadata={"help": "add u_ff in Eq. (4); false: "
-                              "u_total = k_b u_fb, the policy outputs the whole joint target "
-                              "(pure RL; give it a large k_b and the joint reward)"})
-    joint_reward_weight: float = field(default=0.0, metadata={"help": "w_j of a DeepMimic-style "
-                                       "joint-tracking term added to Eq. (5): "
-                                       "w_j exp(-k_j sum_i (theta_i - u_ff,i)^2), radians"})
-    joint_reward_scale: float = field(default=2.0, metadata={"help": "k_j of that term, per "
-                                      "rad^2 (DeepMimic: 2)"})
-    observe_phase: bool = field(default=False, metadata={"help": "append the clip phase "
-                                "k / K in [0, 1] to the observation (47 values): without the "
-                                "feedforward the policy needs it to know where in the motion "
-                                "it is"})
     # --- robustness (not in the paper): what a stabiliser should withstand, to train and test
     start_noise_deg: float = field(default=0.0, metadata={"help": "training: perturb the joint "
                                    "angles at each episode start by up to this many degrees "
@@ -247,7 +234,7 @@ class Config:
 
     @property
     def obs_size(self) -> int:
-        return OBS_SIZE + int(self.observe_phase)
+        return OBS_SIZE        # Eq. (2); a variant may observe more (experiments.AblationConfig)
 
 
 # =============================================================================================
@@ -375,12 +362,9 @@ def quat_angle_deg(q_b: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
 
 
 def reward(angle_deg: np.ndarray, pos_err: np.ndarray, k_r: float, k_p: float,
-           in_window: np.ndarray | bool = False, joint_sq_err: np.ndarray | float = 0.0,
-           joint_weight: float = 0.0, joint_scale: float = 2.0) -> np.ndarray:
+           in_window: np.ndarray | bool = False) -> np.ndarray:
     r_alive = 1.0                                 # r_a = 1 at every step before termination
     r_body = -k_r * angle_deg - k_p * pos_err     # Eq. (5): r_b = -k_r angle - k_p |p_b - p_ref|
-    if joint_weight:  # not in the paper: the ablation's joint-tracking term (DeepMimic's r^p)
-        r_body = r_body + joint_weight * np.exp(-joint_scale * joint_sq_err)
     # Sec. 2.3: during the switching window only the alive term counts.
     return r_alive + np.where(in_window, 0.0, r_body)
 
@@ -446,6 +430,8 @@ class InstructionEnv:
     Clips: set_clip(i) chooses the clip that copies play from their next episode start, so a
     motion switch always coincides with an episode start and the switching window covers it.
     """
+
+    config_class = Config       # the settings it reads (a variant may read more)
 
     def __init__(self, cfg: Config, clips: list[Clip] | Clip | None = None):
         self.cfg = cfg
@@ -555,13 +541,7 @@ class InstructionEnv:
 
     def observation(self) -> np.ndarray:
         """The observation of every copy's current state (Eq. 2, plus the phase if asked)."""
-        return self._with_phase(observe(self.qpos, self.qvel))
-
-    def _with_phase(self, obs: np.ndarray) -> np.ndarray:
-        """The observation, with the clip phase k / K appended if cfg.observe_phase."""
-        if not self.cfg.observe_phase:
-            return obs
-        return np.hstack([obs, (self.step_count / self.episode_steps)[:, None]])
+        return observe(self.qpos, self.qvel)
 
     def _reset(self, ids: np.ndarray | None = None) -> None:
         ids = self.all_ids if ids is None else np.asarray(ids)
@@ -598,20 +578,28 @@ class InstructionEnv:
             self.push_step[ids] = cfg.switch_window + self.rng.integers(1, every + 1, len(ids))
 
     # ------------------------------------------------------------------ step
-    def step(self, u_nn: np.ndarray):
+    def feedforward(self, k: np.ndarray) -> np.ndarray:
+        """u_ff of every copy at its clip step k: the clip's joint angles, with the robustness
+        perturbations that are switched on (time shift, noise, posture offset)."""
         cfg = self.cfg
-        k_next = self.step_count + 1
-        u_ff, ref_pos, ref_quat = self.reference(k_next)
+        u_ff = self.reference(k)[0]
         if cfg.ff_shift:      # robustness: the feedforward early or late, the reference not
             last = self.clip_last[self.clip_id]
-            u_ff = self.reference(np.clip(k_next + self.ff_offset, 0, last))[0]
+            u_ff = self.reference(np.clip(k + self.ff_offset, 0, last))[0]
         if cfg.ff_noise_deg:
             u_ff = u_ff + np.radians(cfg.ff_noise_deg) * self.rng.standard_normal(u_ff.shape)
         if cfg.ff_posture_deg:
             u_ff = u_ff + self.ff_posture
+        return u_ff
+
+    def step(self, u_nn: np.ndarray):
+        cfg = self.cfg
+        k_next = self.step_count + 1
+        _, ref_pos, ref_quat = self.reference(k_next)
+        u_ff = self.feedforward(k_next)
 
         self.u_fb = feedback_filter(self.u_fb, u_nn, cfg.k_k)             # Eq. (3)
-        self.ctrl[:] = joint_targets(self.u_fb, u_ff if cfg.feedforward else 0.0, cfg.k_b)  # Eq. (4)
+        self.ctrl[:] = joint_targets(self.u_fb, u_ff, cfg.k_b)            # Eq. (4)
         # (MuJoCo clamps each target to its joint's range: ctrlrange = joint range.)
 
         in_window = k_next - self.start_step <= cfg.switch_window         # Sec. 2.3
@@ -653,11 +641,7 @@ class InstructionEnv:
             self.faults += int(fault.sum())
             obs[fault], angle[fault], pos_err[fault] = 0.0, 0.0, 0.0
 
-        joint_sq_err = 0.0
-        if cfg.joint_reward_weight:
-            joint_sq_err = np.sum((self.qpos[:, 7:] - u_ff) ** 2, axis=1)
-        rew = reward(angle, pos_err, cfg.k_r, cfg.k_p, in_window, joint_sq_err,  # Eq. (5)
-                     cfg.joint_reward_weight, cfg.joint_reward_scale)
+        rew = reward(angle, pos_err, cfg.k_r, cfg.k_p, in_window)          # Eq. (5)
         term = terminated(angle, pos_err, cfg.max_angle_deg, cfg.max_pos_err, in_window) \
             | fault                                                       # Eq. (6)
         # Truncated, not terminated, at the clip's end and at the step cap: the value of the
@@ -666,15 +650,14 @@ class InstructionEnv:
         if any_fault:
             rew[fault] = 0.0
 
-        final_obs = self._with_phase(obs)
         info = {"angle_deg": angle, "pos_err": pos_err, "fault": fault, "in_window": in_window,
-                "final_obs": final_obs}
+                "final_obs": obs}
         done = np.flatnonzero(term | trunc)
         if len(done):
-            info["final_obs"] = final_obs.copy()
+            info["final_obs"] = obs.copy()
             self._reset(done)
             obs[done] = observe(self.qpos[done], self.qvel[done])
-        return self._with_phase(obs), rew, term, trunc, info
+        return obs, rew, term, trunc, info
 
 
 # =============================================================================================
@@ -944,18 +927,19 @@ class Run:
 
 
 def start_run(cfg: Config, run_dir: Path, resume: bool = False, log=print,
-              resume_overrides: dict | None = None) -> Run:
+              resume_overrides: dict | None = None, env_class=InstructionEnv) -> Run:
     """Everything a run needs before its first update: the clips, the curriculum (planned
     from replay when not given), the environment, the networks; from the checkpoint when
-    resuming (its config wins, except the RESUME_OVERRIDES given)."""
+    resuming (its config wins, except the RESUME_OVERRIDES given). env_class: the
+    environment, InstructionEnv or a variant of it (the ablation's)."""
     import torch
     state, resume_overrides = None, resume_overrides or {}
     if resume:
-        state = load_checkpoint(run_dir / "checkpoint.pt", for_training=True)
+        state = load_checkpoint(run_dir / "checkpoint.pt", True, env_class.config_class)
         if resume_overrides.get("steps", np.inf) < state["step"]:
             raise CheckpointError(f"{run_dir}: --steps {resume_overrides['steps']:,} is below "
                                   f"the step the run has reached ({state['step']:,})")
-        cfg = config_from_checkpoint(state, **resume_overrides)
+        cfg = config_from_checkpoint(state, env_class.config_class, **resume_overrides)
         changed = {k: (state["config"].get(k), resume_overrides[k]) for k in RESUME_OVERRIDES
                    if k in resume_overrides and state["config"].get(k) != resume_overrides[k]}
         if changed:
@@ -971,7 +955,7 @@ def start_run(cfg: Config, run_dir: Path, resume: bool = False, log=print,
     if unknown:
         raise MotionFileError(f"curriculum: {sorted(unknown)} are not among the motions "
                               f"{motions}")
-    env = InstructionEnv(cfg, list(clips.values()))
+    env = env_class(cfg, list(clips.values()))
     cur = make_curriculum(cfg)
     log(f"curriculum ({len(cur.slots)} slots per cycle): {', '.join(cur.slots)}")
     if cfg.mix_motions:     # the slots become weights: each episode draws its motion
@@ -1194,7 +1178,7 @@ def train_one_update(run: Run, log=print) -> dict:
 
 @contextlib.contextmanager
 def training_run(cfg: Config, run_dir: str | os.PathLike, resume: bool = False, log=print,
-                 resume_overrides: dict | None = None):
+                 resume_overrides: dict | None = None, env_class=InstructionEnv):
     """with training_run(...) as run: the run folder claimed (claim_run_dir), the run
     started (start_run); Ctrl-C and SIGTERM set run.stop instead of killing the process, so
     the loop can finish its update; on the way out a checkpoint is saved (unless the disk
@@ -1204,7 +1188,7 @@ def training_run(cfg: Config, run_dir: str | os.PathLike, resume: bool = False, 
     lock, created = claim_run_dir(run_dir, resume, log)
     previous = {}
     try:
-        run = start_run(cfg, run_dir, resume, log, resume_overrides)
+        run = start_run(cfg, run_dir, resume, log, resume_overrides, env_class)
 
         def on_signal(signum, frame):
             run.stop = signal.Signals(signum).name
@@ -1258,7 +1242,7 @@ def load_policy(checkpoint: str | os.PathLike):
     """(agent, normaliser, config) of a checkpoint, ready to act; the config is the run's,
     without its training perturbations (TRAINING_PERTURBATIONS)."""
     state = load_checkpoint(checkpoint)
-    cfg = config_from_checkpoint(state, **TRAINING_PERTURBATIONS)
+    cfg = config_from_checkpoint(state, Config, **TRAINING_PERTURBATIONS)
     agent, norm = make_agent(cfg), RunningNorm(cfg.obs_size)
     _restore(agent, None, norm, state)
     agent.eval()
@@ -1274,17 +1258,19 @@ def mean_action(agent, norm: RunningNorm, obs: np.ndarray, action_clip: float) -
 
 
 def evaluate_clip(cfg: Config, clip: Clip, agent=None, norm=None, episodes: int = 10,
-                  start_noise_deg: float = 1.0, seed: int = 0, trace: bool = False) -> dict:
+                  start_noise_deg: float = 1.0, seed: int = 0, trace: bool = False,
+                  env_class=None) -> dict:
     """Play a clip from its start `episodes` times at once (one copy each) with the policy's
     mean action (agent None: u_nn = 0, which with k_b = 0 is pure replay), until each
     episode ends. Physics and policy are deterministic, so copies after the first start with
     the joints perturbed by a small random offset (start_noise_deg, uniform) to make the
     episodes differ. Per step: pelvis position error (m), orientation error (deg) and the
     mean |joint angle - feedforward| (deg) over the 19 joints. trace: also return the first
-    episode's errors step by step (result["trace"])."""
+    episode's errors step by step (result["trace"]). env_class: InstructionEnv (default) or a
+    variant of it."""
     cfg = dataclasses.replace(cfg, num_envs=episodes, threads=min(cfg.threads or 0, episodes),
                               random_start=0.0)
-    env = InstructionEnv(cfg, clip)
+    env = (env_class or InstructionEnv)(cfg, clip)
     rng = np.random.default_rng(seed)
     obs = env.reset()
     noise = rng.uniform(-1, 1, (episodes, NUM_JOINTS)) * np.radians(start_noise_deg)
@@ -2587,7 +2573,6 @@ CONFIG_RANGES = {
     "entropy_beta": "[0, inf)", "gamma": "[0, 1]", "gae_lambda": "[0, 1]",
     "value_coef": "[0, inf)", "max_grad_norm": "(0, inf)", "init_log_std": "[-20, 5]",
     "action_clip": "(0, inf)", "checkpoint_every": "[1, inf)", "torch_threads": "[0, inf)",
-    "joint_reward_weight": "[0, inf)", "joint_reward_scale": "[0, inf)",
     "start_noise_deg": "[0, 180]", "ff_noise_deg": "[0, 180]", "ff_shift": "[0, inf)",
     "ff_posture_deg": "[0, 90]", "push_impulse": "[0, inf)", "push_interval": "(0, inf)",
     "mass_scale_min": "(0, inf)", "mass_scale_max": "(0, inf)",
@@ -2856,7 +2841,8 @@ def save_checkpoint(path: Path, state: dict) -> None:
                           f"before, if any, is unchanged") from None
 
 
-def load_checkpoint(path: str | os.PathLike, for_training: bool = False) -> dict:
+def load_checkpoint(path: str | os.PathLike, for_training: bool = False,
+                    config_class=Config) -> dict:
     """A checkpoint (a .pt file, or a run folder's checkpoint.pt), checked through and
     through: its config is a valid Config, its networks have the shapes that config makes,
     every number is finite. for_training: it must also hold what resuming needs (an
@@ -2883,7 +2869,7 @@ def load_checkpoint(path: str | os.PathLike, for_training: bool = False) -> dict
     if not isinstance(state["config"], dict):
         raise fail(f"its config is not a table of settings (found {type(state['config']).__name__})")
     try:
-        cfg = config_from_checkpoint(state)
+        cfg = config_from_checkpoint(state, config_class)
     except (TypeError, ValueError) as error:
         raise fail(f"its config is invalid: {error}") from None
     if not isinstance(state["agent"], dict):
@@ -2933,11 +2919,13 @@ def _restore(agent, optimizer, norm: RunningNorm, state: dict) -> None:
     norm.count = float(state["obs_count"])
 
 
-def config_from_checkpoint(state: dict, **overrides) -> Config:
-    known = {f.name for f in dataclasses.fields(Config)}
+def config_from_checkpoint(state: dict, config_class=Config, **overrides) -> Config:
+    """The checkpoint's settings as a config_class (settings it does not know are left out)."""
+    known = {f.name for f in dataclasses.fields(config_class)}
     values = {k: v for k, v in state["config"].items() if k in known}
     values.update(overrides)
-    return Config(**values)
+    return config_class(**values)
+
 
 if __name__ == "__main__":
     sys.exit(main())

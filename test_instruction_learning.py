@@ -471,8 +471,12 @@ def test_cli_rejects_a_wrong_flag_with_a_clear_message():
         assert "'dance_that_is_not_here' is neither 'all', a motion name" in result.stderr
 
 
+def ablation_env(num_envs=2, **overrides):
+    return ex.AblationEnv(ex.AblationConfig(num_envs=num_envs, threads=1, **overrides))
+
+
 def test_without_feedforward_the_target_is_the_feedback_alone():
-    env = small_env(num_envs=2, feedforward=False, k_b=90.0)
+    env = ablation_env(feedforward=False, k_b=90.0)
     u_nn = np.full((2, il.NUM_JOINTS), 0.5)
     env.step(u_nn)
     # Eq. (4) with u_ff = 0: k_b u_fb, u_fb = (1 - k_k) u_nn after one step from 0
@@ -486,7 +490,7 @@ def test_without_feedforward_the_target_is_the_feedback_alone():
 
 
 def test_the_phase_observation_counts_through_the_clip():
-    env = small_env(num_envs=2, observe_phase=True, max_episode_steps=4, switch_window=0)
+    env = ablation_env(observe_phase=True, max_episode_steps=4, switch_window=0)
     obs = env.reset()
     assert obs.shape == (2, il.OBS_SIZE + 1) == (2, env.cfg.obs_size) and (obs[:, -1] == 0).all()
     for k in range(1, 4):
@@ -497,6 +501,23 @@ def test_the_phase_observation_counts_through_the_clip():
     assert (obs[:, -1] == 0).all()                            # the next episode starts at 0
     agent = il.make_agent(env.cfg)
     assert agent["actor"][0].in_features == agent["critic"][0].in_features == il.OBS_SIZE + 1
+
+
+def test_the_ablations_joint_reward_adds_the_tracking_term_to_eq5():
+    env = ablation_env(num_envs=3, switch_window=0, hold_pelvis=False, joint_reward_weight=0.5,
+                       joint_reward_scale=2.0)
+    plain = small_env(num_envs=3, switch_window=0, hold_pelvis=False)
+    rng = np.random.default_rng(1)
+    for _ in range(4):
+        u_ff, _, _ = env.reference(env.step_count + 1)
+        u_nn = rng.uniform(-1, 1, (3, 19))
+        _, rew, term, trunc, info = env.step(u_nn)
+        _, rew_plain, *_ = plain.step(u_nn)          # the same physics without the term
+        assert not (term | trunc).any()
+        theta = env.qpos[:, 7:]
+        np.testing.assert_allclose(rew, rew_plain + 0.5 * np.exp(-2.0 * np.sum(
+            (theta - u_ff) ** 2, axis=1)), atol=1e-12)
+    assert il.Config().obs_size == il.OBS_SIZE and not hasattr(il.Config(), "observe_phase")
 
 
 def test_bf16_actor_is_close_to_float32_and_precision_is_checked():
@@ -2225,8 +2246,8 @@ def damage(state, kind):
         s["agent"][w] = torch.zeros(256, il.OBS_SIZE)
     elif kind == "missing weight":
         del s["agent"]["critic.0.bias"]
-    elif kind == "observation size":
-        s["config"]["observe_phase"] = True                 # 47 inputs, the weights have 46
+    elif kind == "observation size":        # a 47-input network (the ablation's phase)
+        s["agent"][w] = torch.zeros(512, il.OBS_SIZE + 1)
     elif kind == "obs_mean length":
         s["obs_mean"] = torch.zeros(40)
     elif kind == "invalid config":
@@ -2241,7 +2262,7 @@ def damage(state, kind):
 DAMAGE = {
     "layer sizes": r"network weight 'actor.0.weight' has shape \(256, 46\), expected \(512, 46\)",
     "missing weight": "network weight 'critic.0.bias' is missing",
-    "observation size": r"'actor.0.weight' has shape \(512, 46\), expected \(512, 47\)",
+    "observation size": r"'actor.0.weight' has shape \(512, 47\), expected \(512, 46\)",
     "obs_mean length": r"obs_mean has shape \(40,\), expected \(46,\)",
     "invalid config": r"its config is invalid: k_k \(--k-k\) must be in \[0, 1\), got 1.5",
     "config not a dict": "its config is not a table of settings",
