@@ -115,9 +115,11 @@ def robustness(checkpoint: str | None, motions: str, clips_dir: str, episodes: i
 
 
 def play(checkpoint: str, target: str, clips_dir: str, video: str | None, overrides: dict,
-         fps: float = 25.0, width: int = 320, height: int = 240, log=print) -> None:
+         fps: float = 25.0, width: int = 320, height: int = 240, log=print,
+         frames_path: str | None = None) -> None:
     """Run the policy on one clip with physics: the MuJoCo viewer where a display exists, or
-    a GIF with --video (headless, MUJOCO_GL=egl)."""
+    a GIF with --video and/or 8 frames as one picture with frames_path (headless,
+    MUJOCO_GL=egl)."""
     agent, norm, cfg = load_policy(checkpoint)
     cfg = dataclasses.replace(cfg, **{"threads": 1, **overrides, "num_envs": 1,
                                        "clips": clips_dir})      # one copy, whatever was given
@@ -131,7 +133,7 @@ def play(checkpoint: str, target: str, clips_dir: str, video: str | None, overri
     every = max(1, int(round(1.0 / (fps * cfg.control_dt))))
     frames, viewer, renderer = [], None, None
     data = mujoco.MjData(env.model)       # a copy of copy 0's pose, to draw
-    if video is None:
+    if video is None and frames_path is None:
         from mujoco import viewer as mujoco_viewer   # (a plain `import mujoco.viewer` here
         if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
             raise CheckpointError("no display for the MuJoCo viewer: give --video PATH.gif "
@@ -160,8 +162,14 @@ def play(checkpoint: str, target: str, clips_dir: str, video: str | None, overri
             break
     if renderer is not None:
         renderer.close()
-        write_gif(frames, video, 1.0 / (every * cfg.control_dt))
-        log(f"wrote {video}")
+        if video:
+            write_gif(frames, video, 1.0 / (every * cfg.control_dt))
+            log(f"wrote {video}")
+        if frames_path:
+            import imageio.v3 as iio
+            with atomic_path(frames_path, suffix=".png") as tmp:
+                iio.imwrite(tmp, contact_sheet(frames, 8, 4))
+            log(f"wrote {frames_path}")
 
 
 def paper_figures(run_dir: str | os.PathLike, checkpoint: str | os.PathLike | None,
@@ -1054,11 +1062,14 @@ def _run(args: argparse.Namespace, argv: list[str], parser: argparse.ArgumentPar
             Config(**overrides)
         except ValueError as error:
             parser.error(str(error))
-        if args.video and not args.video.lower().endswith(".gif"):
-            parser.error(f"--video must end in .gif, got {args.video}")
-        if args.video:
-            check_output(args.video, "--video")
-        play(args.checkpoint, args.motion, args.clips, args.video, overrides)
+        for option, wanted in (("video", ".gif"), ("frames", ".png")):
+            target = getattr(args, option)
+            if target and not target.lower().endswith(wanted):
+                parser.error(f"--{option} must end in {wanted}, got {target}")
+            if target:
+                check_output(target, "--" + option)
+        play(args.checkpoint, args.motion, args.clips, args.video, overrides, fps=args.fps,
+             frames_path=args.frames)
         return 0
     try:
         cfg = config_from_args(args, AblationConfig if args.command == "ablation" else Config)
@@ -1168,6 +1179,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--motion", required=True, help="the motion (name or clip path)")
     p.add_argument("--video", metavar="PATH.gif", help="record a GIF instead of opening the "
                    "viewer")
+    p.add_argument("--frames", metavar="PATH.png", help="write 8 evenly spaced frames as one "
+                   "picture")
+    p.add_argument("--fps", type=float, default=25.0, help="frames recorded per second")
     add_config_flags(p)
 
     p = sub.add_parser("figures", allow_abbrev=False, help="draw the paper's Figs. 3, 5 and 6 from a run folder "
@@ -1179,8 +1193,7 @@ def main(argv: list[str] | None = None) -> int:
 
     p = sub.add_parser("ablation", allow_abbrev=False, help="what instruction learning buys: train each variant "
                        "(k_b sweep, no feedforward) with the same seed and budget, evaluate as "
-                       "it learns, then tabulate and plot (README 'What instruction learning "
-                       "buys')")
+                       "it learns, then tabulate and plot (docs/ablation.md)")
     p.add_argument("--variants", default=",".join(ABLATION_VARIANTS),
                    help="comma-separated subset of " + ", ".join(ABLATION_VARIANTS))
     p.add_argument("--seeds", default="1", help="comma-separated seeds, one run each")
