@@ -994,8 +994,6 @@ def plot_joints(clip: Clip, path: str | os.PathLike) -> None:
 
 def _run(args: argparse.Namespace, argv: list[str], parser: argparse.ArgumentParser) -> int:
     if args.command == "show":
-        model = load_model()
-    if args.command == "show":
         if not (args.video or args.frames or args.plot):
             parser.error("nothing to do: give --video PATH.gif, --frames PATH.png or --plot PATH.png")
         for option in ("video", "frames", "plot"):
@@ -1006,7 +1004,7 @@ def _run(args: argparse.Namespace, argv: list[str], parser: argparse.ArgumentPar
             if target:
                 check_output(target, "--" + option)
         path = find_motion(args.motion, args.clips) if args.motion in MOTIONS else Path(args.motion)
-        clip, rep = load_motion(path, model)
+        clip, _ = load_motion(path)
         print(f"{path}: {len(clip.time)} frames, {clip.duration:.2f} s")
         if args.plot:
             plot_joints(clip, args.plot)
@@ -1020,7 +1018,8 @@ def _run(args: argparse.Namespace, argv: list[str], parser: argparse.ArgumentPar
                 print(f"wrote {args.video}")
             if args.frames:
                 import imageio.v3 as iio
-                iio.imwrite(args.frames, contact_sheet(frames, 8, 4))
+                with atomic_path(args.frames, suffix=".png") as tmp:
+                    iio.imwrite(tmp, contact_sheet(frames, 8, 4))
                 print(f"wrote {args.frames}")
         return 0
     if args.command == "export":

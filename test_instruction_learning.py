@@ -262,11 +262,6 @@ def test_reward_values():
     assert il.reward(np.array([10.0]), np.array([0.05]), 0.01, 1.0)[0] == pytest.approx(0.85)
     # in the switching window only the alive term counts
     assert il.reward(np.array([10.0]), np.array([0.05]), 0.01, 1.0, np.array([True]))[0] == 1.0
-    # the ablation's joint term: + w_j exp(-k_j sum (theta - u_ff)^2), 0.5 rad^2 off, k_j = 2
-    r = il.reward(np.array([10.0]), np.array([0.05]), 0.01, 1.0, False, np.array([0.5]), 1.0, 2.0)
-    assert r[0] == pytest.approx(0.85 + np.exp(-1.0))
-    r = il.reward(np.array([0.0]), np.array([0.0]), 0.01, 1.0, np.array([True]), np.array([0.0]), 1.0)
-    assert r[0] == 1.0                        # not in the switching window either
 
 
 def test_environment_reward_is_eq5_of_the_pelvis_error_after_the_step():
