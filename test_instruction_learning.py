@@ -385,6 +385,7 @@ def test_a_nan_state_is_reset_and_counted():
     assert np.all(np.isfinite(obs))
 
 
+@pytest.mark.slow
 def test_same_seed_gives_the_same_rollout():
     def rollout(seed):
         env = small_env(num_envs=4, seed=seed)
@@ -453,6 +454,7 @@ def run_cli(*args, timeout=300):
                           capture_output=True, text=True, timeout=timeout)
 
 
+@pytest.mark.slow
 def test_cli_rejects_a_wrong_flag_with_a_clear_message():
     result = run_cli("bench", "--k-b", "thirty")
     assert result.returncode == 2
@@ -530,6 +532,7 @@ def test_bf16_actor_is_close_to_float32_and_precision_is_checked():
         il.Config(precision="fp16")
 
 
+@pytest.mark.slow
 def test_ablation_configs_and_the_criterion():
     clip, _ = il.load_motion(il.find_motion("golf"))
     base = il.Config()
@@ -548,6 +551,7 @@ def test_ablation_configs_and_the_criterion():
     assert ex.steps_to_criterion(rows, completed=8) == 10
 
 
+@pytest.mark.slow
 def test_ablation_command_trains_evaluates_resumes_and_reports(tmp_path):
     out = tmp_path / "abl"
     args = ("ablation", "--motions", "guitar", "--variants", "kb0,kb30,no_ff", "--steps", "4000",
@@ -579,6 +583,7 @@ def test_ablation_command_trains_evaluates_resumes_and_reports(tmp_path):
     assert result.returncode == 2 and "kb20" in result.stderr and "no_ff" in result.stderr
 
 
+@pytest.mark.slow
 def test_bench_writes_its_figures_as_json(tmp_path):
     path = tmp_path / "bench.json"
     result = run_cli("bench", "--control-steps", "100", "--num-envs", "8", "--json", str(path),
@@ -942,6 +947,7 @@ def shipped():
     return out
 
 
+@pytest.mark.slow
 def test_shipped_clips_regenerate_identically_from_their_keyframes():
     """The seven and the motion library: every file is exactly what its keyframes give."""
     sys.path.insert(0, str(Path(il.__file__).parent / "clips"))
@@ -959,6 +965,7 @@ def test_shipped_clips_regenerate_identically_from_their_keyframes():
                 np.testing.assert_array_equal(npz[key], value, err_msg=f"{name}: {key}")
 
 
+@pytest.mark.slow
 def test_raise_pelvis_writes_a_straighter_legged_variant(tmp_path):
     """make_clips --raise-pelvis 0.05: the same motion with the pelvis 5 cm higher at every
     key, so H1's knees bend less (the real H2O clips stand straight-legged); clips/ is left
@@ -976,6 +983,7 @@ def test_raise_pelvis_writes_a_straighter_legged_variant(tmp_path):
     assert np.degrees(low.joints[:, knee].mean()) > 25 > np.degrees(high.joints[:, knee].mean())
 
 
+@pytest.mark.slow
 def test_straight_set_stands_every_motion_straighter_with_the_feet_where_they_were():
     """clips/straight/NAME_up4cm: each of the seven and of the library once more, the pelvis
     up to 4 cm higher (no higher than the legs reach), so H1's knees bend less; the ankles
@@ -1003,6 +1011,7 @@ def test_straight_set_stands_every_motion_straighter_with_the_feet_where_they_we
                 next(k for k, v in il.MOTIONS.items() if name.startswith(v))]
 
 
+@pytest.mark.slow
 def test_shipped_clips_are_marked_as_synthetic_and_have_the_right_durations(shipped):
     for name, (m, p, clip, report) in shipped.items():
         assert "SYNTHETIC STAND-IN" in m.source
@@ -1010,6 +1019,7 @@ def test_shipped_clips_are_marked_as_synthetic_and_have_the_right_durations(ship
         assert abs(clip.duration - ORIGINAL_SECONDS[name]) / ORIGINAL_SECONDS[name] < 0.15
 
 
+@pytest.mark.slow
 def test_shipped_human_motions_keep_the_feet_planted_and_move_smoothly(shipped):
     J = il.SMPL_JOINTS.index
     for name, (m, p, clip, report) in shipped.items():
@@ -1032,6 +1042,7 @@ def test_shipped_human_motions_keep_the_feet_planted_and_move_smoothly(shipped):
             assert rest_angle[:, j].max() <= limit, (name, joint, rest_angle[:, j].max())
 
 
+@pytest.mark.slow
 def test_feet_rest_on_the_floor_after_retargeting(shipped):
     for name, (m, p, clip, report) in shipped.items():
         _, lowest = il.h1_kinematics(clip.joints, clip.pelvis_pos, clip.pelvis_quat)
@@ -1045,6 +1056,7 @@ def _chest_yaw(m):
     return np.degrees(np.unwrap(np.arctan2(chest[:, 1, 0], chest[:, 0, 0])))
 
 
+@pytest.mark.slow
 def test_golf_drive_is_a_golf_drive(shipped):
     m, p, clip, _ = shipped["golf"]
     J = il.SMPL_JOINTS.index
@@ -1064,6 +1076,7 @@ def test_golf_drive_is_a_golf_drive(shipped):
     assert np.ptp(pelvis[:, 1]) > 0.08                         # the weight shifts
 
 
+@pytest.mark.slow
 def test_tennis_forehand_rotates_the_trunk_and_shifts_the_weight(shipped):
     m, p, _, _ = shipped["tennis"]
     J = il.SMPL_JOINTS.index
@@ -1080,6 +1093,7 @@ def _dominant_frequency(signal, fps):
     return freqs[np.argmax(spectrum[1:]) + 1]
 
 
+@pytest.mark.slow
 def test_guitar_strums_at_two_to_four_hertz(shipped):
     m, p, _, _ = shipped["guitar"]
     J = il.SMPL_JOINTS.index
@@ -1093,6 +1107,7 @@ def test_guitar_strums_at_two_to_four_hertz(shipped):
     assert np.all(np.abs(p[playing, J("left_wrist"), 2] - chest) < 0.25)   # at chest height
 
 
+@pytest.mark.slow
 def test_violin_bows_at_least_30_cm_with_the_left_arm_raised(shipped):
     m, p, _, _ = shipped["violin"]
     J = il.SMPL_JOINTS.index
@@ -1105,6 +1120,7 @@ def test_violin_bows_at_least_30_cm_with_the_left_arm_raised(shipped):
     assert np.ptp(_chest_yaw(m)[playing]) > 5                             # trunk sway
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name, sides", [("wave_both", ("left", "right")),
                                          ("wave_left", ("left",)), ("wave_right", ("right",))])
 def test_waves_raise_the_named_arms_and_wave_at_one_to_three_hertz(shipped, name, sides):
@@ -1139,6 +1155,7 @@ def library():
     return out
 
 
+@pytest.mark.slow
 def test_the_library_has_twenty_motions_in_families_all_marked_synthetic(library):
     assert len(library) >= 20
     families = {family for *_, family in library.values()}
@@ -1149,6 +1166,7 @@ def test_the_library_has_twenty_motions_in_families_all_marked_synthetic(library
     assert not set(library) & {il.find_motion(n).name.removesuffix(".npz") for n in il.MOTIONS}
 
 
+@pytest.mark.slow
 def test_library_feet_stand_still_on_the_floor_and_the_body_stays_clear_of_itself(library):
     """A foot moves only while lifted; joints stay in a human range; no jumps; the hands never
     pass through each other or into the trunk."""
@@ -1269,6 +1287,7 @@ def _library_property(name, m, p, G):
     return checks[name]()
 
 
+@pytest.mark.slow
 def test_each_library_motion_does_what_its_name_says(library):
     failed = [name for name, (m, p, G, _) in library.items() if not _library_property(name, m, p, G)]
     assert not failed
@@ -1276,6 +1295,7 @@ def test_each_library_motion_does_what_its_name_says(library):
 
 # ------------------------------------------------------------------------------ commands
 
+@pytest.mark.slow
 def test_clips_command_reports_every_motion(tmp_path):
     result = run_cli("clips", "--json", str(tmp_path / "clips.json"))
     assert result.returncode == 0, result.stderr
@@ -1297,6 +1317,7 @@ def test_clips_command_reports_every_motion(tmp_path):
     assert 0 < row["pelvis_step_max"] and "largest step per frame" in result.stdout
 
 
+@pytest.mark.slow
 def test_show_command_writes_a_gif_and_a_plot(tmp_path):
     env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
     result = subprocess.run([sys.executable, "instruction_learning.py", "show", "wave_left",
@@ -1311,6 +1332,7 @@ def test_show_command_writes_a_gif_and_a_plot(tmp_path):
     assert frames.std() > 5        # not a blank image
 
 
+@pytest.mark.slow
 def test_convert_command_and_its_errors(tmp_path):
     out = tmp_path / "golf.clip.npz"
     result = run_cli("convert", "clips/golf_drive01_poses.npz", str(out))
@@ -1367,6 +1389,7 @@ def test_clipped_surrogate():
     np.testing.assert_allclose(ratio.grad.numpy(), [1, 1, 1, 0, -1, 0])
 
 
+@pytest.mark.slow
 def test_ppo_loss_runs_and_its_parts_have_the_right_sign():
     cfg = il.Config()
     agent = il.make_agent(cfg)
@@ -1463,6 +1486,7 @@ def train_cli(*args, **kw):
 SMALL = ["--buffer-size", "960", "--minibatch-size", "480", "--num-envs", "8"]
 
 
+@pytest.mark.slow
 def test_mix_motions_gives_each_copy_its_own_motion_by_the_curriculum_weights(tmp_path):
     """With mix_motions, every episode start draws a clip with the slot weights, and the
     feedforward and the reference each copy gets are its own clip's."""
@@ -1488,6 +1512,7 @@ def test_mix_motions_gives_each_copy_its_own_motion_by_the_curriculum_weights(tm
     assert {m["motion"] for m in metrics} == {"mixed"}
 
 
+@pytest.mark.slow
 def test_interrupt_saves_a_checkpoint_and_resume_continues(tmp_path):
     run = tmp_path / "run"
     proc = train_cli("--motions", "wave_left", "--steps", "200000", "--run-dir", str(run),
@@ -1529,6 +1554,7 @@ def test_interrupt_saves_a_checkpoint_and_resume_continues(tmp_path):
     assert il.load_checkpoint(run)["step"] == metrics[-1]["step"]
 
 
+@pytest.mark.slow
 def test_a_corrupt_or_foreign_checkpoint_gets_a_clear_error(tmp_path):
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"\x00garbage")
@@ -1552,6 +1578,7 @@ def tiny_run(tmp_path_factory):
     return run
 
 
+@pytest.mark.slow
 def test_evaluation_json_schema(tmp_path, tiny_run):
     run = tiny_run
     path = tmp_path / "eval.json"
@@ -1568,6 +1595,7 @@ def test_evaluation_json_schema(tmp_path, tiny_run):
     assert 0 <= row["pos_err_mean"] <= row["pos_err_max"]
 
 
+@pytest.mark.slow
 def test_a_short_training_run_makes_episodes_longer(tmp_path):
     """A couple of minutes of PPO on golf: the robot stays up measurably longer than at
     the start, when it is replaying the feedforward with exploration noise. The initial
@@ -1590,6 +1618,7 @@ def test_a_short_training_run_makes_episodes_longer(tmp_path):
 NOTEBOOKS = Path(__file__).resolve().parent / "notebooks"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("path", sorted(NOTEBOOKS.glob("*.ipynb")), ids=lambda p: p.name)
 def test_notebook_runs_top_to_bottom(path):
     import nbformat
@@ -1604,6 +1633,7 @@ def test_notebook_runs_top_to_bottom(path):
     assert path.stat().st_size < 2_000_000        # and stays small
 
 
+@pytest.mark.slow
 def test_play_writes_a_video_of_the_policy(tmp_path, tiny_run):
     env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
     video = tmp_path / "play.gif"
@@ -1620,6 +1650,7 @@ def test_play_writes_a_video_of_the_policy(tmp_path, tiny_run):
     assert result.returncode == 2 and "--play needs --motion" in result.stderr
 
 
+@pytest.mark.slow
 def test_figures_command_draws_figs_3_5_and_6(tmp_path, tiny_run):
     env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
     result = subprocess.run([sys.executable, "instruction_learning.py", "figures", str(tiny_run),
@@ -1632,6 +1663,7 @@ def test_figures_command_draws_figs_3_5_and_6(tmp_path, tiny_run):
     assert result.returncode == 2 and "not a training run folder" in result.stderr
 
 
+@pytest.mark.slow
 def test_training_on_a_folder_of_h2o_clips(tmp_path):
     folder = tmp_path / "h2o"
     write_h2o(folder / "guitar_right99_poses", T=90)
@@ -1670,6 +1702,7 @@ def test_curriculum_plan_judges_the_motions_by_unperturbed_replay():
                                 episodes=1)["completed"]        # the pushes alone would fell it
 
 
+@pytest.mark.slow
 def test_motion_paths_mixes_names_files_and_folders(tmp_path):
     folder = tmp_path / "mine"
     write_h2o(folder / "dance01", T=20)
@@ -1722,6 +1755,7 @@ def _com_ahead_of_the_feet(model, clip, t=0):
     return data.subtree_com[1][0] - feet[0], np.abs(tilt).max()
 
 
+@pytest.mark.slow
 def test_prepare_clip_puts_the_soles_flat_on_the_floor_and_the_com_over_the_feet():
     """A clip as the H2O data has it (soles above the floor, ankles never driven, the body
     leaning so the centre of mass is off the middle of the feet), made playable. Even the
@@ -1751,6 +1785,7 @@ def test_prepare_clip_puts_the_soles_flat_on_the_floor_and_the_com_over_the_feet
         assert il.evaluate_clip(cfg, prepared, episodes=1)["completed"] == 1   # stands 4 s
 
 
+@pytest.mark.slow
 def test_balance_moves_the_weight_smoothly_when_a_foot_lifts():
     """One foot steps forward, the other lifts for a third of a second. Frame by frame, the
     centre of mass jumps from the middle of the feet to over the standing foot the frame the
@@ -1861,6 +1896,7 @@ def test_auto_precision_needs_bf16_in_hardware(monkeypatch):
     assert il.use_bf16(il.Config(precision="bf16"))
 
 
+@pytest.mark.slow
 def test_training_on_a_mixed_motion_set_end_to_end(tmp_path):
     """--motions with a name, a folder (an H2O clip and a .clip.npz) and an AMASS file: the
     curriculum is built and printed, names come from the files, and train, resume, eval and
@@ -1978,6 +2014,7 @@ def test_feedforward_posture_offset_bends_knees_hips_and_ankles_together():
     assert il.TRAINING_PERTURBATIONS["ff_posture_deg"] == 0.0     # evaluation turns it off
 
 
+@pytest.mark.slow
 def test_robustness_command_sweeps_and_reports(tmp_path):
     path = tmp_path / "stand.clip.npz"
     il.save_clip(_prepared_stand(seconds=1.0), path)
@@ -1994,6 +2031,7 @@ def test_robustness_command_sweeps_and_reports(tmp_path):
     assert result.returncode == 2 and "comma-separated numbers" in result.stderr
 
 
+@pytest.mark.slow
 def test_evaluation_turns_the_training_perturbations_off(tiny_run, tmp_path):
     state = il.load_checkpoint(tiny_run / "checkpoint.pt")
     state["config"].update(push_impulse=50.0, ff_noise_deg=5.0, random_start=1.0,
@@ -2034,6 +2072,7 @@ def _families_of_library():
     return out
 
 
+@pytest.mark.slow
 def test_leaveout_trains_per_fold_and_evaluates_the_held_out_motions(tmp_path):
     extra = tmp_path / "extra"
     il.save_clip(_prepared_stand(seconds=1.0), extra / "stand.clip.npz")
@@ -2122,6 +2161,7 @@ def tiny_config(**overrides):
                         **overrides})
 
 
+@pytest.mark.slow
 def test_a_fresh_run_refuses_a_folder_that_holds_a_run(capsys, tmp_path, tiny_run):
     run = copy_run(tiny_run, tmp_path)
     before = snapshot(run)
@@ -2138,6 +2178,7 @@ def test_a_fresh_run_refuses_a_folder_that_holds_a_run(capsys, tmp_path, tiny_ru
     assert not (run / "afile" / "run").exists()
 
 
+@pytest.mark.slow
 def test_a_run_folder_is_locked_while_its_run_lives(capsys, tmp_path, tiny_run):
     run = copy_run(tiny_run, tmp_path)
     (run / il.RUN_LOCK).write_text(f"{os.getpid()}\n")     # this test process: alive
@@ -2162,6 +2203,7 @@ def test_a_run_folder_is_locked_while_its_run_lives(capsys, tmp_path, tiny_run):
     assert not (tmp_path / "new").exists()       # made here, left empty: removed
 
 
+@pytest.mark.slow
 def test_resume_drops_a_torn_metrics_line_and_keeps_every_other(capsys, tmp_path, tiny_run):
     run = copy_run(tiny_run, tmp_path)
     text = (run / "metrics.jsonl").read_text()
@@ -2181,6 +2223,7 @@ def test_resume_drops_a_torn_metrics_line_and_keeps_every_other(capsys, tmp_path
     assert (run / "x.jsonl").read_bytes() == b'{"step": 1}\n'
 
 
+@pytest.mark.slow
 def test_resume_flags_that_change_what_is_learned_are_refused(capsys, tmp_path, tiny_run):
     run = copy_run(tiny_run, tmp_path)
     before = snapshot(run)
@@ -2265,6 +2308,7 @@ DAMAGE = {
 }
 
 
+@pytest.mark.slow
 def test_a_damaged_checkpoint_gets_one_line_naming_the_file_and_the_problem(capsys, tmp_path,
                                                                             tiny_run):
     state = torch.load(tiny_run / "checkpoint.pt", weights_only=True)
@@ -2307,6 +2351,7 @@ def test_invalid_values_are_refused_by_the_flags_before_any_work(capsys, tmp_pat
     assert not (tmp_path / "run").exists()
 
 
+@pytest.mark.slow
 def test_output_paths_are_checked_before_the_work(capsys, tmp_path, tiny_run):
     (tmp_path / "folder").mkdir()
     before = snapshot(tmp_path)
@@ -2326,6 +2371,7 @@ def test_output_paths_are_checked_before_the_work(capsys, tmp_path, tiny_run):
     assert rc == 0 and (tmp_path / "new" / "deeper" / "joints.png").is_file(), err  # created
 
 
+@pytest.mark.slow
 def test_a_full_disk_while_saving_keeps_the_last_checkpoint(tmp_path, monkeypatch):
     real_save, calls = torch.save, []
 
