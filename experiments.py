@@ -995,7 +995,8 @@ def plot_joints(clip: Clip, path: str | os.PathLike) -> None:
 def _run(args: argparse.Namespace, argv: list[str], parser: argparse.ArgumentParser) -> int:
     if args.command == "show":
         if not (args.video or args.frames or args.plot):
-            parser.error("nothing to do: give --video PATH.gif, --frames PATH.png or --plot PATH.png")
+            parser.error("nothing to do: give --video PATH.gif, --frames PATH.png or "
+                         "--plot PATH.png")
         for option in ("video", "frames", "plot"):
             target = getattr(args, option)
             wanted = ".gif" if option == "video" else ".png"
@@ -1055,8 +1056,8 @@ def _run(args: argparse.Namespace, argv: list[str], parser: argparse.ArgumentPar
         return 0
     if args.command == "play":
         given = {a[2:].split("=")[0].replace("-", "_") for a in argv if a.startswith("--")}
-        overrides = {k: getattr(args, k) for k in given & {f.name for f in dataclasses.fields(Config)}
-                     if k not in ("motions", "clips")}
+        names = {f.name for f in dataclasses.fields(Config)}
+        overrides = {k: getattr(args, k) for k in given & names if k not in ("motions", "clips")}
         try:
             Config(**overrides)
         except ValueError as error:
@@ -1144,7 +1145,8 @@ def main(argv: list[str] | None = None) -> int:
                     "kinematic playback, watching a policy, the paper's figures, the ablation, "
                     "leave-out and robustness evaluation, export.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    p = sub.add_parser("bench", allow_abbrev=False, help="physics and environment throughput")
+    p = sub.add_parser("bench", allow_abbrev=False,
+                       help="physics and environment throughput")
     p.add_argument("--control-steps", type=int, default=1000,
                    help="control steps to time per case")
     p.add_argument("--train-updates", type=int, default=3,
@@ -1152,12 +1154,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", metavar="PATH", help="also write the figures as JSON to PATH")
     add_config_flags(p)
 
-    p = sub.add_parser("drives", allow_abbrev=False, help="measure how well the joint servos track a moving target")
+    p = sub.add_parser("drives", allow_abbrev=False,
+                       help="measure how well the joint servos track a moving target")
     p.add_argument("--frequency", type=float, default=1.0, help="sine frequency, Hz")
     p.add_argument("--amplitude", type=float, default=0.5, help="sine amplitude, rad")
     add_config_flags(p)
 
-    p = sub.add_parser("show", allow_abbrev=False, help="play a clip kinematically on H1 (no physics): GIF video, "
+    p = sub.add_parser("show", allow_abbrev=False,
+                       help="play a clip kinematically on H1 (no physics): GIF video, "
                        "frames and a plot of the 19 joint angles")
     p.add_argument("motion", help="a motion name (" + ", ".join(MOTIONS) + ") or the path of "
                    "an AMASS .npz, an H2O folder or a .clip.npz")
@@ -1172,7 +1176,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--height", type=int, default=240, help="video height in pixels")
     p.add_argument("--azimuth", type=float, default=150.0, help="camera azimuth, degrees")
 
-    p = sub.add_parser("play", allow_abbrev=False, help="run a checkpoint on a motion with "
+    p = sub.add_parser("play", allow_abbrev=False,
+                       help="run a checkpoint on a motion with "
                        "physics, in the viewer or into --video")
     p.add_argument("checkpoint", help="a checkpoint .pt or a run folder")
     p.add_argument("--motion", required=True, help="the motion (name or clip path)")
@@ -1183,14 +1188,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--fps", type=float, default=25.0, help="frames recorded per second")
     add_config_flags(p)
 
-    p = sub.add_parser("figures", allow_abbrev=False, help="draw the paper's Figs. 3, 5 and 6 from a run folder "
+    p = sub.add_parser("figures", allow_abbrev=False,
+                       help="draw the paper's Figs. 3, 5 and 6 from a run folder "
                        "and a checkpoint")
     p.add_argument("run", help="the training run folder (metrics.jsonl)")
     p.add_argument("--checkpoint", help="checkpoint to evaluate (default: RUN/checkpoint.pt)")
     p.add_argument("--out", default="figures", help="output folder (default: figures/)")
     p.add_argument("--episodes", type=int, default=5, help="evaluation episodes per task")
 
-    p = sub.add_parser("ablation", allow_abbrev=False, help="what instruction learning buys: train each variant "
+    p = sub.add_parser("ablation", allow_abbrev=False,
+                       help="what instruction learning buys: train each variant "
                        "(k_b sweep, no feedforward) with the same seed and budget, evaluate as "
                        "it learns, then tabulate and plot (docs/ablation.md)")
     p.add_argument("--variants", default=",".join(ABLATION_VARIANTS),
@@ -1205,7 +1212,8 @@ def main(argv: list[str] | None = None) -> int:
     add_config_flags(p, AblationConfig)
     p.set_defaults(motions="guitar,golf", steps=1_000_000)   # the budget of each run
 
-    p = sub.add_parser("leaveout", allow_abbrev=False, help="k-fold over motion families: train on all but one "
+    p = sub.add_parser("leaveout", allow_abbrev=False,
+                       help="k-fold over motion families: train on all but one "
                        "family, play the held-out one (and --also) with the policy and replay")
     p.add_argument("--folds", default="families", help="the held-out families: 'families' "
                    "(one fold per family of the motions: the paper's seven as swings, "
@@ -1219,7 +1227,8 @@ def main(argv: list[str] | None = None) -> int:
                    "leaveout.json go")
     add_config_flags(p)
 
-    p = sub.add_parser("robustness", allow_abbrev=False, help="what each motion withstands, with the policy and "
+    p = sub.add_parser("robustness", allow_abbrev=False,
+                       help="what each motion withstands, with the policy and "
                        "with pure replay: the largest push, the mass and friction ranges")
     p.add_argument("checkpoint", help="a checkpoint .pt or a run folder ('none': replay only)")
     p.add_argument("--motions", default="all", help="as for training: names, clip paths, "
@@ -1239,7 +1248,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="a setting passes when at least this share of episodes completes")
     p.add_argument("--json", metavar="PATH", help="also write the table as JSON")
 
-    p = sub.add_parser("export", allow_abbrev=False, help="write a checkpoint's policy alone (no optimiser), "
+    p = sub.add_parser("export", allow_abbrev=False,
+                       help="write a checkpoint's policy alone (no optimiser), "
                        "for shipping")
     p.add_argument("checkpoint", help="a checkpoint .pt or a run folder")
     p.add_argument("output", help="output .pt path")

@@ -91,44 +91,31 @@ OBS_JOINT_POS, OBS_JOINT_VEL = slice(8, 27), slice(27, 46)
 
 @dataclass
 class Config:
-    # --- action, Eqs. (3)-(4) ---
+    # --- the method: Eqs. (3)-(6) and the switching window of Sec. 2.3
     k_b: float = field(default=30.0, metadata={"help": "feedback gain k_b of Eq. (4), in DEGREES: "
                        "the policy can move each joint at most k_b away from the feedforward"})
     k_k: float = field(default=0.9, metadata={"help": "feedback filter coefficient k_k of Eq. (3) "
                        "(0 = no filtering, close to 1 = heavy low-pass)"})
-    # --- reward, Eq. (5) ---
     k_r: float = field(default=0.01, metadata={"help": "reward weight k_r of Eq. (5), per degree "
                        "of pelvis orientation error"})
     k_p: float = field(default=1.0, metadata={"help": "reward weight k_p of Eq. (5), per metre "
                        "of pelvis position error"})
-    # --- feedforward-switching window, Sec. 2.3 ---
     switch_window: int = field(default=3, metadata={"help": "W: for the first W control steps "
                                "after the feedforward changes (every episode start) only the "
                                "alive reward counts and termination is not checked"})
     hold_pelvis: bool = field(default=True, metadata={"help": "during the switching window, weld "
                               "the pelvis to its reference pose (as the reference system did)"})
-    # --- termination, Eq. (6) ---
     max_angle_deg: float = field(default=30.0, metadata={"help": "terminate when the pelvis "
                                  "orientation error exceeds this many degrees, Eq. (6)"})
     max_pos_err: float = field(default=0.3, metadata={"help": "terminate when the pelvis position "
                                "error exceeds this many metres, Eq. (6)"})
     max_episode_steps: int = field(default=1000, metadata={"help": "truncate an episode after "
                                    "this many control steps (the reference's MaxStep)"})
-    random_start: float = field(default=0.0, metadata={"help": "share of training episodes "
-                                "that start at a random frame of the clip (with the clip's "
-                                "velocities) instead of its first; 0 = the reference system, "
-                                "which always starts at frame 1. Evaluation always starts at "
-                                "the first frame"})
-    # --- simulation ---
-    num_envs: int = field(default=24, metadata={"help": "copies of the robot stepped together "
-                          "(the paper used 24)"})
     control_dt: float = field(default=0.02, metadata={"help": "control step in seconds (paper: "
                               "0.02)"})
     physics_dt: float = field(default=0.005, metadata={"help": "physics timestep in seconds; "
                               "control_dt must be a whole multiple of it"})
-    threads: int = field(default=0, metadata={"help": "physics threads (0 = all cores)"})
-    seed: int = field(default=1, metadata={"help": "random seed"})
-    # --- motions and curriculum, Sec. 2.5 ---
+    # --- motions and curriculum, Sec. 2.5
     motions: str = field(default="all", metadata={"help": "comma-separated, mixed: 'all' (the "
                          "paper's seven), motion names (golf, tennis, guitar, violin, wave_both, "
                          "wave_left, wave_right; looked up in --clips), clip paths (AMASS .npz, "
@@ -162,9 +149,16 @@ class Config:
                               "one slot's motion, each copy draws its motion at every episode "
                               "start, a motion with k slots per cycle k times as likely: the "
                               "curriculum for many motions (the generalist)"})
-    # --- PPO, Sec. 2.2 ---
+    random_start: float = field(default=0.0, metadata={"help": "share of training episodes "
+                                "that start at a random frame of the clip (with the clip's "
+                                "velocities) instead of its first; 0 = the reference system, "
+                                "which always starts at frame 1. Evaluation always starts at "
+                                "the first frame"})
+    # --- PPO, Sec. 2.2
     steps: int = field(default=12_000_000, metadata={"help": "total environment steps (summed "
                        "over the copies; paper: 12 M)"})
+    num_envs: int = field(default=24, metadata={"help": "copies of the robot stepped together "
+                          "(the paper used 24)"})
     buffer_size: int = field(default=20480, metadata={"help": "samples collected per PPO update"})
     minibatch_size: int = field(default=2048, metadata={"help": "PPO minibatch ('batch size')"})
     epochs: int = field(default=3, metadata={"help": "passes over the buffer per update"})
@@ -183,14 +177,6 @@ class Config:
     action_clip: float = field(default=3.0, metadata={"help": "u_nn = clip(a, -c, c) / c: the "
                                "reference clamps the network's output to [-3, 3] and divides by "
                                "3, so u_nn is in [-1, 1] and a std of 1 in a is 1/3 in u_nn"})
-    checkpoint_every: int = field(default=400_000, metadata={"help": "save a checkpoint every "
-                                  "this many steps (the reference: 400 000)"})
-    torch_threads: int = field(default=0, metadata={"help": "threads for the networks (0 = all "
-                               "cores)"})
-    precision: str = field(default="auto", metadata={"help": "arithmetic of the actor's matrix "
-                           "products: 'bf16' (bfloat16, float32 weights and sums: 2.4x faster "
-                           "where the CPU has bf16 instructions), 'fp32', or 'auto' (bf16 if "
-                           "the CPU has them)"})
     # --- robustness (not in the paper): what a stabiliser should withstand, to train and test
     start_noise_deg: float = field(default=0.0, metadata={"help": "training: perturb the joint "
                                    "angles at each episode start by up to this many degrees "
@@ -219,6 +205,17 @@ class Config:
                                       "sliding friction by a factor uniform in [min, max], "
                                       "drawn again at every PPO update"})
     friction_scale_max: float = field(default=1.0, metadata={"help": "see friction_scale_min"})
+    # --- system: how the run uses the machine (may change on --resume), reproducibility
+    threads: int = field(default=0, metadata={"help": "physics threads (0 = all cores)"})
+    torch_threads: int = field(default=0, metadata={"help": "threads for the networks (0 = all "
+                               "cores)"})
+    precision: str = field(default="auto", metadata={"help": "arithmetic of the actor's matrix "
+                           "products: 'bf16' (bfloat16, float32 weights and sums: 2.4x faster "
+                           "where the CPU has bf16 instructions), 'fp32', or 'auto' (bf16 if "
+                           "the CPU has them)"})
+    checkpoint_every: int = field(default=400_000, metadata={"help": "save a checkpoint every "
+                                  "this many steps (the reference: 400 000)"})
+    seed: int = field(default=1, metadata={"help": "random seed"})
 
     def __post_init__(self):
         for f in dataclasses.fields(self):     # Config(init_log_std=-1): a float all the same
@@ -1233,8 +1230,8 @@ def _resolve(folder: str) -> Path:
 # What a run may have trained with to make the policy robust; evaluation turns them off
 # (a flag such as --push-impulse turns one on again).
 TRAINING_PERTURBATIONS = {"random_start": 0.0, "start_noise_deg": 0.0, "ff_noise_deg": 0.0,
-                          "ff_shift": 0.0, "ff_posture_deg": 0.0, "push_impulse": 0.0, "mass_scale_min": 1.0,
-                          "mass_scale_max": 1.0, "friction_scale_min": 1.0,
+                          "ff_shift": 0.0, "ff_posture_deg": 0.0, "push_impulse": 0.0,
+                          "mass_scale_min": 1.0, "mass_scale_max": 1.0, "friction_scale_min": 1.0,
                           "friction_scale_max": 1.0}
 
 
@@ -1516,7 +1513,8 @@ def main(argv: list[str] | None = None) -> int:
     add_config_flags(parser)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
-    p = sub.add_parser("clips", allow_abbrev=False, help="find the motion clips, retarget them to H1 and report "
+    p = sub.add_parser("clips", allow_abbrev=False,
+                       help="find the motion clips, retarget them to H1 and report "
                        "the retargeting's quality")
     p.add_argument("--clips", default=str(CLIPS_DIR), metavar="DIR",
                    help="folder of clips: AMASS .npz files, H2O folders or .clip.npz "
@@ -1527,7 +1525,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="H1 clips: prepare_clip's planted-foot tolerance (m)")
     p.add_argument("--json", metavar="PATH", help="also write the report as JSON to PATH")
 
-    p = sub.add_parser("convert", allow_abbrev=False, help="convert an AMASS file or an H2O folder into the "
+    p = sub.add_parser("convert", allow_abbrev=False,
+                       help="convert an AMASS file or an H2O folder into the "
                        "project's clip format (.clip.npz, H1 joint angles and pelvis pose)")
     p.add_argument("input", help="AMASS *_poses.npz / *_stageii.npz, or an H2O clip folder")
     p.add_argument("output", help="output path, ending in .clip.npz")
@@ -2867,7 +2866,8 @@ def load_checkpoint(path: str | os.PathLike, for_training: bool = False,
     if missing:
         raise fail(f"checkpoint is missing {missing}")
     if not isinstance(state["config"], dict):
-        raise fail(f"its config is not a table of settings (found {type(state['config']).__name__})")
+        raise fail(f"its config is not a table of settings (found "
+                   f"{type(state['config']).__name__})")
     try:
         cfg = config_from_checkpoint(state, config_class)
     except (TypeError, ValueError) as error:
