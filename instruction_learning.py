@@ -1102,6 +1102,7 @@ def ppo_update(run: Run, buf: dict[str, np.ndarray]) -> dict:
     flat = {k: torch.from_numpy(v.reshape(T * N, *v.shape[2:])) for k, v in (
         ("obs", buf["obs"]), ("actions", buf["actions"]), ("logp", buf["logp"]),
         ("advantages", advantages), ("returns", returns))}
+    bf16 = use_bf16(cfg)          # once: it reads /proc/cpuinfo
     stats = []
     for _ in range(cfg.epochs):
         order = torch.from_numpy(run.rng.permutation(T * N))
@@ -1109,8 +1110,7 @@ def ppo_update(run: Run, buf: dict[str, np.ndarray]) -> dict:
             idx = order[lo:lo + cfg.minibatch_size]
             loss, info = ppo_loss(run.agent, flat["obs"][idx], flat["actions"][idx],
                                   flat["logp"][idx], flat["advantages"][idx],
-                                  flat["returns"][idx], epsilon, beta, cfg.value_coef,
-                                  use_bf16(cfg))
+                                  flat["returns"][idx], epsilon, beta, cfg.value_coef, bf16)
             run.optimizer.zero_grad()
             loss.backward()
             # clip the actor's and the critic's gradients separately: the value loss is on
