@@ -172,6 +172,56 @@ def play(checkpoint: str, target: str, clips_dir: str, video: str | None, overri
             log(f"wrote {frames_path}")
 
 
+def play_beside_replay(checkpoint: str, target: str, clips_dir: str, path: str | os.PathLike,
+                       fps: float = 8.0, width: int = 200, height: int = 200,
+                       log=print) -> dict:
+    """Pure replay (left) and the policy (right) on the same clip from the same start, with
+    physics, side by side in one GIF. Both are copies of one environment: the replay copy is
+    given u_nn = 0, so its filtered feedback u_fb stays 0 and u_total = u_ff (Eq. 4). A copy
+    whose episode ends (Eq. 6) is held at its last pose, dimmed. Returns, per side, the step
+    its episode ended at and how ("completed" or "terminated")."""
+    agent, norm, cfg = load_policy(checkpoint)
+    cfg = dataclasses.replace(cfg, threads=1, num_envs=2, clips=clips_dir, random_start=0.0)
+    clips = load_motions(cfg, target)
+    if len(clips) != 1:
+        raise MotionFileError(f"{target!r} holds {len(clips)} clips; give one")
+    env = InstructionEnv(cfg, next(iter(clips.values())))
+    obs = env.reset()
+    every = max(1, int(round(1.0 / (fps * cfg.control_dt))))
+    datas = [mujoco.MjData(env.model) for _ in range(2)]
+    for i in range(2):
+        datas[i].qpos[:] = env.qpos[i]
+        mujoco.mj_kinematics(env.model, datas[i])
+    ended: list[tuple[int, str] | None] = [None, None]
+    frames, camera, k = [], tracking_camera(), 0
+    with make_renderer(env.model, height, width) as renderer:
+        while None in ended:
+            u_nn = mean_action(agent, norm, obs, cfg.action_clip)
+            u_nn[0] = 0.0                                  # copy 0: replay
+            obs, _, term, trunc, _ = env.step(u_nn)
+            k += 1
+            for i in range(2):
+                if ended[i] is None and (term[i] or trunc[i]):   # (already reset: keep the
+                    ended[i] = (k, "completed" if trunc[i] else "terminated")   # last pose)
+                elif ended[i] is None:
+                    datas[i].qpos[:] = env.qpos[i]
+                    mujoco.mj_kinematics(env.model, datas[i])
+            if k % every == 0 or None not in ended:
+                tiles = []
+                for i in range(2):
+                    camera.lookat[:] = [datas[i].qpos[0], datas[i].qpos[1], 0.85]
+                    renderer.update_scene(datas[i], camera)
+                    tile = renderer.render().copy()
+                    tiles.append(tile // 2 if ended[i] else tile)
+                frames.append(np.concatenate(tiles, axis=1))
+    write_gif(frames, path, 1.0 / (every * cfg.control_dt))
+    result = {side: {"steps": ended[i][0], "outcome": ended[i][1]}
+              for i, side in enumerate(("replay", "policy"))}
+    log(f"replay {result['replay']['outcome']} after {result['replay']['steps']} steps, "
+        f"policy {result['policy']['outcome']} after {result['policy']['steps']}: wrote {path}")
+    return result
+
+
 def paper_figures(run_dir: str | os.PathLike, checkpoint: str | os.PathLike | None,
                   out_dir: str | os.PathLike, episodes: int = 5, log=print) -> dict:
     """Figs. 3, 5 and 6 of the paper, drawn with matplotlib into out_dir:
@@ -944,13 +994,21 @@ def render_clip(clip: Clip, path: str | os.PathLike | None = None, fps: float = 
     return frames
 
 
-def write_gif(frames: list[np.ndarray], path: str | os.PathLike, fps: float) -> None:
-    import imageio.v3 as iio
+def write_gif(frames: list[np.ndarray], path: str | os.PathLike, fps: float,
+              colors: int = 64) -> None:
+    """An animated GIF with one palette of `colors` for all frames and no dithering: the
+    dither noise of per-frame palettes makes rendered scenes 2-3x larger."""
+    from PIL import Image         # (Pillow comes with matplotlib and imageio)
     path = Path(path)
     if path.suffix.lower() != ".gif":
         raise ValueError(f"{path}: videos are written as GIF; give a path ending in .gif")
+    rgb = [np.ascontiguousarray(f[..., :3]) for f in frames]
+    sample = np.concatenate(rgb[::max(1, len(rgb) // 8)], axis=0)   # ~8 frames make the palette
+    palette = Image.fromarray(sample).quantize(colors=colors, dither=Image.Dither.NONE)
+    images = [Image.fromarray(f).quantize(palette=palette, dither=Image.Dither.NONE) for f in rgb]
     with atomic_path(path, suffix=".gif") as tmp:
-        iio.imwrite(tmp, np.stack(frames), duration=1000.0 / fps, loop=0)
+        images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:],
+                       duration=round(1000.0 / fps), loop=0)
 
 
 def contact_sheet(frames: list[np.ndarray], count: int = 6, columns: int = 3) -> np.ndarray:
