@@ -1156,7 +1156,7 @@ def log_update(run: Run, update: dict, log=print) -> dict:
         run.last_print = now
         rate = (run.step - run.first_step) / (now - run.started)
         log(f"step {run.step:>11,}/{run.end:,}  {rate:6.0f} steps/s  ETA "
-            f"{(run.end - run.step) / max(rate, 1e-9) / 60:6.1f} min  reward "
+            f"{max(run.end - run.step, 0) / max(rate, 1e-9) / 60:6.1f} min  reward "
             f"{row['episode_reward'] or 0:7.2f}  length {row['episode_length'] or 0:6.1f}  " +
             (f"motions mixed ({len(run.motions)})" if cfg.mix_motions else
              f"motion {motion} (slot {slot + 1}/{len(run.cur.slots)}, phase {phase})"))

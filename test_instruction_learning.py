@@ -2393,3 +2393,4 @@ def test_a_full_disk_while_saving_keeps_the_last_checkpoint(tmp_path, monkeypatc
                                                      "metrics.jsonl"]   # no temp file, no lock
     assert not any("ETA -" in line for line in lines)
     assert any("it ends at step 5,760" in line for line in lines)
+    assert all("/5,760" in line for line in lines if line.startswith("step "))  # the real end
