@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 import json
 import os
 import sys
@@ -29,7 +29,7 @@ import mujoco
 import numpy as np
 
 from instruction_learning import (  # noqa: F401  (the method's public functions)
-    OBS_JOINT_POS, OBS_SIZE, in_interval,
+    OBS_JOINT_POS, OBS_SIZE, setting,
     CLIPS_DIR, CheckpointError, Clip, Config, InstructionEnv, JOINT_NAMES, MOTIONS,
     MotionFileError, NUM_JOINTS, OutputError, PAPER_FAMILY, POLICY_KEYS, SCENE_XML,
     TRAINING_PERTURBATIONS, add_config_flags, append_jsonl, atomic_path, check_output,
@@ -270,24 +270,14 @@ def paper_figures(run_dir: str | os.PathLike, checkpoint: str | os.PathLike | No
 @dataclass
 class AblationConfig(Config):
     """Config with the settings of the ablation's variants (not the paper's method)."""
-    feedforward: bool = field(default=True, metadata={"help": "add u_ff in Eq. (4); false: "
-                              "u_total = k_b u_fb, the policy outputs the whole joint target "
-                              "(pure RL; give it a large k_b and the joint reward)"})
-    joint_reward_weight: float = field(default=0.0, metadata={"help": "w_j of a DeepMimic-style "
-                                       "joint-tracking term added to Eq. (5): "
-                                       "w_j exp(-k_j sum_i (theta_i - u_ff,i)^2), radians"})
-    joint_reward_scale: float = field(default=2.0, metadata={"help": "k_j of that term, per "
-                                      "rad^2 (DeepMimic: 2)"})
-    observe_phase: bool = field(default=False, metadata={"help": "append the clip phase "
-                                "k / K in [0, 1] to the observation (47 values): without the "
-                                "feedforward the policy needs it to know where in the motion "
-                                "it is"})
-
-    def __post_init__(self):
-        super().__post_init__()
-        for name in ("joint_reward_weight", "joint_reward_scale"):
-            if not in_interval(getattr(self, name), "[0, inf)"):
-                raise ValueError(f"{name} must be in [0, inf), got {getattr(self, name)!r}")
+    feedforward: bool = setting(True, "", "add u_ff in Eq. (4); false: u_total = k_b u_fb, "
+                                "the policy outputs the whole joint target (pure RL)")
+    joint_reward_weight: float = setting(0.0, "[0, inf)", "w_j of a DeepMimic-style term added "
+                                         "to Eq. (5): w_j exp(-k_j sum_i (theta_i - u_ff,i)^2)")
+    joint_reward_scale: float = setting(2.0, "[0, inf)", "k_j of that term, per rad^2 "
+                                        "(DeepMimic: 2)")
+    observe_phase: bool = setting(False, "", "append the clip phase k / K in [0, 1] to the "
+                                  "observation (47 values)")
 
     @property
     def obs_size(self) -> int:

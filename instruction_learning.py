@@ -89,133 +89,91 @@ OBS_JOINT_POS, OBS_JOINT_VEL = slice(8, 27), slice(27, 46)
 # 1. Configuration
 # =============================================================================================
 
+def setting(default, valid: str = "", doc: str = ""):
+    """A Config field: its default, the interval check_config holds it to ("[0, 1)": "[" and
+    "]" ends included, "(" and ")" excluded; "": only the type is checked) and its one-line
+    help, which is also its command-line flag's."""
+    return field(default=default, metadata={"help": doc, **({"range": valid} if valid else {})})
+
+
 @dataclass
 class Config:
     # --- the method: Eqs. (3)-(6) and the switching window of Sec. 2.3
-    k_b: float = field(default=30.0, metadata={"help": "feedback gain k_b of Eq. (4), in DEGREES: "
-                       "the policy can move each joint at most k_b away from the feedforward"})
-    k_k: float = field(default=0.9, metadata={"help": "feedback filter coefficient k_k of Eq. (3) "
-                       "(0 = no filtering, close to 1 = heavy low-pass)"})
-    k_r: float = field(default=0.01, metadata={"help": "reward weight k_r of Eq. (5), per degree "
-                       "of pelvis orientation error"})
-    k_p: float = field(default=1.0, metadata={"help": "reward weight k_p of Eq. (5), per metre "
-                       "of pelvis position error"})
-    switch_window: int = field(default=3, metadata={"help": "W: for the first W control steps "
-                               "after the feedforward changes (every episode start) only the "
-                               "alive reward counts and termination is not checked"})
-    hold_pelvis: bool = field(default=True, metadata={"help": "during the switching window, weld "
-                              "the pelvis to its reference pose (as the reference system did)"})
-    max_angle_deg: float = field(default=30.0, metadata={"help": "terminate when the pelvis "
-                                 "orientation error exceeds this many degrees, Eq. (6)"})
-    max_pos_err: float = field(default=0.3, metadata={"help": "terminate when the pelvis position "
-                               "error exceeds this many metres, Eq. (6)"})
-    max_episode_steps: int = field(default=1000, metadata={"help": "truncate an episode after "
-                                   "this many control steps (the reference's MaxStep)"})
-    control_dt: float = field(default=0.02, metadata={"help": "control step in seconds (paper: "
-                              "0.02)"})
-    physics_dt: float = field(default=0.005, metadata={"help": "physics timestep in seconds; "
-                              "control_dt must be a whole multiple of it"})
+    k_b: float = setting(30.0, "[0, 360]", "Eq. (4): feedback gain, DEGREES (u_fb in [-1, 1])")
+    k_k: float = setting(0.9, "[0, 1)", "Eq. (3): low-pass coefficient of u_fb (0: no filter)")
+    k_r: float = setting(0.01, "[0, inf)", "Eq. (5): weight per degree of orientation error")
+    k_p: float = setting(1.0, "[0, inf)", "Eq. (5): weight per metre of position error")
+    switch_window: int = setting(3, "[0, inf)", "Sec. 2.3: W steps after each episode start "
+                                 "with the alive reward only and no termination")
+    hold_pelvis: bool = setting(True, "", "weld the pelvis to its reference in the switching "
+                                "window (as the reference system)")
+    max_angle_deg: float = setting(30.0, "(0, 180]", "Eq. (6): the largest orientation error")
+    max_pos_err: float = setting(0.3, "(0, inf)", "Eq. (6): the largest position error, m")
+    max_episode_steps: int = setting(1000, "[1, inf)", "truncate an episode after this many "
+                                     "control steps (the reference's MaxStep)")
+    control_dt: float = setting(0.02, "(0, 1]", "control step, s (paper: 0.02)")
+    physics_dt: float = setting(0.005, "(0, 1]", "physics step, s (control_dt / a whole number)")
     # --- motions and curriculum, Sec. 2.5
-    motions: str = field(default="all", metadata={"help": "comma-separated, mixed: 'all' (the "
-                         "paper's seven), motion names (golf, tennis, guitar, violin, wave_both, "
-                         "wave_left, wave_right; looked up in --clips), clip paths (AMASS .npz, "
-                         "H2O folder, .clip.npz) and folders of clips"})
-    clips: str = field(default="clips", metadata={"help": "folder of clips (AMASS .npz, H2O "
-                       "folders or .clip.npz), motions matched by name prefix"})
-    prepare_clips: bool = field(default=True, metadata={"help": "imported H1 clips (H2O "
-                                "folders, .clip.npz): put the planted soles flat on the floor "
-                                "and the centre of mass over the feet (prepare_clip), as this "
-                                "project's own retargeting does; false: play them as they are"})
-    planted_tol: float = field(default=0.05, metadata={"help": "prepare_clip: a foot counts as "
-                               "planted when its lowest sole point is within this many metres "
-                               "of the other foot's"})
-    anchor_feet: bool = field(default=True, metadata={"help": "prepare_clip: keep the standing "
-                              "feet from turning and sliding on the floor (the turn goes into "
-                              "the waist), as H1's loaded feet cannot swivel"})
-    hold_feet: bool = field(default=False, metadata={"help": "prepare_clip: also hold each "
-                            "standing foot where it was put down, one by one (the leg reaches "
-                            "for it, the hip yaw turns it back), where anchor_feet takes out "
-                            "only their common turn and slide"})
-    slot_seconds: float = field(default=300.0, metadata={"help": "phase 1: simulated seconds "
-                                "per curriculum slot (per copy)"})
-    fast_slot_seconds: float = field(default=30.0, metadata={"help": "phase 2: simulated seconds "
-                                     "per curriculum slot"})
-    fast_phase_fraction: float = field(default=2 / 12, metadata={"help": "share of the run in "
-                                       "phase 2 (paper: the last 2 M of 12 M steps)"})
-    curriculum: str = field(default="", metadata={"help": "the slot pattern, comma-separated "
-                            "motion names (empty: the paper's 13 slots for its motions, else "
-                            "built from the motions by curriculum_pattern)"})
-    mix_motions: bool = field(default=False, metadata={"help": "instead of all copies playing "
-                              "one slot's motion, each copy draws its motion at every episode "
-                              "start, a motion with k slots per cycle k times as likely: the "
-                              "curriculum for many motions (the generalist)"})
-    random_start: float = field(default=0.0, metadata={"help": "share of training episodes "
-                                "that start at a random frame of the clip (with the clip's "
-                                "velocities) instead of its first; 0 = the reference system, "
-                                "which always starts at frame 1. Evaluation always starts at "
-                                "the first frame"})
+    motions: str = setting("all", "", "comma-separated mix: 'all' (the paper's seven), motion "
+                           "names, clip paths (AMASS .npz, H2O folder, .clip.npz), folders")
+    clips: str = setting("clips", "", "folder where motion names are looked up (name prefix)")
+    prepare_clips: bool = setting(True, "", "imported H1 clips: soles flat, centre of mass over "
+                                  "the feet (prepare_clip); false: as they are")
+    planted_tol: float = setting(0.05, "(0, inf)", "prepare_clip: a foot stands within this "
+                                 "many m of the other foot's sole")
+    anchor_feet: bool = setting(True, "", "prepare_clip: standing feet do not turn or slide "
+                                "(the turn goes into the waist)")
+    hold_feet: bool = setting(False, "", "prepare_clip: also hold each standing foot where it "
+                              "was put down")
+    slot_seconds: float = setting(300.0, "(0, inf)", "phase 1: simulated s per slot and copy")
+    fast_slot_seconds: float = setting(30.0, "(0, inf)", "phase 2: simulated s per slot")
+    fast_phase_fraction: float = setting(2 / 12, "[0, 1)", "share of the run in phase 2 "
+                                         "(paper: the last 2 M of 12 M steps)")
+    curriculum: str = setting("", "", "the slot pattern, comma-separated motions (empty: the "
+                              "paper's, or plan_curriculum's for other motions)")
+    mix_motions: bool = setting(False, "", "each copy draws its motion at every episode start, "
+                                "weighted by its slots (the generalist)")
+    random_start: float = setting(0.0, "[0, 1]", "share of training episodes that start at a "
+                                  "random frame (0: the reference system)")
     # --- PPO, Sec. 2.2
-    steps: int = field(default=12_000_000, metadata={"help": "total environment steps (summed "
-                       "over the copies; paper: 12 M)"})
-    num_envs: int = field(default=24, metadata={"help": "copies of the robot stepped together "
-                          "(the paper used 24)"})
-    buffer_size: int = field(default=20480, metadata={"help": "samples collected per PPO update"})
-    minibatch_size: int = field(default=2048, metadata={"help": "PPO minibatch ('batch size')"})
-    epochs: int = field(default=3, metadata={"help": "passes over the buffer per update"})
-    learning_rate: float = field(default=3e-4, metadata={"help": "Adam step size, decays "
-                                 "linearly to 0 over the run"})
-    clip_epsilon: float = field(default=0.2, metadata={"help": "PPO clip range epsilon, decays "
-                                "linearly to 0.1"})
-    entropy_beta: float = field(default=0.005, metadata={"help": "entropy bonus beta, decays "
-                                "linearly to 1e-5"})
-    gamma: float = field(default=0.995, metadata={"help": "discount factor"})
-    gae_lambda: float = field(default=0.95, metadata={"help": "GAE lambda"})
-    value_coef: float = field(default=0.5, metadata={"help": "weight of the value loss"})
-    max_grad_norm: float = field(default=0.5, metadata={"help": "gradient norm clip"})
-    init_log_std: float = field(default=0.0, metadata={"help": "initial log std of the Gaussian "
-                                "policy over the network's output a"})
-    action_clip: float = field(default=3.0, metadata={"help": "u_nn = clip(a, -c, c) / c: the "
-                               "reference clamps the network's output to [-3, 3] and divides by "
-                               "3, so u_nn is in [-1, 1] and a std of 1 in a is 1/3 in u_nn"})
+    steps: int = setting(12_000_000, "[1, inf)", "environment steps, summed over the copies")
+    num_envs: int = setting(24, "[1, inf)", "copies of the robot stepped together (paper: 24)")
+    buffer_size: int = setting(20480, "[1, inf)", "samples collected per PPO update")
+    minibatch_size: int = setting(2048, "[1, inf)", "PPO minibatch ('batch size')")
+    epochs: int = setting(3, "[1, inf)", "passes over the buffer per update")
+    learning_rate: float = setting(3e-4, "(0, inf)", "Adam step size, decays linearly to 0")
+    clip_epsilon: float = setting(0.2, "(0, 1]", "PPO clip range, decays linearly to 0.1")
+    entropy_beta: float = setting(0.005, "[0, inf)", "entropy bonus, decays linearly to 1e-5")
+    gamma: float = setting(0.995, "[0, 1]", "discount factor")
+    gae_lambda: float = setting(0.95, "[0, 1]", "GAE lambda")
+    value_coef: float = setting(0.5, "[0, inf)", "weight of the value loss")
+    max_grad_norm: float = setting(0.5, "(0, inf)", "gradient norm clip")
+    init_log_std: float = setting(0.0, "[-20, 5]", "initial log std of the Gaussian over a")
+    action_clip: float = setting(3.0, "(0, inf)", "u_nn = clip(a, -c, c) / c (the reference: 3)")
     # --- robustness (not in the paper): what a stabiliser should withstand, to train and test
-    start_noise_deg: float = field(default=0.0, metadata={"help": "training: perturb the joint "
-                                   "angles at each episode start by up to this many degrees "
-                                   "(uniform)"})
-    ff_noise_deg: float = field(default=0.0, metadata={"help": "add Gaussian noise of this "
-                                "std (degrees) to the feedforward u_ff at every step"})
-    ff_shift: float = field(default=0.0, metadata={"help": "play each episode's feedforward "
-                            "shifted in time by up to this many seconds either way (uniform); "
-                            "the reference of Eqs. (5)-(6) is not shifted"})
-    ff_posture_deg: float = field(default=0.0, metadata={"help": "training: at each episode "
-                                  "start draw d uniform in [-x, x] degrees and stand the whole "
-                                  "feedforward straighter or more bent: d added to both knees, "
-                                  "-d/2 to both hip and ankle pitches (the feet stay flat, under "
-                                  "the hips); one policy then meets postures its clips lack"})
-    push_impulse: float = field(default=0.0, metadata={"help": "push the pelvis horizontally, "
-                                "in a random direction, with this impulse (N s) spread over "
-                                "one control step"})
-    push_interval: float = field(default=2.0, metadata={"help": "seconds between two pushes "
-                                 "of a copy (the first at a random time in the first interval, "
-                                 "after the switching window)"})
-    mass_scale_min: float = field(default=1.0, metadata={"help": "scale each copy's body "
-                                  "masses and inertias by a factor uniform in [min, max], drawn "
-                                  "again at every PPO update"})
-    mass_scale_max: float = field(default=1.0, metadata={"help": "see mass_scale_min"})
-    friction_scale_min: float = field(default=1.0, metadata={"help": "scale each copy's "
-                                      "sliding friction by a factor uniform in [min, max], "
-                                      "drawn again at every PPO update"})
-    friction_scale_max: float = field(default=1.0, metadata={"help": "see friction_scale_min"})
+    start_noise_deg: float = setting(0.0, "[0, 180]", "training: joint angles at each episode "
+                                     "start perturbed by up to this, deg (uniform)")
+    ff_noise_deg: float = setting(0.0, "[0, 180]", "Gaussian noise on u_ff every step, std deg")
+    ff_shift: float = setting(0.0, "[0, inf)", "each episode's u_ff shifted in time by up to "
+                              "this, s (the reference of Eqs. 5-6 is not)")
+    ff_posture_deg: float = setting(0.0, "[0, 90]", "training: u_ff stood straighter or more "
+                                    "bent by d in [-x, x] deg per episode (POSTURE_DIRECTION)")
+    push_impulse: float = setting(0.0, "[0, inf)", "horizontal push of the pelvis, N s, in a "
+                                  "random direction over one control step")
+    push_interval: float = setting(2.0, "(0, inf)", "seconds between two pushes of a copy")
+    mass_scale_min: float = setting(1.0, "(0, inf)", "each copy's masses and inertias scaled "
+                                    "by U[min, max], drawn at every PPO update")
+    mass_scale_max: float = setting(1.0, "(0, inf)", "see mass_scale_min")
+    friction_scale_min: float = setting(1.0, "(0, inf)", "each copy's sliding friction scaled "
+                                        "by U[min, max], drawn at every PPO update")
+    friction_scale_max: float = setting(1.0, "(0, inf)", "see friction_scale_min")
     # --- system: how the run uses the machine (may change on --resume), reproducibility
-    threads: int = field(default=0, metadata={"help": "physics threads (0 = all cores)"})
-    torch_threads: int = field(default=0, metadata={"help": "threads for the networks (0 = all "
-                               "cores)"})
-    precision: str = field(default="auto", metadata={"help": "arithmetic of the actor's matrix "
-                           "products: 'bf16' (bfloat16, float32 weights and sums: 2.4x faster "
-                           "where the CPU has bf16 instructions), 'fp32', or 'auto' (bf16 if "
-                           "the CPU has them)"})
-    checkpoint_every: int = field(default=400_000, metadata={"help": "save a checkpoint every "
-                                  "this many steps (the reference: 400 000)"})
-    seed: int = field(default=1, metadata={"help": "random seed"})
+    threads: int = setting(0, "[0, inf)", "physics threads (0: all cores)")
+    torch_threads: int = setting(0, "[0, inf)", "threads for the networks (0: all cores)")
+    precision: str = setting("auto", "", "the actor's matrix products: bf16, fp32 or auto "
+                             "(bf16 where the CPU has bf16 instructions)")
+    checkpoint_every: int = setting(400_000, "[1, inf)", "steps between checkpoints")
+    seed: int = setting(1, "[0, inf)", "random seed")
 
     def __post_init__(self):
         for f in dataclasses.fields(self):     # Config(init_log_std=-1): a float all the same
@@ -2557,26 +2515,10 @@ def load_motions(cfg: Config, spec: str | None = None, model: mujoco.MjModel | N
 # 13. Plumbing: settings checks, files written whole, run folders, checkpoints
 # =============================================================================================
 
-# What each setting may be: an interval, "[" and "]" ends included, "(" and ")" excluded.
-# check_config tests them whenever a Config is made: from the flags, from a checkpoint, in a
-# notebook, by dataclasses.replace. Settings not listed only need the right type.
-CONFIG_RANGES = {
-    "k_b": "[0, 360]", "k_k": "[0, 1)", "k_r": "[0, inf)", "k_p": "[0, inf)",
-    "switch_window": "[0, inf)", "max_angle_deg": "(0, 180]", "max_pos_err": "(0, inf)",
-    "max_episode_steps": "[1, inf)", "random_start": "[0, 1]",
-    "num_envs": "[1, inf)", "control_dt": "(0, 1]", "physics_dt": "(0, 1]", "threads": "[0, inf)",
-    "seed": "[0, inf)", "planted_tol": "(0, inf)", "slot_seconds": "(0, inf)",
-    "fast_slot_seconds": "(0, inf)", "fast_phase_fraction": "[0, 1)",
-    "steps": "[1, inf)", "buffer_size": "[1, inf)", "minibatch_size": "[1, inf)",
-    "epochs": "[1, inf)", "learning_rate": "(0, inf)", "clip_epsilon": "(0, 1]",
-    "entropy_beta": "[0, inf)", "gamma": "[0, 1]", "gae_lambda": "[0, 1]",
-    "value_coef": "[0, inf)", "max_grad_norm": "(0, inf)", "init_log_std": "[-20, 5]",
-    "action_clip": "(0, inf)", "checkpoint_every": "[1, inf)", "torch_threads": "[0, inf)",
-    "start_noise_deg": "[0, 180]", "ff_noise_deg": "[0, 180]", "ff_shift": "[0, inf)",
-    "ff_posture_deg": "[0, 90]", "push_impulse": "[0, inf)", "push_interval": "(0, inf)",
-    "mass_scale_min": "(0, inf)", "mass_scale_max": "(0, inf)",
-    "friction_scale_min": "(0, inf)", "friction_scale_max": "(0, inf)",
-}
+# What each setting may be (Config's `setting`): check_config tests it whenever a Config is
+# made: from the flags, from a checkpoint, in a notebook, by dataclasses.replace.
+CONFIG_RANGES = {f.name: f.metadata["range"] for f in dataclasses.fields(Config)
+                 if "range" in f.metadata}
 
 
 def in_interval(value: float, interval: str) -> bool:
@@ -2603,8 +2545,9 @@ def check_config(cfg) -> None:
                 raise fail(f.name, "a whole number" if whole else "a number")
             if not np.isfinite(value):
                 raise fail(f.name, "a finite number")
-            if f.name in CONFIG_RANGES and not in_interval(value, CONFIG_RANGES[f.name]):
-                raise fail(f.name, "in " + CONFIG_RANGES[f.name])
+            interval = f.metadata.get("range")
+            if interval and not in_interval(value, interval):
+                raise fail(f.name, "in " + interval)
         if kind is str and not isinstance(value, str):
             raise fail(f.name, "text")
     substeps = cfg.control_dt / cfg.physics_dt
