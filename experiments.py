@@ -7,7 +7,8 @@ through its public functions:
   - robustness: the largest push and the mass and friction ranges each motion withstands
   - the ablation: what instruction learning buys (a k_b sweep, pure RL; not in the paper)
   - leave-out evaluation on motion families never trained on
-  - the joint-drive check and the benchmark; export of a policy for shipping
+  - the clips report (how well each clip was retargeted or prepared), the joint-drive check
+    and the benchmark; export of a policy for shipping
 
 Run `python experiments.py --help` (or `python instruction_learning.py COMMAND ...`, which
 forwards these commands here).
@@ -29,12 +30,13 @@ import mujoco
 import numpy as np
 
 from instruction_learning import (  # noqa: F401  (the method's public functions)
-    OBS_JOINT_POS, OBS_SIZE, setting,
+    OBS_JOINT_POS, OBS_SIZE, setting, anchor_planted_feet, h1_kinematics, prepare_clip,
+    standing_feet,
     CLIPS_DIR, CheckpointError, Clip, Config, InstructionEnv, JOINT_NAMES, MOTIONS,
     MotionFileError, NUM_JOINTS, OutputError, PAPER_FAMILY, POLICY_KEYS, SCENE_XML,
     TRAINING_PERTURBATIONS, add_config_flags, append_jsonl, atomic_path, check_output,
     collect_rollout, config_from_args, evaluate, evaluate_clip, find_motion,
-    load_checkpoint, load_model, load_motion, load_motions, load_policy, mean_action,
+    given_settings, load_checkpoint, load_model, load_motion, load_motions, load_policy, mean_action,
     motion_paths, pose_h1, ppo_update, read_jsonl, read_metrics, repair_jsonl,
     sample_clip, save_checkpoint, tracking_trace, train, train_one_update, training_run,
     use_bf16, write_json_atomic,
@@ -660,8 +662,89 @@ def leave_out(base: Config, folds: list[list[str]], run_dir: str | os.PathLike,
 
 
 # =============================================================================================
-# 3. Joint-drive check, benchmark, and seeing a clip
+# 3. The clips report, the joint-drive check, the benchmark, and seeing a clip
 # =============================================================================================
+
+def one_foot_support(clip: Clip, model: mujoco.MjModel,
+                     planted_tol: float = 0.05) -> tuple[float, float]:
+    """Where a clip stands on one foot (standing_feet), how far beside that foot's centre
+    line its centre of mass is, sideways. H1 has no ankle roll, and its foot touches the
+    floor on the centre line at the heel and on a toe bar 8.8 cm wide (h1/h1.xml), so
+    sideways it can carry the weight only within about 2 cm of that line: a clip that asks
+    for more falls sideways whatever the joints do, unless the policy moves the weight.
+    Returns the share of frames on one foot and the largest sideways offset (m)."""
+    _, lowest = h1_kinematics(clip.joints, clip.pelvis_pos, clip.pelvis_quat, model)
+    planted = standing_feet(lowest, planted_tol)
+    one = np.flatnonzero(planted.sum(axis=1) == 1)
+    data = mujoco.MjData(model)
+    feet = [(model.body(f"{side}_ankle_link").id, model.site(f"{side}_foot").id)
+            for side in ("left", "right")]
+    beside = 0.0
+    for t in one:
+        pose_h1(model, data, clip.pelvis_pos[t], clip.pelvis_quat[t], clip.joints[t], com=True)
+        body, site = feet[int(np.argmax(planted[t]))]
+        sideways = data.xmat[body].reshape(3, 3)[:, 1]            # the foot's y axis
+        beside = max(beside, abs((data.subtree_com[1] - data.site_xpos[site])[:2]
+                                 @ sideways[:2]) / max(np.hypot(*sideways[:2]), 1e-9))
+    return len(one) / max(len(clip.time), 1), float(beside)
+
+
+def clips_report(motions: str, clips_dir: str | os.PathLike = CLIPS_DIR,
+                 planted_tol: float = Config.planted_tol, json_path: str | None = None) -> dict:
+    """`clips`: each motion's clip as training plays it, and how good it is (a row per motion):
+    AMASS files, the retargeting's report; imported H1 clips, where their soles are and what
+    prepare_clip moves; both, how much they stand on one foot (one_foot_support)."""
+    model = load_model()
+    paths = motion_paths(motions, clips_dir)
+    report = {}
+    print(f"{'motion':11s} {'clip':34s} {'frames':>6s} {'s':>5s} {'keypoint err (m)':>16s} "
+          f"{'clamped':>8s} {'foot slide (m)':>14s} {'balance shift (m)':>17s} "
+          f"{'one foot':>8s} {'CoM beside it':>13s}")
+    for name, path in paths.items():
+        clip, rep = load_motion(path, model)
+        row = {"path": str(path), "frames": len(clip.time), "seconds": clip.duration}
+        notes, played = "", clip                     # played: as the environment plays it
+        if rep is not None:
+            row.update(dataclasses.asdict(rep))
+            columns = f"{rep.mean_keypoint_error:16.3f} {rep.clamped_fraction:8.1%} " \
+                f"{rep.foot_slide:14.3f} {rep.balance_shift_max:17.3f}"
+        else:     # an imported H1 clip: where its soles are, what prepare_clip moves
+            _, lowest = h1_kinematics(clip.joints, clip.pelvis_pos, clip.pelvis_quat, model)
+            row["lower_sole_min"], row["lower_sole_max"] = (
+                float(f(lowest.min(axis=1))) for f in (np.min, np.max))
+            _, row["feet_turn_deg"], row["feet_slide_m"] = anchor_planted_feet(
+                clip, standing_feet(lowest, planted_tol), model)
+            played, row["balance_shift_max"] = prepare_clip(clip, model, planted_tol)
+            for key, c in (("", played), ("_data", clip)):     # the largest step per frame
+                row["pelvis_step_max" + key] = float(np.linalg.norm(
+                    np.diff(c.pelvis_pos, axis=0), axis=1).max())
+                row["joint_step_max" + key] = float(np.abs(np.diff(c.joints, axis=0)).max())
+            columns = f"{'(H1 clip)':>16s} {'':8s} {row['feet_slide_m']:14.3f} " \
+                f"{row['balance_shift_max']:17.3f}"
+            notes = f"  lower sole {100 * row['lower_sole_min']:+.1f} to " \
+                f"{100 * row['lower_sole_max']:+.1f} cm, standing feet turn " \
+                f"{row['feet_turn_deg']:.0f} deg; largest step per frame prepared (data): " \
+                f"pelvis {100 * row['pelvis_step_max']:.1f} " \
+                f"({100 * row['pelvis_step_max_data']:.1f}) cm, joint " \
+                f"{row['joint_step_max']:.2f} ({row['joint_step_max_data']:.2f}) rad"
+        row["one_foot_share"], row["one_foot_com_beside_max"] = one_foot_support(
+            played, model, planted_tol)
+        report[name] = row
+        print(f"{name:11s} {path.name:34s} {len(clip.time):6d} {clip.duration:5.1f} "
+              f"{columns} {row['one_foot_share']:8.0%} "
+              f"{100 * row['one_foot_com_beside_max']:10.1f} cm{notes}")
+    print("keypoint err: mean distance between H1's and the (scaled) human's knees, ankles, "
+          "elbows and hands, relative to the middle of the hips; H1 clips: how far and "
+          "how much the standing feet slide and turn on the floor, the pelvis shift of "
+          "prepare_clip, the height of the lower sole above the floor, and the largest "
+          "pelvis and joint step from one frame to the next, prepared and in the data; "
+          "one foot: the share of frames on one foot, and how far beside that foot's "
+          "centre line the centre of mass is there, sideways, at most (H1's foot carries "
+          "it within ~2 cm: one_foot_support)")
+    if json_path:
+        write_json_atomic(json_path, report)
+    return report
+
 
 def measure_joint_tracking(cfg: Config, frequency: float = 1.0, amplitude: float = 0.5,
                            seconds: float = 3.0, aim_ahead: bool = True) -> dict[str, float]:
@@ -983,6 +1066,11 @@ def plot_joints(clip: Clip, path: str | os.PathLike) -> None:
 # =============================================================================================
 
 def _run(args: argparse.Namespace, argv: list[str], parser: argparse.ArgumentParser) -> int:
+    if args.command == "clips":
+        if args.json:
+            check_output(args.json, "--json")
+        clips_report(args.motions, args.clips, args.planted_tol, args.json)
+        return 0
     if args.command == "show":
         if not (args.video or args.frames or args.plot):
             parser.error("nothing to do: give --video PATH.gif, --frames PATH.png or "
@@ -1045,9 +1133,7 @@ def _run(args: argparse.Namespace, argv: list[str], parser: argparse.ArgumentPar
         paper_figures(args.run, args.checkpoint, args.out, args.episodes)
         return 0
     if args.command == "play":
-        given = {a[2:].split("=")[0].replace("-", "_") for a in argv if a.startswith("--")}
-        names = {f.name for f in dataclasses.fields(Config)}
-        overrides = {k: getattr(args, k) for k in given & names if k not in ("motions", "clips")}
+        overrides = {k: getattr(args, k) for k in given_settings(argv) - {"motions", "clips"}}
         try:
             Config(**overrides)
         except ValueError as error:
@@ -1135,6 +1221,18 @@ def main(argv: list[str] | None = None) -> int:
                     "kinematic playback, watching a policy, the paper's figures, the ablation, "
                     "leave-out and robustness evaluation, export.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    p = sub.add_parser("clips", allow_abbrev=False,
+                       help="find the motion clips, retarget them to H1 and report "
+                       "the retargeting's quality")
+    p.add_argument("--clips", default=str(CLIPS_DIR), metavar="DIR",
+                   help="folder of clips: AMASS .npz files, H2O folders or .clip.npz "
+                        "(default: the project's clips/)")
+    p.add_argument("--motions", default="all", help="as for training: 'all', motion names "
+                   "(" + ", ".join(MOTIONS) + "), clip paths and folders, comma-separated")
+    p.add_argument("--planted-tol", type=float, default=Config.planted_tol,
+                   help="H1 clips: prepare_clip's planted-foot tolerance (m)")
+    p.add_argument("--json", metavar="PATH", help="also write the report as JSON to PATH")
+
     p = sub.add_parser("bench", allow_abbrev=False,
                        help="physics and environment throughput")
     p.add_argument("--control-steps", type=int, default=1000,

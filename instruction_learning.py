@@ -1308,65 +1308,12 @@ def evaluate(checkpoint: str | None, motions: str | list[str], clips_dir: str, e
 # 11. Command line
 # =============================================================================================
 
-def _motion_command(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
-    model = load_model()
-    if args.command == "clips":
-        if args.json:
-            check_output(args.json, "--json")
-        paths = motion_paths(args.motions, args.clips)
-        report = {}
-        print(f"{'motion':11s} {'clip':34s} {'frames':>6s} {'s':>5s} {'keypoint err (m)':>16s} "
-              f"{'clamped':>8s} {'foot slide (m)':>14s} {'balance shift (m)':>17s} "
-              f"{'one foot':>8s} {'CoM beside it':>13s}")
-        for name, path in paths.items():
-            clip, rep = load_motion(path, model)
-            row = {"path": str(path), "frames": len(clip.time), "seconds": clip.duration}
-            notes, played = "", clip                     # played: as the environment plays it
-            if rep is not None:
-                row.update(dataclasses.asdict(rep))
-                columns = f"{rep.mean_keypoint_error:16.3f} {rep.clamped_fraction:8.1%} " \
-                    f"{rep.foot_slide:14.3f} {rep.balance_shift_max:17.3f}"
-            else:     # an imported H1 clip: where its soles are, what prepare_clip moves
-                _, lowest = h1_kinematics(clip.joints, clip.pelvis_pos, clip.pelvis_quat, model)
-                row["lower_sole_min"], row["lower_sole_max"] = (
-                    float(f(lowest.min(axis=1))) for f in (np.min, np.max))
-                _, row["feet_turn_deg"], row["feet_slide_m"] = anchor_planted_feet(
-                    clip, standing_feet(lowest, args.planted_tol), model)
-                played, row["balance_shift_max"] = prepare_clip(clip, model, args.planted_tol)
-                for key, c in (("", played), ("_data", clip)):     # the largest step per frame
-                    row["pelvis_step_max" + key] = float(np.linalg.norm(
-                        np.diff(c.pelvis_pos, axis=0), axis=1).max())
-                    row["joint_step_max" + key] = float(np.abs(np.diff(c.joints, axis=0)).max())
-                columns = f"{'(H1 clip)':>16s} {'':8s} {row['feet_slide_m']:14.3f} " \
-                    f"{row['balance_shift_max']:17.3f}"
-                notes = f"  lower sole {100 * row['lower_sole_min']:+.1f} to " \
-                    f"{100 * row['lower_sole_max']:+.1f} cm, standing feet turn " \
-                    f"{row['feet_turn_deg']:.0f} deg; largest step per frame prepared (data): " \
-                    f"pelvis {100 * row['pelvis_step_max']:.1f} " \
-                    f"({100 * row['pelvis_step_max_data']:.1f}) cm, joint " \
-                    f"{row['joint_step_max']:.2f} ({row['joint_step_max_data']:.2f}) rad"
-            row["one_foot_share"], row["one_foot_com_beside_max"] = one_foot_support(
-                played, model, args.planted_tol)
-            report[name] = row
-            print(f"{name:11s} {path.name:34s} {len(clip.time):6d} {clip.duration:5.1f} "
-                  f"{columns} {row['one_foot_share']:8.0%} "
-                  f"{100 * row['one_foot_com_beside_max']:10.1f} cm{notes}")
-        print("keypoint err: mean distance between H1's and the (scaled) human's knees, ankles, "
-              "elbows and hands, relative to the middle of the hips; H1 clips: how far and "
-              "how much the standing feet slide and turn on the floor, the pelvis shift of "
-              "prepare_clip, the height of the lower sole above the floor, and the largest "
-              "pelvis and joint step from one frame to the next, prepared and in the data; "
-              "one foot: the share of frames on one foot, and how far beside that foot's "
-              "centre line the centre of mass is there, sideways, at most (H1's foot carries "
-              "it within ~2 cm: one_foot_support)")
-        if args.json:
-            write_json_atomic(args.json, report)
-        return 0
-    # convert
+def _convert_command(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    """An AMASS file or an H2O folder as a .clip.npz."""
     if not args.output.endswith(".clip.npz"):
         parser.error(f"the output must end in .clip.npz, got {args.output}")
     check_output(args.output, "output")
-    clip, rep = load_motion(args.input, model)
+    clip, rep = load_motion(args.input, load_model())
     save_clip(clip, args.output, source=str(args.input))
     print(f"wrote {args.output}: {len(clip.time)} frames, {clip.duration:.2f} s")
     if rep is not None:
@@ -1379,12 +1326,16 @@ def _motion_command(args: argparse.Namespace, parser: argparse.ArgumentParser) -
 def _learning_command(args: argparse.Namespace, argv: list[str],
                       parser: argparse.ArgumentParser) -> int:
     """Train (default), resume, evaluate or play."""
-    given = {a[2:].split("=")[0].replace("-", "_") for a in argv if a.startswith("--")}
-    config_names = {f.name for f in dataclasses.fields(Config)}
-    overrides = {k: getattr(args, k) for k in given & config_names
-                 if k not in ("motions", "clips")}
     if sum(bool(x) for x in (args.eval, args.play, args.resume)) > 1:
         parser.error("give only one of --eval, --play and --resume")
+    if args.play:         # watching a policy is tooling: experiments.py's `play` does it
+        if not args.motion:
+            parser.error("--play needs --motion NAME (or a clip path)")
+        import experiments
+        i = next(i for i, a in enumerate(argv) if a.split("=")[0] == "--play")
+        return experiments.main(["play", args.play, *argv[:i], *argv[i + 2 - ("=" in argv[i]):]])
+    given = given_settings(argv)
+    overrides = {k: getattr(args, k) for k in given - {"motions", "clips"}}
     try:
         Config(**overrides)    # validate the flags given before any work
     except ValueError as error:
@@ -1398,18 +1349,8 @@ def _learning_command(args: argparse.Namespace, argv: list[str],
         checkpoint = None if args.eval.lower() == "none" else args.eval
         evaluate(checkpoint, args.motions, args.clips, args.episodes, overrides, args.json)
         return 0
-    if args.play:
-        if not args.motion:
-            parser.error("--play needs --motion NAME (or a clip path)")
-        if args.video and not args.video.lower().endswith(".gif"):
-            parser.error(f"--video must end in .gif, got {args.video}")
-        if args.video:
-            check_output(args.video, "--video")
-        from experiments import play      # watching a policy is tooling: experiments.py
-        play(args.play, args.motion, args.clips, args.video, overrides)
-        return 0
     if args.resume:
-        other = sorted((given & config_names) - set(RESUME_OVERRIDES)) + \
+        other = sorted(given - set(RESUME_OVERRIDES)) + \
             (["run_dir"] if args.run_dir else [])
         if other:
             flags = lambda names: ", ".join("--" + k.replace("_", "-") for k in names)  # noqa
@@ -1435,8 +1376,8 @@ def _learning_command(args: argparse.Namespace, argv: list[str],
 
 
 # The tools around the method live in experiments.py; these commands are forwarded there.
-EXPERIMENT_COMMANDS = ("bench", "drives", "show", "play", "figures", "ablation", "leaveout",
-                       "robustness", "export")
+EXPERIMENT_COMMANDS = ("clips", "bench", "drives", "show", "play", "figures", "ablation",
+                       "leaveout", "robustness", "export")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -1471,18 +1412,6 @@ def main(argv: list[str] | None = None) -> int:
     add_config_flags(parser)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
-    p = sub.add_parser("clips", allow_abbrev=False,
-                       help="find the motion clips, retarget them to H1 and report "
-                       "the retargeting's quality")
-    p.add_argument("--clips", default=str(CLIPS_DIR), metavar="DIR",
-                   help="folder of clips: AMASS .npz files, H2O folders or .clip.npz "
-                        "(default: the project's clips/)")
-    p.add_argument("--motions", default="all", help="as for training: 'all', motion names "
-                   "(" + ", ".join(MOTIONS) + "), clip paths and folders, comma-separated")
-    p.add_argument("--planted-tol", type=float, default=Config.planted_tol,
-                   help="H1 clips: prepare_clip's planted-foot tolerance (m)")
-    p.add_argument("--json", metavar="PATH", help="also write the report as JSON to PATH")
-
     p = sub.add_parser("convert", allow_abbrev=False,
                        help="convert an AMASS file or an H2O folder into the "
                        "project's clip format (.clip.npz, H1 joint angles and pelvis pose)")
@@ -1494,8 +1423,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 0
     try:
-        if args.command in ("clips", "convert"):
-            return _motion_command(args, parser)
+        if args.command == "convert":
+            return _convert_command(args, parser)
         if args.command is None:
             return _learning_command(args, argv, parser)
     except (MotionFileError, CheckpointError, OutputError) as error:
@@ -2099,30 +2028,6 @@ def standing_feet(lowest: np.ndarray, planted_tol: float) -> np.ndarray:
     return lowest < lowest.min(axis=1, keepdims=True) + planted_tol
 
 
-def one_foot_support(clip: Clip, model: mujoco.MjModel,
-                     planted_tol: float = 0.05) -> tuple[float, float]:
-    """Where a clip stands on one foot (standing_feet), how far beside that foot's centre
-    line its centre of mass is, sideways. H1 has no ankle roll, and its foot touches the
-    floor on the centre line at the heel and on a toe bar 8.8 cm wide (h1/h1.xml), so
-    sideways it can carry the weight only within about 2 cm of that line: a clip that asks
-    for more falls sideways whatever the joints do, unless the policy moves the weight.
-    Returns the share of frames on one foot and the largest sideways offset (m)."""
-    _, lowest = h1_kinematics(clip.joints, clip.pelvis_pos, clip.pelvis_quat, model)
-    planted = standing_feet(lowest, planted_tol)
-    one = np.flatnonzero(planted.sum(axis=1) == 1)
-    data = mujoco.MjData(model)
-    feet = [(model.body(f"{side}_ankle_link").id, model.site(f"{side}_foot").id)
-            for side in ("left", "right")]
-    beside = 0.0
-    for t in one:
-        pose_h1(model, data, clip.pelvis_pos[t], clip.pelvis_quat[t], clip.joints[t], com=True)
-        body, site = feet[int(np.argmax(planted[t]))]
-        sideways = data.xmat[body].reshape(3, 3)[:, 1]            # the foot's y axis
-        beside = max(beside, abs((data.subtree_com[1] - data.site_xpos[site])[:2]
-                                 @ sideways[:2]) / max(np.hypot(*sideways[:2]), 1e-9))
-    return len(one) / max(len(clip.time), 1), float(beside)
-
-
 def anchor_planted_feet(clip: Clip, planted: np.ndarray, model: mujoco.MjModel):
     """Keep the standing feet where they were put down. The H2O retargeter clips H1's hip yaw
     at +-25 degrees, so where the person turns the pelvis over planted feet (golf, tennis) it
@@ -2580,6 +2485,12 @@ def add_config_flags(parser: argparse.ArgumentParser, cls=Config) -> None:
                                 help=help_)
         else:
             parser.add_argument(flag, type=type(f.default), default=f.default, help=help_)
+
+
+def given_settings(argv: list[str], cls=Config) -> set[str]:
+    """The names of the settings a command line gives (--k-b 10 or --k-b=10: k_b)."""
+    given = {a[2:].split("=")[0].replace("-", "_") for a in argv if a.startswith("--")}
+    return given & {f.name for f in dataclasses.fields(cls)}
 
 
 def config_from_args(args: argparse.Namespace, cls=Config):

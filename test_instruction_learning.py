@@ -1835,12 +1835,12 @@ def test_one_foot_support_measures_the_weight_beside_the_standing_foot():
     joints[up, col["right_knee"]] += 0.8
     joints[up, col["right_hip_pitch"]] -= 0.4
     lift = il.Clip("lift", stand.time, joints, stand.pelvis_pos, stand.pelvis_quat)
-    share, beside = il.one_foot_support(lift, model)
+    share, beside = ex.one_foot_support(lift, model)
     assert share == pytest.approx(up.mean(), abs=0.02)
     _, feet_xy = il.feet_yaw_and_position(stand, model)
     half_stance = np.linalg.norm(feet_xy[0, 0] - feet_xy[0, 1]) / 2
     assert 0.6 * half_stance < beside < 1.2 * half_stance
-    assert il.one_foot_support(stand, model) == (0.0, 0.0)
+    assert ex.one_foot_support(stand, model) == (0.0, 0.0)
 
 
 def test_hold_feet_keeps_each_standing_foot_where_it_was_put_down():
