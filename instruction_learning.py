@@ -339,21 +339,11 @@ def terminated(angle_deg: np.ndarray, pos_err: np.ndarray, max_angle_deg: float,
 # =============================================================================================
 # 6. The environment: N copies of H1 stepped together
 # =============================================================================================
-# Joint drives. Every joint has a MuJoCo position servo, torque = kp (target - q) - kv qdot,
-# clipped at the paper's Table 1 torque limits (hip 220, knee 360, ankle 59, arm 75, torso 220
-# N m). The gains, per group (kp N m/rad, kv N m s/rad): hip, knee, torso 3000/30; ankle 750/8;
-# arm 1000/8. Physics: timestep 0.005 s (4 substeps per 0.02 s control step) with MuJoCo's
-# implicitfast integrator, which treats the servo and joint damping implicitly, so stiff
-# gains stay stable. Why these, measured by `python instruction_learning.py drives`: with the
-# pelvis held fixed in the air and a 1 Hz, 0.5 rad sine target on every joint (amplitude
-# reduced to fit the hip yaw/roll ranges), the RMS error is 0.1-0.6 degrees per joint when
-# each control step aims at the target at the step's end (as this environment does with the
-# feedforward), and 1.8-2.5 degrees when it aims one step behind (most of that is the lag of
-# holding a target for 0.02 s). The test suite checks both stay under 3 degrees. Halving the
-# gains gives 2.5-3.3 degrees one step behind. One stiffness for every joint, as in the
-# reference system, cannot suit both the 0.45 kg foot and the 18 kg torso. A 0.01 s timestep
-# would halve the physics cost; 0.005 s keeps the foot contacts (solref time constant 0.02 s)
-# and the stiffest servo (knee, natural frequency ~120 rad/s) well resolved.
+# Joint drives: a MuJoCo position servo per joint, torque = kp (target - q) - kv qdot, clipped
+# at the paper's Table 1 limits; kp/kv (N m/rad, N m s/rad) 3000/30 for hip, knee and torso,
+# 750/8 ankle, 1000/8 arm. Physics: 0.005 s steps (4 per 0.02 s control step), implicitfast
+# (stiff servos stay stable). `instruction_learning.py drives` measures how they track; why
+# these values: docs/clips_and_retargeting.md, "Joint drives".
 
 def load_model(physics_dt: float | None = None) -> mujoco.MjModel:
     model = mujoco.MjModel.from_xml_path(str(SCENE_XML))
@@ -1609,8 +1599,8 @@ class HumanMotion:
 
 
 def load_amass(path: str | os.PathLike) -> HumanMotion:
-    """Read an AMASS SMPL+H (*_poses.npz) or SMPL-X (*_stageii.npz) file exactly as it is
-    distributed. Only the body joints are used (hands, jaw, eyes are dropped)."""
+    """An AMASS SMPL+H (*_poses.npz) or SMPL-X (*_stageii.npz) file as distributed; only the
+    body joints are kept."""
     path = Path(path)
     fail = lambda problem: MotionFileError(f"{path}: {problem}")  # noqa: E731
     data = read_npz(path)
@@ -1677,9 +1667,8 @@ SMPL_REST_OFFSETS = np.array([  # m, each joint relative to its parent; pelvis: 
 
 
 def smpl_forward_kinematics(motion: HumanMotion) -> tuple[np.ndarray, np.ndarray]:
-    """World positions (T, 22, 3) and world rotations (T, 22, 3, 3) of the SMPL body joints.
-    G_j = G_parent R_j and p_j = p_parent + G_parent offset_j; the pelvis is at trans + J0
-    (J0 is not rotated by the root orientation, as in SMPL)."""
+    """World positions (T, 22, 3) and rotations (T, 22, 3, 3) of the SMPL body joints:
+    G_j = G_parent R_j, p_j = p_parent + G_parent offset_j, the pelvis at trans + J0."""
     local = axis_angle_to_matrix(np.concatenate([motion.root_orient[:, None],
                                                  motion.body_pose], axis=1))
     T = motion.num_frames
@@ -1707,17 +1696,11 @@ def _in_h1_axes(R: np.ndarray) -> np.ndarray:
 
 def retarget_angles(motion: HumanMotion) -> tuple[np.ndarray, np.ndarray]:
     """The 19 H1 joint angles (T, 19), before clamping, and the pelvis world rotation
-    (T, 3, 3) of a human motion, by direct joint-angle mapping:
-    - hips: the SMPL hip rotation decomposed in H1's yaw (z) -> roll (x) -> pitch (y) order;
-    - knees and ankles: the flexion angle that bends the shank (foot) in H1's pitch plane;
-    - torso: the yaw (about z) of the spine chain (H1 cannot bend or tilt its waist);
-    - shoulders: the upper arm's orientation relative to H1's torso (which has only the
-      spine's yaw; taking the world orientation keeps the arm pointing where the human's
-      does), turned from SMPL's T-pose to H1's arms-down zero by +-90 deg about the forward
-      axis, less the 25 deg built-in roll, decomposed in H1's pitch (y) -> roll (x) -> yaw (z)
-      order;
-    - elbows: the angle that points H1's forearm (along +x at zero: a bent elbow) along the
-      human's forearm in H1's elbow plane; wrists, hands and head are dropped."""
+    (T, 3, 3) of a human motion, by direct joint-angle mapping: hips decomposed yaw-roll-pitch;
+    knees, ankles and elbows the bend in H1's joint plane; torso the spine chain's yaw; shoulders
+    the upper arm's world orientation relative to H1's torso, from SMPL's T-pose to H1's arms-down
+    zero, decomposed pitch-roll-yaw; wrists, hands and head dropped
+    (docs/clips_and_retargeting.md)."""
     _, G = smpl_forward_kinematics(motion)
     local = axis_angle_to_matrix(motion.body_pose)        # (T, 21, 3, 3), joint j at j - 1
     J = SMPL_JOINT
@@ -1761,12 +1744,10 @@ def clamp_to_joint_limits(joints: np.ndarray, model: mujoco.MjModel | None = Non
 
 def shift_yaw_to_torso(joints: np.ndarray, pelvis_rot: np.ndarray,
                        model: mujoco.MjModel | None = None):
-    """H1's hips turn only +-0.43 rad (25 deg) about their yaw axes, a person's about twice
-    that: when a person turns the pelvis over planted feet (golf, tennis), the mapped hip yaw
-    angles leave H1's range and clamping them would swing H1's feet round. Instead, turn H1's
-    pelvis back about its own z axis by the excess e, add e to both hip yaws (the legs keep
-    their pose) and to the torso yaw (the chest keeps its orientation): the turn moves from
-    the hips into H1's waist, which has +-2.35 rad."""
+    """H1's hips turn only +-0.43 rad about their yaw axes, a person's about twice that:
+    where the mapped hip yaws leave H1's range, turn the pelvis back about its z axis by the
+    excess e and add e to both hip yaws and the torso yaw, so the legs and the chest keep their
+    orientation and the turn moves into H1's waist (+-2.35 rad) instead of swinging the feet."""
     model = model or load_model()
     col = JOINT
     lo, hi = model.jnt_range[1 + col["left_hip_yaw"]]
@@ -1810,29 +1791,18 @@ def balance_over_feet(joints: np.ndarray, pelvis_pos: np.ndarray, pelvis_quat: n
                       planted: np.ndarray, model: mujoco.MjModel | None = None,
                       iterations: int = 3, max_shift: float = 0.15, smooth: int = 0,
                       hold_feet: bool = False):
-    """Make each frame statically balanced fore and aft, with the planted feet flat on the
-    floor. A person's mass is spread differently from H1's (H1 carries 18 kg of torso over a
-    short foot), so a human pose copied joint by joint can put H1's centre of mass behind its
-    heels, where H1 falls backwards whatever its controller does; and H1's wider hips can
-    leave one foot in the air where the person stands on both. Per frame: each foot the person
-    has planted (planted, (T, 2)) gets its ankle target on the floor, the pelvis moves along
-    its heading until the centre of mass is over the middle of the planted feet, and the legs
-    follow by inverse kinematics (hip roll, hip pitch, knee: damped least squares on MuJoCo's
-    Jacobian of each ankle), and the ankles level the planted feet. The upper body's pose and
-    orientation do not change. The shift is limited to max_shift (m): where the feet cannot
-    carry the centre of mass (a pose the legs cannot reach), the frame stays nearer the
-    person's instead of the inverse kinematics running away.
-    smooth (frames, 0: off): the frame-by-frame shift jumps where a foot is put down or lifted
-    (the middle of the feet moves at once by half a stance), and a leg asked to reach past its
-    length can flip to another solution (a straight knee and the thigh swung up). With smooth,
-    the shifts are averaged over that many frames (the weight moves over the stance foot
-    before the other lifts, as a person's does), then every frame is solved again for its
-    averaged shift with the pelvis height free as well, so the planted legs bend instead of
-    over-reaching. hold_feet (with smooth): each planted foot is also held where it was put
-    down, its ankle at the place and its heading at the turn it had in the first frame of
-    its time on the floor (the legs reach for it, the hip yaw turns it back), so a foot the
-    data lets slide or swivel under load stays put. Returns joints, pelvis positions and the
-    shift per frame (m)."""
+    """Make each frame statically balanced fore and aft with the planted feet (planted,
+    (T, 2)) flat on the floor: the pelvis moves along its heading until the centre of mass is
+    over the middle of the planted feet (at most max_shift, m), the legs follow by damped
+    least-squares inverse kinematics (hip roll, hip pitch, knee) and the ankles level the feet;
+    the upper body does not change. A human pose copied joint by joint can put H1's centre of
+    mass behind its heels, where it falls whatever its controller does.
+    smooth (frames, 0: off): the shifts averaged over that many frames and every frame solved
+    again for its averaged shift, the pelvis height free, so a foot put down or lifted moves the
+    weight over several frames and an over-reaching leg bends instead of flipping. hold_feet
+    (with smooth): each planted foot also held where, and at the heading, it was put down.
+    Returns joints, pelvis positions and the shift per frame (m). The details and why:
+    docs/real_motion.md."""
     model = model or load_model()
     data = mujoco.MjData(model)
     original_joints, original_pos = joints, pelvis_pos
@@ -1985,9 +1955,9 @@ SOLE_GEOMS = tuple(f"{side}_{part}" for side in ("left", "right")
 
 def h1_kinematics(joints: np.ndarray, pelvis_pos: np.ndarray, pelvis_quat: np.ndarray,
                   model: mujoco.MjModel | None = None, with_hips: bool = False):
-    """H1's forward kinematics in MuJoCo, frame by frame: the keypoint sites (T, 8, 3), the
-    lowest point of each foot's soles (T, 2) and, with_hips, the middle of the two hip-pitch
-    joints (T, 3); world frame."""
+    """H1's forward kinematics frame by frame, world frame: the keypoint sites (T, 8, 3),
+    each foot's lowest sole point (T, 2) and, with_hips, the middle of the hip-pitch joints
+    (T, 3)."""
     model = model or load_model()
     data = mujoco.MjData(model)
     sites = [model.site(name).id for name in KEYPOINTS]
@@ -2004,8 +1974,7 @@ def h1_kinematics(joints: np.ndarray, pelvis_pos: np.ndarray, pelvis_quat: np.nd
 
 
 def sole_heights(model: mujoco.MjModel, data: mujoco.MjData, geoms: np.ndarray) -> np.ndarray:
-    """The lowest point of each foot's sole capsules (2,), after mj_kinematics: a capsule's
-    lowest point is its centre, less half its length along the axis's z, less its radius."""
+    """The lowest point of each foot's sole capsules (2,), after mj_kinematics."""
     axis_z = data.geom_xmat[geoms, 8] * model.geom_size[geoms, 1]
     return np.min(data.geom_xpos[geoms, 2] - np.abs(axis_z) - model.geom_size[geoms, 0], axis=1)
 
@@ -2029,14 +1998,10 @@ def standing_feet(lowest: np.ndarray, planted_tol: float) -> np.ndarray:
 
 
 def anchor_planted_feet(clip: Clip, planted: np.ndarray, model: mujoco.MjModel):
-    """Keep the standing feet where they were put down. The H2O retargeter clips H1's hip yaw
-    at +-25 degrees, so where the person turns the pelvis over planted feet (golf, tennis) it
-    turns H1's feet on the floor instead, by up to 70 degrees, and lets them slide. A loaded
-    foot cannot swivel, so the pelvis falls behind its reference and Eq. (6) ends the episode
-    at the swing. Here, whenever a foot stands in two frames running, the turn and the slide
-    of the standing feet between those frames are taken out of the pelvis (turned back about
-    its own z axis, moved back), and the turn is put into the waist (torso joint) so the chest
-    keeps its orientation: the same idea as shift_yaw_to_torso in our own retargeting.
+    """Keep the standing feet where they were put down: wherever a foot stands in two
+    frames running, the turn and slide of the standing feet between them are taken out of the
+    pelvis and the turn is put into the waist (as shift_yaw_to_torso). The H2O retargeter clips
+    H1's hip yaw and turns its loaded feet on the floor instead, which H1 cannot follow.
     Returns the clip and the largest turn (deg) and slide (m) taken out."""
     both = planted[1:] & planted[:-1]                    # (T-1, 2) standing in both frames
     count = np.maximum(both.sum(axis=1), 1)
@@ -2066,20 +2031,13 @@ def anchor_planted_feet(clip: Clip, planted: np.ndarray, model: mujoco.MjModel):
 def prepare_clip(clip: Clip, model: mujoco.MjModel | None = None,
                  planted_tol: float = 0.05, anchor_feet: bool = True,
                  smooth_s: float = 0.3, hold_feet: bool = False) -> tuple[Clip, float]:
-    """An imported H1 clip (an H2O folder, a .clip.npz) made playable by H1's own body, with
-    the same two corrections this project's retargeting applies to human motion: per frame,
-    the feet that stand (lowest sole point within planted_tol of the other foot's) are put
-    flat on the floor and the centre of mass over the middle of them (balance_over_feet),
-    then the lower sole is put on the floor. Why: the H2O clips float the soles 0.6-2.5 cm
-    above the floor at their first frame and 4 cm below to 4.4 cm above it later, never
-    drive the ankles (so a standing foot is tilted by the leg's lean), and let the centre of
-    mass wander towards a foot's edge; replayed, the robot drops, rocks on a heel or a toe
-    and falls (violin), and the policy has to learn to undo the data before it can learn the
-    motion. anchor_feet: first keep the standing feet from turning and sliding on the floor
-    (anchor_planted_feet); hold_feet: then hold each standing foot where it was put down
-    (balance_over_feet's hold_feet). smooth_s: the balance shift is averaged over this many seconds
-    (balance_over_feet's smooth; 0: frame by frame, which flips a leg in the real tennis
-    clip). Returns the clip and the largest fore-aft pelvis shift (m)."""
+    """An imported H1 clip (H2O folder, .clip.npz) made playable by H1's own body, with the
+    corrections this project's retargeting applies to human motion: the standing feet (lowest
+    sole point within planted_tol of the other's) kept from turning and sliding (anchor_feet,
+    anchor_planted_feet), put flat on the floor with the centre of mass over them
+    (balance_over_feet, its shift averaged over smooth_s seconds; hold_feet: each held where it
+    was put down), then the lower sole on the floor. Why: docs/real_motion.md. Returns the clip
+    and the largest fore-aft pelvis shift (m)."""
     model = model or load_model()
     _, lowest = h1_kinematics(clip.joints, clip.pelvis_pos, clip.pelvis_quat, model)
     planted = standing_feet(lowest, planted_tol)
@@ -2106,13 +2064,11 @@ class RetargetReport:
 
 def retarget(motion: HumanMotion, model: mujoco.MjModel | None = None,
              dt: float | None = 0.02, balance: bool = True) -> tuple[Clip, RetargetReport]:
-    """A human motion as an H1 clip: the joint angles by direct mapping, clamped to H1's joint
-    limits; the pelvis orientation the human's; the pelvis position the human's, scaled to
-    H1's leg length, with its height chosen frame by frame so that the lower foot's soles rest
-    on the floor (by H1's own kinematics). balance: then move the pelvis fore or aft over the
-    planted feet until H1's centre of mass is over the middle of its feet
-    (balance_over_feet). Resampled to dt (None: keep the file's rate). Also measures the
-    retargeting's quality (RetargetReport)."""
+    """A human motion as an H1 clip: the joint angles by direct mapping (retarget_angles,
+    shift_yaw_to_torso), clamped to H1's limits; the pelvis orientation the human's, its position
+    the human's scaled to H1's leg length, at the height that puts the lower sole on the floor;
+    balance: then the centre of mass over the planted feet (balance_over_feet). Resampled to dt
+    (None: the file's rate). Also measures the retargeting's quality (RetargetReport)."""
     model = model or load_model()
     human_pos, _ = smpl_forward_kinematics(motion)
     raw, pelvis_rot = retarget_angles(motion)
@@ -2290,9 +2246,8 @@ def load_motion(path: str | os.PathLike, model: mujoco.MjModel | None = None,
                 anchor_feet: bool = True, hold_feet: bool = False
                 ) -> tuple[Clip, RetargetReport | None]:
     """Any motion the project reads, as an H1 clip: an AMASS file (retargeted), an H2O clip
-    folder, or a .clip.npz. prepare: pass an imported H1 clip (H2O, .clip.npz) through
-    prepare_clip (AMASS files get the same corrections from retarget). Returns the clip and,
-    for AMASS files, the retargeting report."""
+    folder or a .clip.npz (prepare: through prepare_clip). Returns the clip and, for AMASS files,
+    the retargeting report."""
     path = Path(path)
     if path.is_dir() or path.name.endswith(".clip.npz"):
         clip = load_h2o_folder(path) if path.is_dir() else load_clip_file(path)
@@ -2335,8 +2290,8 @@ def parse_motions(text: str) -> list[str]:
 
 
 def find_motion(name: str, folder: str | os.PathLike = CLIPS_DIR) -> Path:
-    """The clip for motion `name` in folder: the first file or folder (sorted) whose name
-    starts with the motion's prefix (an AMASS .npz, an H2O folder or a .clip.npz)."""
+    """The clip of motion `name` in folder: the first entry (sorted) whose name starts with the
+    motion's prefix and is an AMASS .npz, an H2O folder or a .clip.npz."""
     folder = Path(folder)
     if not folder.is_dir():
         raise MotionFileError(f"{folder}: not a folder of clips")
@@ -2362,11 +2317,10 @@ def clip_name(path: Path) -> str:
 
 
 def motion_paths(spec: str, clips_dir: str | os.PathLike = CLIPS_DIR) -> dict[str, Path]:
-    """The motions of --motions, in the order given: {name: clip path}. spec is comma-separated,
-    mixed: 'all' (the paper's seven, found by name in clips_dir), motion names (the same),
-    clip paths (AMASS .npz, H2O folder, .clip.npz; named after the file) and folders (every
-    clip in them, sorted). The same clip twice is kept once; two clips of one name are an
-    error (the name identifies a motion in logs, metrics and tables)."""
+    """The motions of --motions, in the order given: {name: clip path}. spec mixes 'all' and
+    motion names (found by name in clips_dir), clip paths (named after the file) and folders (every
+    clip in them, sorted). The same clip twice is kept once; two clips of one name are an error
+    (the name identifies a motion in logs, metrics and tables)."""
     found: dict[str, Path] = {}
 
     def add(name: str, path: Path) -> None:
