@@ -33,7 +33,7 @@ from instruction_learning import (  # noqa: F401  (the method's public functions
     OBS_JOINT_POS, OBS_SIZE, setting, anchor_planted_feet, h1_kinematics, prepare_clip,
     standing_feet,
     CLIPS_DIR, CheckpointError, Clip, Config, InstructionEnv, JOINT_NAMES, MOTIONS,
-    MotionFileError, NUM_JOINTS, OutputError, PAPER_FAMILY, POLICY_KEYS, SCENE_XML,
+    MotionFileError, NUM_JOINTS, OutputError, POLICY_KEYS, SCENE_XML,
     TRAINING_PERTURBATIONS, add_config_flags, append_jsonl, atomic_path, check_output,
     collect_rollout, config_from_args, evaluate, evaluate_clip, find_motion,
     given_settings, load_checkpoint, load_model, load_motion, load_motions, load_policy, mean_action,
@@ -152,7 +152,7 @@ def play(checkpoint: str, target: str, clips_dir: str, video: str | None, overri
             data.qpos[:] = env.qpos[0]
             mujoco.mj_kinematics(env.model, data)
         if renderer is not None and k % every == 0:
-            camera.lookat[:] = [data.qpos[0], data.qpos[1], 0.85]
+            camera.lookat[:] = [data.qpos[0], data.qpos[1], LOOKAT_HEIGHT]
             renderer.update_scene(data, camera)
             frames.append(renderer.render().copy())
         if viewer is not None:
@@ -554,6 +554,12 @@ def ablation_report(run_dir: str | os.PathLike, completed: int = 9, pos_err: flo
 # family but one, then play the held-out family (and any extra clips, e.g. the real ones)
 # with the policy and with pure replay. Folds are families, not random motions, so the test
 # motions are really new (no near-copy of them was trained on).
+
+# The paper's seven by kind (leave-out folds hold a kind out together).
+PAPER_FAMILY = {"golf": "swing", "tennis": "swing", "guitar": "instrument",
+                "violin": "instrument", "wave_both": "wave", "wave_left": "wave",
+                "wave_right": "wave"}
+
 
 def motion_family(name: str, path: Path) -> str:
     """What kind of motion a clip is: the paper's seven by name (swing, instrument, wave),
@@ -977,10 +983,15 @@ def _seconds(fn, *args) -> float:
     return time.perf_counter() - start
 
 
+# The camera that follows the robot: distance (m) and elevation (deg), and the height (m) of
+# the point it looks at, above the pelvis's place on the floor.
+CAMERA_DISTANCE, CAMERA_ELEVATION, LOOKAT_HEIGHT = 2.8, -10.0, 0.85
+
+
 def tracking_camera(azimuth: float = 150.0) -> mujoco.MjvCamera:
-    """A free camera 2.8 m from the robot, slightly above; set its lookat each frame."""
+    """A free camera CAMERA_DISTANCE from the robot, slightly above; set its lookat each frame."""
     camera = mujoco.MjvCamera()
-    camera.distance, camera.azimuth, camera.elevation = 2.8, azimuth, -10.0
+    camera.distance, camera.azimuth, camera.elevation = CAMERA_DISTANCE, azimuth, CAMERA_ELEVATION
     return camera
 
 
@@ -1009,7 +1020,7 @@ def render_clip(clip: Clip, path: str | os.PathLike | None = None, fps: float = 
     with make_renderer(model, height, width) as renderer:
         for k in range(len(times)):
             pose_h1(model, data, pos[k], quat[k], joints[k])
-            camera.lookat[:] = [pos[k, 0], pos[k, 1], 0.85]
+            camera.lookat[:] = [pos[k, 0], pos[k, 1], LOOKAT_HEIGHT]
             renderer.update_scene(data, camera)
             frames.append(renderer.render().copy())
     if path is not None:

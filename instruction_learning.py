@@ -1165,12 +1165,6 @@ def train(cfg: Config, run_dir: str | os.PathLike, resume: bool = False, log=pri
     return run.row
 
 
-def _resolve(folder: str) -> Path:
-    """A clips folder relative to the working directory, or else to this file."""
-    path = Path(folder)
-    return path if path.is_dir() or path.is_absolute() else HERE / path
-
-
 # =============================================================================================
 # 10. Evaluation (Sec. 3.2)
 # =============================================================================================
@@ -2273,12 +2267,6 @@ MOTIONS = {  # short name -> file or folder name prefix (the KIT / reference nam
 }
 
 
-# The paper's seven by kind (leave-out folds hold a kind out together).
-PAPER_FAMILY = {"golf": "swing", "tennis": "swing", "guitar": "instrument",
-                "violin": "instrument", "wave_both": "wave", "wave_left": "wave",
-                "wave_right": "wave"}
-
-
 def parse_motions(text: str) -> list[str]:
     """'all' or a comma-separated subset of MOTIONS, in the order given."""
     names = list(MOTIONS) if text.strip() == "all" else [n.strip() for n in text.split(",")]
@@ -2314,6 +2302,12 @@ def is_clip_path(path: Path) -> bool:
 def clip_name(path: Path) -> str:
     """A motion's name from its file: golf_drive01_poses.npz -> golf_drive01_poses."""
     return path.name.removesuffix(".clip.npz").removesuffix(".npz")
+
+
+def _resolve(folder: str) -> Path:
+    """A clips folder relative to the working directory, or else to this file."""
+    path = Path(folder)
+    return path if path.is_dir() or path.is_absolute() else HERE / path
 
 
 def motion_paths(spec: str, clips_dir: str | os.PathLike = CLIPS_DIR) -> dict[str, Path]:
