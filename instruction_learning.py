@@ -638,11 +638,9 @@ def curriculum_pattern(motions: list[str], hard: set[str]) -> tuple:
 
 def make_curriculum(cfg: Config) -> Curriculum:
     """The slot schedule for cfg.steps: the pattern cfg.curriculum if set, else the paper's
-    13 slots restricted to cfg.motions (paper names only: a subset keeps the pattern's order
-    and repeats, golf, guitar -> golf, golf, guitar, golf, golf; train() builds a pattern for
-    any other set). When a phase is too short for one full cycle at the paper's slot length,
-    its slots are shortened so that the phase visits every motion once (and `scaled` says
-    so)."""
+    13 slots restricted to cfg.motions (a subset keeps their order and repeats). A phase too short
+    for one cycle at the paper's slot length gets shorter slots, so it visits every motion once
+    (`scaled` says so)."""
     if cfg.curriculum:
         slots = tuple(m.strip() for m in cfg.curriculum.split(","))
     else:
@@ -1200,13 +1198,11 @@ def evaluate_clip(cfg: Config, clip: Clip, agent=None, norm=None, episodes: int 
                   start_noise_deg: float = 1.0, seed: int = 0, trace: bool = False,
                   env_class=None) -> dict:
     """Play a clip from its start `episodes` times at once (one copy each) with the policy's
-    mean action (agent None: u_nn = 0, which with k_b = 0 is pure replay), until each
-    episode ends. Physics and policy are deterministic, so copies after the first start with
-    the joints perturbed by a small random offset (start_noise_deg, uniform) to make the
-    episodes differ. Per step: pelvis position error (m), orientation error (deg) and the
-    mean |joint angle - feedforward| (deg) over the 19 joints. trace: also return the first
-    episode's errors step by step (result["trace"]). env_class: InstructionEnv (default) or a
-    variant of it."""
+    mean action (agent None: u_nn = 0, with k_b = 0 pure replay) until every episode ends. The
+    copies after the first start with the joints perturbed by up to start_noise_deg (uniform), so
+    that the deterministic episodes differ. Returns the completions and, over the steps, the
+    pelvis position error (m), orientation error (deg) and mean |joint angle - u_ff| (deg); trace:
+    also episode 0 step by step (result["trace"]). env_class: a variant of InstructionEnv."""
     cfg = dataclasses.replace(cfg, num_envs=episodes, threads=min(cfg.threads or 0, episodes),
                               random_start=0.0)
     env = (env_class or InstructionEnv)(cfg, clip)
@@ -2676,15 +2672,14 @@ def load_checkpoint(path: str | os.PathLike, for_training: bool = False,
         raise fail(f"its config is invalid: {error}") from None
     if not isinstance(state["agent"], dict):
         raise fail("its 'agent' is not a table of network weights")
+    shape = lambda x: tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__  # noqa
     expected = make_agent(cfg).state_dict()
     found = state["agent"]
     for key in expected:
         if key not in found:
             raise fail(f"network weight {key!r} is missing")
-        if not isinstance(found[key], torch.Tensor) or found[key].shape != expected[key].shape:
-            shape = tuple(found[key].shape) if isinstance(found[key], torch.Tensor) else \
-                type(found[key]).__name__
-            raise fail(f"network weight {key!r} has shape {shape}, expected "
+        if shape(found[key]) != tuple(expected[key].shape):
+            raise fail(f"network weight {key!r} has shape {shape(found[key])}, expected "
                        f"{tuple(expected[key].shape)} for its config")
         if not torch.isfinite(found[key]).all():
             raise fail(f"network weight {key!r} holds NaN or infinite values")
@@ -2693,10 +2688,9 @@ def load_checkpoint(path: str | os.PathLike, for_training: bool = False,
         raise fail(f"unexpected network weights {extra} for its config")
     for key in ("obs_mean", "obs_var"):
         value = state[key]
-        if not isinstance(value, torch.Tensor) or tuple(value.shape) != (cfg.obs_size,):
-            shape = tuple(value.shape) if isinstance(value, torch.Tensor) else type(value).__name__
-            raise fail(f"{key} has shape {shape}, expected ({cfg.obs_size},) (the observation "
-                       f"size of its config)")
+        if shape(value) != (cfg.obs_size,):
+            raise fail(f"{key} has shape {shape(value)}, expected ({cfg.obs_size},) (the "
+                       f"observation size of its config)")
         if not torch.isfinite(value).all() or (key == "obs_var" and (value < 0).any()):
             raise fail(f"{key} holds NaN, infinite{' or negative' * (key == 'obs_var')} values")
     for key in ("step", "obs_count", "wall_seconds") + (("iteration",) if for_training else ()):
