@@ -1228,9 +1228,9 @@ def _run(args: argparse.Namespace, argv: list[str], parser: argparse.ArgumentPar
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="experiments.py", allow_abbrev=False,
-        description="Experiments around instruction learning: the benchmark, the drive check, "
-                    "kinematic playback, watching a policy, the paper's figures, the ablation, "
-                    "leave-out and robustness evaluation, export.")
+        description="Experiments around instruction learning: the clips report, the benchmark, "
+                    "the drive check, kinematic playback, watching a policy, the paper's "
+                    "figures, the ablation, leave-out and robustness evaluation, export.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     p = sub.add_parser("clips", allow_abbrev=False,
                        help="find the motion clips, retarget them to H1 and report "
