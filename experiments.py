@@ -30,16 +30,15 @@ import mujoco
 import numpy as np
 
 from instruction_learning import (  # noqa: F401  (the method's public functions)
-    OBS_JOINT_POS, OBS_SIZE, setting, anchor_planted_feet, h1_kinematics, prepare_clip,
-    standing_feet,
     CLIPS_DIR, CheckpointError, Clip, Config, InstructionEnv, JOINT_NAMES, MOTIONS,
-    MotionFileError, NUM_JOINTS, OutputError, POLICY_KEYS, SCENE_XML,
-    TRAINING_PERTURBATIONS, add_config_flags, append_jsonl, atomic_path, check_output,
-    collect_rollout, config_from_args, evaluate, evaluate_clip, find_motion,
-    given_settings, load_checkpoint, load_model, load_motion, load_motions, load_policy, mean_action,
-    motion_paths, pose_h1, ppo_update, read_jsonl, read_metrics, repair_jsonl,
-    sample_clip, save_checkpoint, tracking_trace, train, train_one_update, training_run,
-    use_bf16, write_json_atomic,
+    MotionFileError, NUM_JOINTS, OBS_JOINT_POS, OBS_SIZE, OutputError, PAPER_FAMILY,
+    POLICY_KEYS, SCENE_XML, TRAINING_PERTURBATIONS, add_config_flags, anchor_planted_feet,
+    append_jsonl, atomic_path, check_output, collect_rollout, config_from_args, evaluate,
+    evaluate_clip, find_motion, given_settings, h1_kinematics, load_checkpoint, load_model,
+    load_motion, load_motions, load_policy, mean_action, motion_paths, pose_h1, ppo_update,
+    prepare_clip, read_jsonl, read_metrics, repair_jsonl, sample_clip, save_checkpoint,
+    setting, standing_feet, tracking_trace, train, train_one_update, training_run, use_bf16,
+    write_json_atomic,
 )
 
 
@@ -554,12 +553,6 @@ def ablation_report(run_dir: str | os.PathLike, completed: int = 9, pos_err: flo
 # family but one, then play the held-out family (and any extra clips, e.g. the real ones)
 # with the policy and with pure replay. Folds are families, not random motions, so the test
 # motions are really new (no near-copy of them was trained on).
-
-# The paper's seven by kind (leave-out folds hold a kind out together).
-PAPER_FAMILY = {"golf": "swing", "tennis": "swing", "guitar": "instrument",
-                "violin": "instrument", "wave_both": "wave", "wave_left": "wave",
-                "wave_right": "wave"}
-
 
 def motion_family(name: str, path: Path) -> str:
     """What kind of motion a clip is: the paper's seven by name (swing, instrument, wave),

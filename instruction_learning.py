@@ -2263,6 +2263,12 @@ MOTIONS = {  # short name -> file or folder name prefix (the KIT / reference nam
 }
 
 
+# The paper's seven by kind (the clip library and the leave-out folds use them).
+PAPER_FAMILY = {"golf": "swing", "tennis": "swing", "guitar": "instrument",
+                "violin": "instrument", "wave_both": "wave", "wave_left": "wave",
+                "wave_right": "wave"}
+
+
 def parse_motions(text: str) -> list[str]:
     """'all' or a comma-separated subset of MOTIONS, in the order given."""
     names = list(MOTIONS) if text.strip() == "all" else [n.strip() for n in text.split(",")]

@@ -1007,7 +1007,7 @@ def test_straight_set_stands_every_motion_straighter_with_the_feet_where_they_we
         assert np.degrees(bent - straight) > 5, name
         assert "SYNTHETIC" in il.load_amass(variant).source
         assert ex.motion_family(name, path) == ex.motion_family(variant.stem, variant) or \
-            ex.motion_family(variant.stem, variant) == ex.PAPER_FAMILY[
+            ex.motion_family(variant.stem, variant) == il.PAPER_FAMILY[
                 next(k for k, v in il.MOTIONS.items() if name.startswith(v))]
 
 
