@@ -89,133 +89,91 @@ OBS_JOINT_POS, OBS_JOINT_VEL = slice(8, 27), slice(27, 46)
 # 1. Configuration
 # =============================================================================================
 
+def setting(default, valid: str = "", doc: str = ""):
+    """A Config field: its default, the interval check_config holds it to ("[0, 1)": "[" and
+    "]" ends included, "(" and ")" excluded; "": only the type is checked) and its one-line
+    help, which is also its command-line flag's."""
+    return field(default=default, metadata={"help": doc, **({"range": valid} if valid else {})})
+
+
 @dataclass
 class Config:
     # --- the method: Eqs. (3)-(6) and the switching window of Sec. 2.3
-    k_b: float = field(default=30.0, metadata={"help": "feedback gain k_b of Eq. (4), in DEGREES: "
-                       "the policy can move each joint at most k_b away from the feedforward"})
-    k_k: float = field(default=0.9, metadata={"help": "feedback filter coefficient k_k of Eq. (3) "
-                       "(0 = no filtering, close to 1 = heavy low-pass)"})
-    k_r: float = field(default=0.01, metadata={"help": "reward weight k_r of Eq. (5), per degree "
-                       "of pelvis orientation error"})
-    k_p: float = field(default=1.0, metadata={"help": "reward weight k_p of Eq. (5), per metre "
-                       "of pelvis position error"})
-    switch_window: int = field(default=3, metadata={"help": "W: for the first W control steps "
-                               "after the feedforward changes (every episode start) only the "
-                               "alive reward counts and termination is not checked"})
-    hold_pelvis: bool = field(default=True, metadata={"help": "during the switching window, weld "
-                              "the pelvis to its reference pose (as the reference system did)"})
-    max_angle_deg: float = field(default=30.0, metadata={"help": "terminate when the pelvis "
-                                 "orientation error exceeds this many degrees, Eq. (6)"})
-    max_pos_err: float = field(default=0.3, metadata={"help": "terminate when the pelvis position "
-                               "error exceeds this many metres, Eq. (6)"})
-    max_episode_steps: int = field(default=1000, metadata={"help": "truncate an episode after "
-                                   "this many control steps (the reference's MaxStep)"})
-    control_dt: float = field(default=0.02, metadata={"help": "control step in seconds (paper: "
-                              "0.02)"})
-    physics_dt: float = field(default=0.005, metadata={"help": "physics timestep in seconds; "
-                              "control_dt must be a whole multiple of it"})
+    k_b: float = setting(30.0, "[0, 360]", "Eq. (4): feedback gain, DEGREES (u_fb in [-1, 1])")
+    k_k: float = setting(0.9, "[0, 1)", "Eq. (3): low-pass coefficient of u_fb (0: no filter)")
+    k_r: float = setting(0.01, "[0, inf)", "Eq. (5): weight per degree of orientation error")
+    k_p: float = setting(1.0, "[0, inf)", "Eq. (5): weight per metre of position error")
+    switch_window: int = setting(3, "[0, inf)", "Sec. 2.3: W steps after each episode start "
+                                 "with the alive reward only and no termination")
+    hold_pelvis: bool = setting(True, "", "weld the pelvis to its reference in the switching "
+                                "window (as the reference system)")
+    max_angle_deg: float = setting(30.0, "(0, 180]", "Eq. (6): the largest orientation error")
+    max_pos_err: float = setting(0.3, "(0, inf)", "Eq. (6): the largest position error, m")
+    max_episode_steps: int = setting(1000, "[1, inf)", "truncate an episode after this many "
+                                     "control steps (the reference's MaxStep)")
+    control_dt: float = setting(0.02, "(0, 1]", "control step, s (paper: 0.02)")
+    physics_dt: float = setting(0.005, "(0, 1]", "physics step, s (control_dt / a whole number)")
     # --- motions and curriculum, Sec. 2.5
-    motions: str = field(default="all", metadata={"help": "comma-separated, mixed: 'all' (the "
-                         "paper's seven), motion names (golf, tennis, guitar, violin, wave_both, "
-                         "wave_left, wave_right; looked up in --clips), clip paths (AMASS .npz, "
-                         "H2O folder, .clip.npz) and folders of clips"})
-    clips: str = field(default="clips", metadata={"help": "folder of clips (AMASS .npz, H2O "
-                       "folders or .clip.npz), motions matched by name prefix"})
-    prepare_clips: bool = field(default=True, metadata={"help": "imported H1 clips (H2O "
-                                "folders, .clip.npz): put the planted soles flat on the floor "
-                                "and the centre of mass over the feet (prepare_clip), as this "
-                                "project's own retargeting does; false: play them as they are"})
-    planted_tol: float = field(default=0.05, metadata={"help": "prepare_clip: a foot counts as "
-                               "planted when its lowest sole point is within this many metres "
-                               "of the other foot's"})
-    anchor_feet: bool = field(default=True, metadata={"help": "prepare_clip: keep the standing "
-                              "feet from turning and sliding on the floor (the turn goes into "
-                              "the waist), as H1's loaded feet cannot swivel"})
-    hold_feet: bool = field(default=False, metadata={"help": "prepare_clip: also hold each "
-                            "standing foot where it was put down, one by one (the leg reaches "
-                            "for it, the hip yaw turns it back), where anchor_feet takes out "
-                            "only their common turn and slide"})
-    slot_seconds: float = field(default=300.0, metadata={"help": "phase 1: simulated seconds "
-                                "per curriculum slot (per copy)"})
-    fast_slot_seconds: float = field(default=30.0, metadata={"help": "phase 2: simulated seconds "
-                                     "per curriculum slot"})
-    fast_phase_fraction: float = field(default=2 / 12, metadata={"help": "share of the run in "
-                                       "phase 2 (paper: the last 2 M of 12 M steps)"})
-    curriculum: str = field(default="", metadata={"help": "the slot pattern, comma-separated "
-                            "motion names (empty: the paper's 13 slots for its motions, else "
-                            "built from the motions by curriculum_pattern)"})
-    mix_motions: bool = field(default=False, metadata={"help": "instead of all copies playing "
-                              "one slot's motion, each copy draws its motion at every episode "
-                              "start, a motion with k slots per cycle k times as likely: the "
-                              "curriculum for many motions (the generalist)"})
-    random_start: float = field(default=0.0, metadata={"help": "share of training episodes "
-                                "that start at a random frame of the clip (with the clip's "
-                                "velocities) instead of its first; 0 = the reference system, "
-                                "which always starts at frame 1. Evaluation always starts at "
-                                "the first frame"})
+    motions: str = setting("all", "", "comma-separated mix: 'all' (the paper's seven), motion "
+                           "names, clip paths (AMASS .npz, H2O folder, .clip.npz), folders")
+    clips: str = setting("clips", "", "folder where motion names are looked up (name prefix)")
+    prepare_clips: bool = setting(True, "", "imported H1 clips: soles flat, centre of mass over "
+                                  "the feet (prepare_clip); false: as they are")
+    planted_tol: float = setting(0.05, "(0, inf)", "prepare_clip: a foot stands within this "
+                                 "many m of the other foot's sole")
+    anchor_feet: bool = setting(True, "", "prepare_clip: standing feet do not turn or slide "
+                                "(the turn goes into the waist)")
+    hold_feet: bool = setting(False, "", "prepare_clip: also hold each standing foot where it "
+                              "was put down")
+    slot_seconds: float = setting(300.0, "(0, inf)", "phase 1: simulated s per slot and copy")
+    fast_slot_seconds: float = setting(30.0, "(0, inf)", "phase 2: simulated s per slot")
+    fast_phase_fraction: float = setting(2 / 12, "[0, 1)", "share of the run in phase 2 "
+                                         "(paper: the last 2 M of 12 M steps)")
+    curriculum: str = setting("", "", "the slot pattern, comma-separated motions (empty: the "
+                              "paper's, or plan_curriculum's for other motions)")
+    mix_motions: bool = setting(False, "", "each copy draws its motion at every episode start, "
+                                "weighted by its slots (the generalist)")
+    random_start: float = setting(0.0, "[0, 1]", "share of training episodes that start at a "
+                                  "random frame (0: the reference system)")
     # --- PPO, Sec. 2.2
-    steps: int = field(default=12_000_000, metadata={"help": "total environment steps (summed "
-                       "over the copies; paper: 12 M)"})
-    num_envs: int = field(default=24, metadata={"help": "copies of the robot stepped together "
-                          "(the paper used 24)"})
-    buffer_size: int = field(default=20480, metadata={"help": "samples collected per PPO update"})
-    minibatch_size: int = field(default=2048, metadata={"help": "PPO minibatch ('batch size')"})
-    epochs: int = field(default=3, metadata={"help": "passes over the buffer per update"})
-    learning_rate: float = field(default=3e-4, metadata={"help": "Adam step size, decays "
-                                 "linearly to 0 over the run"})
-    clip_epsilon: float = field(default=0.2, metadata={"help": "PPO clip range epsilon, decays "
-                                "linearly to 0.1"})
-    entropy_beta: float = field(default=0.005, metadata={"help": "entropy bonus beta, decays "
-                                "linearly to 1e-5"})
-    gamma: float = field(default=0.995, metadata={"help": "discount factor"})
-    gae_lambda: float = field(default=0.95, metadata={"help": "GAE lambda"})
-    value_coef: float = field(default=0.5, metadata={"help": "weight of the value loss"})
-    max_grad_norm: float = field(default=0.5, metadata={"help": "gradient norm clip"})
-    init_log_std: float = field(default=0.0, metadata={"help": "initial log std of the Gaussian "
-                                "policy over the network's output a"})
-    action_clip: float = field(default=3.0, metadata={"help": "u_nn = clip(a, -c, c) / c: the "
-                               "reference clamps the network's output to [-3, 3] and divides by "
-                               "3, so u_nn is in [-1, 1] and a std of 1 in a is 1/3 in u_nn"})
+    steps: int = setting(12_000_000, "[1, inf)", "environment steps, summed over the copies")
+    num_envs: int = setting(24, "[1, inf)", "copies of the robot stepped together (paper: 24)")
+    buffer_size: int = setting(20480, "[1, inf)", "samples collected per PPO update")
+    minibatch_size: int = setting(2048, "[1, inf)", "PPO minibatch ('batch size')")
+    epochs: int = setting(3, "[1, inf)", "passes over the buffer per update")
+    learning_rate: float = setting(3e-4, "(0, inf)", "Adam step size, decays linearly to 0")
+    clip_epsilon: float = setting(0.2, "(0, 1]", "PPO clip range, decays linearly to 0.1")
+    entropy_beta: float = setting(0.005, "[0, inf)", "entropy bonus, decays linearly to 1e-5")
+    gamma: float = setting(0.995, "[0, 1]", "discount factor")
+    gae_lambda: float = setting(0.95, "[0, 1]", "GAE lambda")
+    value_coef: float = setting(0.5, "[0, inf)", "weight of the value loss")
+    max_grad_norm: float = setting(0.5, "(0, inf)", "gradient norm clip")
+    init_log_std: float = setting(0.0, "[-20, 5]", "initial log std of the Gaussian over a")
+    action_clip: float = setting(3.0, "(0, inf)", "u_nn = clip(a, -c, c) / c (the reference: 3)")
     # --- robustness (not in the paper): what a stabiliser should withstand, to train and test
-    start_noise_deg: float = field(default=0.0, metadata={"help": "training: perturb the joint "
-                                   "angles at each episode start by up to this many degrees "
-                                   "(uniform)"})
-    ff_noise_deg: float = field(default=0.0, metadata={"help": "add Gaussian noise of this "
-                                "std (degrees) to the feedforward u_ff at every step"})
-    ff_shift: float = field(default=0.0, metadata={"help": "play each episode's feedforward "
-                            "shifted in time by up to this many seconds either way (uniform); "
-                            "the reference of Eqs. (5)-(6) is not shifted"})
-    ff_posture_deg: float = field(default=0.0, metadata={"help": "training: at each episode "
-                                  "start draw d uniform in [-x, x] degrees and stand the whole "
-                                  "feedforward straighter or more bent: d added to both knees, "
-                                  "-d/2 to both hip and ankle pitches (the feet stay flat, under "
-                                  "the hips); one policy then meets postures its clips lack"})
-    push_impulse: float = field(default=0.0, metadata={"help": "push the pelvis horizontally, "
-                                "in a random direction, with this impulse (N s) spread over "
-                                "one control step"})
-    push_interval: float = field(default=2.0, metadata={"help": "seconds between two pushes "
-                                 "of a copy (the first at a random time in the first interval, "
-                                 "after the switching window)"})
-    mass_scale_min: float = field(default=1.0, metadata={"help": "scale each copy's body "
-                                  "masses and inertias by a factor uniform in [min, max], drawn "
-                                  "again at every PPO update"})
-    mass_scale_max: float = field(default=1.0, metadata={"help": "see mass_scale_min"})
-    friction_scale_min: float = field(default=1.0, metadata={"help": "scale each copy's "
-                                      "sliding friction by a factor uniform in [min, max], "
-                                      "drawn again at every PPO update"})
-    friction_scale_max: float = field(default=1.0, metadata={"help": "see friction_scale_min"})
+    start_noise_deg: float = setting(0.0, "[0, 180]", "training: joint angles at each episode "
+                                     "start perturbed by up to this, deg (uniform)")
+    ff_noise_deg: float = setting(0.0, "[0, 180]", "Gaussian noise on u_ff every step, std deg")
+    ff_shift: float = setting(0.0, "[0, inf)", "each episode's u_ff shifted in time by up to "
+                              "this, s (the reference of Eqs. 5-6 is not)")
+    ff_posture_deg: float = setting(0.0, "[0, 90]", "training: u_ff stood straighter or more "
+                                    "bent by d in [-x, x] deg per episode (POSTURE_DIRECTION)")
+    push_impulse: float = setting(0.0, "[0, inf)", "horizontal push of the pelvis, N s, in a "
+                                  "random direction over one control step")
+    push_interval: float = setting(2.0, "(0, inf)", "seconds between two pushes of a copy")
+    mass_scale_min: float = setting(1.0, "(0, inf)", "each copy's masses and inertias scaled "
+                                    "by U[min, max], drawn at every PPO update")
+    mass_scale_max: float = setting(1.0, "(0, inf)", "see mass_scale_min")
+    friction_scale_min: float = setting(1.0, "(0, inf)", "each copy's sliding friction scaled "
+                                        "by U[min, max], drawn at every PPO update")
+    friction_scale_max: float = setting(1.0, "(0, inf)", "see friction_scale_min")
     # --- system: how the run uses the machine (may change on --resume), reproducibility
-    threads: int = field(default=0, metadata={"help": "physics threads (0 = all cores)"})
-    torch_threads: int = field(default=0, metadata={"help": "threads for the networks (0 = all "
-                               "cores)"})
-    precision: str = field(default="auto", metadata={"help": "arithmetic of the actor's matrix "
-                           "products: 'bf16' (bfloat16, float32 weights and sums: 2.4x faster "
-                           "where the CPU has bf16 instructions), 'fp32', or 'auto' (bf16 if "
-                           "the CPU has them)"})
-    checkpoint_every: int = field(default=400_000, metadata={"help": "save a checkpoint every "
-                                  "this many steps (the reference: 400 000)"})
-    seed: int = field(default=1, metadata={"help": "random seed"})
+    threads: int = setting(0, "[0, inf)", "physics threads (0: all cores)")
+    torch_threads: int = setting(0, "[0, inf)", "threads for the networks (0: all cores)")
+    precision: str = setting("auto", "", "the actor's matrix products: bf16, fp32 or auto "
+                             "(bf16 where the CPU has bf16 instructions)")
+    checkpoint_every: int = setting(400_000, "[1, inf)", "steps between checkpoints")
+    seed: int = setting(1, "[0, inf)", "random seed")
 
     def __post_init__(self):
         for f in dataclasses.fields(self):     # Config(init_log_std=-1): a float all the same
@@ -381,21 +339,11 @@ def terminated(angle_deg: np.ndarray, pos_err: np.ndarray, max_angle_deg: float,
 # =============================================================================================
 # 6. The environment: N copies of H1 stepped together
 # =============================================================================================
-# Joint drives. Every joint has a MuJoCo position servo, torque = kp (target - q) - kv qdot,
-# clipped at the paper's Table 1 torque limits (hip 220, knee 360, ankle 59, arm 75, torso 220
-# N m). The gains, per group (kp N m/rad, kv N m s/rad): hip, knee, torso 3000/30; ankle 750/8;
-# arm 1000/8. Physics: timestep 0.005 s (4 substeps per 0.02 s control step) with MuJoCo's
-# implicitfast integrator, which treats the servo and joint damping implicitly, so stiff
-# gains stay stable. Why these, measured by `python instruction_learning.py drives`: with the
-# pelvis held fixed in the air and a 1 Hz, 0.5 rad sine target on every joint (amplitude
-# reduced to fit the hip yaw/roll ranges), the RMS error is 0.1-0.6 degrees per joint when
-# each control step aims at the target at the step's end (as this environment does with the
-# feedforward), and 1.8-2.5 degrees when it aims one step behind (most of that is the lag of
-# holding a target for 0.02 s). The test suite checks both stay under 3 degrees. Halving the
-# gains gives 2.5-3.3 degrees one step behind. One stiffness for every joint, as in the
-# reference system, cannot suit both the 0.45 kg foot and the 18 kg torso. A 0.01 s timestep
-# would halve the physics cost; 0.005 s keeps the foot contacts (solref time constant 0.02 s)
-# and the stiffest servo (knee, natural frequency ~120 rad/s) well resolved.
+# Joint drives: a MuJoCo position servo per joint, torque = kp (target - q) - kv qdot, clipped
+# at the paper's Table 1 limits; kp/kv (N m/rad, N m s/rad) 3000/30 for hip, knee and torso,
+# 750/8 ankle, 1000/8 arm. Physics: 0.005 s steps (4 per 0.02 s control step), implicitfast
+# (stiff servos stay stable). `instruction_learning.py drives` measures how they track; why
+# these values: docs/clips_and_retargeting.md, "Joint drives".
 
 def load_model(physics_dt: float | None = None) -> mujoco.MjModel:
     model = mujoco.MjModel.from_xml_path(str(SCENE_XML))
@@ -690,11 +638,9 @@ def curriculum_pattern(motions: list[str], hard: set[str]) -> tuple:
 
 def make_curriculum(cfg: Config) -> Curriculum:
     """The slot schedule for cfg.steps: the pattern cfg.curriculum if set, else the paper's
-    13 slots restricted to cfg.motions (paper names only: a subset keeps the pattern's order
-    and repeats, golf, guitar -> golf, golf, guitar, golf, golf; train() builds a pattern for
-    any other set). When a phase is too short for one full cycle at the paper's slot length,
-    its slots are shortened so that the phase visits every motion once (and `scaled` says
-    so)."""
+    13 slots restricted to cfg.motions (a subset keeps their order and repeats). A phase too short
+    for one cycle at the paper's slot length gets shorter slots, so it visits every motion once
+    (`scaled` says so)."""
     if cfg.curriculum:
         slots = tuple(m.strip() for m in cfg.curriculum.split(","))
     else:
@@ -1156,7 +1102,7 @@ def log_update(run: Run, update: dict, log=print) -> dict:
         run.last_print = now
         rate = (run.step - run.first_step) / (now - run.started)
         log(f"step {run.step:>11,}/{run.end:,}  {rate:6.0f} steps/s  ETA "
-            f"{(run.end - run.step) / max(rate, 1e-9) / 60:6.1f} min  reward "
+            f"{max(run.end - run.step, 0) / max(rate, 1e-9) / 60:6.1f} min  reward "
             f"{row['episode_reward'] or 0:7.2f}  length {row['episode_length'] or 0:6.1f}  " +
             (f"motions mixed ({len(run.motions)})" if cfg.mix_motions else
              f"motion {motion} (slot {slot + 1}/{len(run.cur.slots)}, phase {phase})"))
@@ -1217,12 +1163,6 @@ def train(cfg: Config, run_dir: str | os.PathLike, resume: bool = False, log=pri
     return run.row
 
 
-def _resolve(folder: str) -> Path:
-    """A clips folder relative to the working directory, or else to this file."""
-    path = Path(folder)
-    return path if path.is_dir() or path.is_absolute() else HERE / path
-
-
 # =============================================================================================
 # 10. Evaluation (Sec. 3.2)
 # =============================================================================================
@@ -1258,13 +1198,11 @@ def evaluate_clip(cfg: Config, clip: Clip, agent=None, norm=None, episodes: int 
                   start_noise_deg: float = 1.0, seed: int = 0, trace: bool = False,
                   env_class=None) -> dict:
     """Play a clip from its start `episodes` times at once (one copy each) with the policy's
-    mean action (agent None: u_nn = 0, which with k_b = 0 is pure replay), until each
-    episode ends. Physics and policy are deterministic, so copies after the first start with
-    the joints perturbed by a small random offset (start_noise_deg, uniform) to make the
-    episodes differ. Per step: pelvis position error (m), orientation error (deg) and the
-    mean |joint angle - feedforward| (deg) over the 19 joints. trace: also return the first
-    episode's errors step by step (result["trace"]). env_class: InstructionEnv (default) or a
-    variant of it."""
+    mean action (agent None: u_nn = 0, with k_b = 0 pure replay) until every episode ends. The
+    copies after the first start with the joints perturbed by up to start_noise_deg (uniform), so
+    that the deterministic episodes differ. Returns the completions and, over the steps, the
+    pelvis position error (m), orientation error (deg) and mean |joint angle - u_ff| (deg); trace:
+    also episode 0 step by step (result["trace"]). env_class: a variant of InstructionEnv."""
     cfg = dataclasses.replace(cfg, num_envs=episodes, threads=min(cfg.threads or 0, episodes),
                               random_start=0.0)
     env = (env_class or InstructionEnv)(cfg, clip)
@@ -1350,65 +1288,12 @@ def evaluate(checkpoint: str | None, motions: str | list[str], clips_dir: str, e
 # 11. Command line
 # =============================================================================================
 
-def _motion_command(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
-    model = load_model()
-    if args.command == "clips":
-        if args.json:
-            check_output(args.json, "--json")
-        paths = motion_paths(args.motions, args.clips)
-        report = {}
-        print(f"{'motion':11s} {'clip':34s} {'frames':>6s} {'s':>5s} {'keypoint err (m)':>16s} "
-              f"{'clamped':>8s} {'foot slide (m)':>14s} {'balance shift (m)':>17s} "
-              f"{'one foot':>8s} {'CoM beside it':>13s}")
-        for name, path in paths.items():
-            clip, rep = load_motion(path, model)
-            row = {"path": str(path), "frames": len(clip.time), "seconds": clip.duration}
-            notes, played = "", clip                     # played: as the environment plays it
-            if rep is not None:
-                row.update(dataclasses.asdict(rep))
-                columns = f"{rep.mean_keypoint_error:16.3f} {rep.clamped_fraction:8.1%} " \
-                    f"{rep.foot_slide:14.3f} {rep.balance_shift_max:17.3f}"
-            else:     # an imported H1 clip: where its soles are, what prepare_clip moves
-                _, lowest = h1_kinematics(clip.joints, clip.pelvis_pos, clip.pelvis_quat, model)
-                row["lower_sole_min"], row["lower_sole_max"] = (
-                    float(f(lowest.min(axis=1))) for f in (np.min, np.max))
-                _, row["feet_turn_deg"], row["feet_slide_m"] = anchor_planted_feet(
-                    clip, standing_feet(lowest, args.planted_tol), model)
-                played, row["balance_shift_max"] = prepare_clip(clip, model, args.planted_tol)
-                for key, c in (("", played), ("_data", clip)):     # the largest step per frame
-                    row["pelvis_step_max" + key] = float(np.linalg.norm(
-                        np.diff(c.pelvis_pos, axis=0), axis=1).max())
-                    row["joint_step_max" + key] = float(np.abs(np.diff(c.joints, axis=0)).max())
-                columns = f"{'(H1 clip)':>16s} {'':8s} {row['feet_slide_m']:14.3f} " \
-                    f"{row['balance_shift_max']:17.3f}"
-                notes = f"  lower sole {100 * row['lower_sole_min']:+.1f} to " \
-                    f"{100 * row['lower_sole_max']:+.1f} cm, standing feet turn " \
-                    f"{row['feet_turn_deg']:.0f} deg; largest step per frame prepared (data): " \
-                    f"pelvis {100 * row['pelvis_step_max']:.1f} " \
-                    f"({100 * row['pelvis_step_max_data']:.1f}) cm, joint " \
-                    f"{row['joint_step_max']:.2f} ({row['joint_step_max_data']:.2f}) rad"
-            row["one_foot_share"], row["one_foot_com_beside_max"] = one_foot_support(
-                played, model, args.planted_tol)
-            report[name] = row
-            print(f"{name:11s} {path.name:34s} {len(clip.time):6d} {clip.duration:5.1f} "
-                  f"{columns} {row['one_foot_share']:8.0%} "
-                  f"{100 * row['one_foot_com_beside_max']:10.1f} cm{notes}")
-        print("keypoint err: mean distance between H1's and the (scaled) human's knees, ankles, "
-              "elbows and hands, relative to the middle of the hips; H1 clips: how far and "
-              "how much the standing feet slide and turn on the floor, the pelvis shift of "
-              "prepare_clip, the height of the lower sole above the floor, and the largest "
-              "pelvis and joint step from one frame to the next, prepared and in the data; "
-              "one foot: the share of frames on one foot, and how far beside that foot's "
-              "centre line the centre of mass is there, sideways, at most (H1's foot carries "
-              "it within ~2 cm: one_foot_support)")
-        if args.json:
-            write_json_atomic(args.json, report)
-        return 0
-    # convert
+def _convert_command(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    """An AMASS file or an H2O folder as a .clip.npz."""
     if not args.output.endswith(".clip.npz"):
         parser.error(f"the output must end in .clip.npz, got {args.output}")
     check_output(args.output, "output")
-    clip, rep = load_motion(args.input, model)
+    clip, rep = load_motion(args.input, load_model())
     save_clip(clip, args.output, source=str(args.input))
     print(f"wrote {args.output}: {len(clip.time)} frames, {clip.duration:.2f} s")
     if rep is not None:
@@ -1421,12 +1306,16 @@ def _motion_command(args: argparse.Namespace, parser: argparse.ArgumentParser) -
 def _learning_command(args: argparse.Namespace, argv: list[str],
                       parser: argparse.ArgumentParser) -> int:
     """Train (default), resume, evaluate or play."""
-    given = {a[2:].split("=")[0].replace("-", "_") for a in argv if a.startswith("--")}
-    config_names = {f.name for f in dataclasses.fields(Config)}
-    overrides = {k: getattr(args, k) for k in given & config_names
-                 if k not in ("motions", "clips")}
     if sum(bool(x) for x in (args.eval, args.play, args.resume)) > 1:
         parser.error("give only one of --eval, --play and --resume")
+    if args.play:         # watching a policy is tooling: experiments.py's `play` does it
+        if not args.motion:
+            parser.error("--play needs --motion NAME (or a clip path)")
+        import experiments
+        i = next(i for i, a in enumerate(argv) if a.split("=")[0] == "--play")
+        return experiments.main(["play", args.play, *argv[:i], *argv[i + 2 - ("=" in argv[i]):]])
+    given = given_settings(argv)
+    overrides = {k: getattr(args, k) for k in given - {"motions", "clips"}}
     try:
         Config(**overrides)    # validate the flags given before any work
     except ValueError as error:
@@ -1440,18 +1329,8 @@ def _learning_command(args: argparse.Namespace, argv: list[str],
         checkpoint = None if args.eval.lower() == "none" else args.eval
         evaluate(checkpoint, args.motions, args.clips, args.episodes, overrides, args.json)
         return 0
-    if args.play:
-        if not args.motion:
-            parser.error("--play needs --motion NAME (or a clip path)")
-        if args.video and not args.video.lower().endswith(".gif"):
-            parser.error(f"--video must end in .gif, got {args.video}")
-        if args.video:
-            check_output(args.video, "--video")
-        from experiments import play      # watching a policy is tooling: experiments.py
-        play(args.play, args.motion, args.clips, args.video, overrides)
-        return 0
     if args.resume:
-        other = sorted((given & config_names) - set(RESUME_OVERRIDES)) + \
+        other = sorted(given - set(RESUME_OVERRIDES)) + \
             (["run_dir"] if args.run_dir else [])
         if other:
             flags = lambda names: ", ".join("--" + k.replace("_", "-") for k in names)  # noqa
@@ -1477,8 +1356,8 @@ def _learning_command(args: argparse.Namespace, argv: list[str],
 
 
 # The tools around the method live in experiments.py; these commands are forwarded there.
-EXPERIMENT_COMMANDS = ("bench", "drives", "show", "play", "figures", "ablation", "leaveout",
-                       "robustness", "export")
+EXPERIMENT_COMMANDS = ("clips", "bench", "drives", "show", "play", "figures", "ablation",
+                       "leaveout", "robustness", "export")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -1513,18 +1392,6 @@ def main(argv: list[str] | None = None) -> int:
     add_config_flags(parser)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
-    p = sub.add_parser("clips", allow_abbrev=False,
-                       help="find the motion clips, retarget them to H1 and report "
-                       "the retargeting's quality")
-    p.add_argument("--clips", default=str(CLIPS_DIR), metavar="DIR",
-                   help="folder of clips: AMASS .npz files, H2O folders or .clip.npz "
-                        "(default: the project's clips/)")
-    p.add_argument("--motions", default="all", help="as for training: 'all', motion names "
-                   "(" + ", ".join(MOTIONS) + "), clip paths and folders, comma-separated")
-    p.add_argument("--planted-tol", type=float, default=Config.planted_tol,
-                   help="H1 clips: prepare_clip's planted-foot tolerance (m)")
-    p.add_argument("--json", metavar="PATH", help="also write the report as JSON to PATH")
-
     p = sub.add_parser("convert", allow_abbrev=False,
                        help="convert an AMASS file or an H2O folder into the "
                        "project's clip format (.clip.npz, H1 joint angles and pelvis pose)")
@@ -1536,8 +1403,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 0
     try:
-        if args.command in ("clips", "convert"):
-            return _motion_command(args, parser)
+        if args.command == "convert":
+            return _convert_command(args, parser)
         if args.command is None:
             return _learning_command(args, argv, parser)
     except (MotionFileError, CheckpointError, OutputError) as error:
@@ -1722,8 +1589,8 @@ class HumanMotion:
 
 
 def load_amass(path: str | os.PathLike) -> HumanMotion:
-    """Read an AMASS SMPL+H (*_poses.npz) or SMPL-X (*_stageii.npz) file exactly as it is
-    distributed. Only the body joints are used (hands, jaw, eyes are dropped)."""
+    """An AMASS SMPL+H (*_poses.npz) or SMPL-X (*_stageii.npz) file as distributed; only the
+    body joints are kept."""
     path = Path(path)
     fail = lambda problem: MotionFileError(f"{path}: {problem}")  # noqa: E731
     data = read_npz(path)
@@ -1790,9 +1657,8 @@ SMPL_REST_OFFSETS = np.array([  # m, each joint relative to its parent; pelvis: 
 
 
 def smpl_forward_kinematics(motion: HumanMotion) -> tuple[np.ndarray, np.ndarray]:
-    """World positions (T, 22, 3) and world rotations (T, 22, 3, 3) of the SMPL body joints.
-    G_j = G_parent R_j and p_j = p_parent + G_parent offset_j; the pelvis is at trans + J0
-    (J0 is not rotated by the root orientation, as in SMPL)."""
+    """World positions (T, 22, 3) and rotations (T, 22, 3, 3) of the SMPL body joints:
+    G_j = G_parent R_j, p_j = p_parent + G_parent offset_j, the pelvis at trans + J0."""
     local = axis_angle_to_matrix(np.concatenate([motion.root_orient[:, None],
                                                  motion.body_pose], axis=1))
     T = motion.num_frames
@@ -1820,17 +1686,11 @@ def _in_h1_axes(R: np.ndarray) -> np.ndarray:
 
 def retarget_angles(motion: HumanMotion) -> tuple[np.ndarray, np.ndarray]:
     """The 19 H1 joint angles (T, 19), before clamping, and the pelvis world rotation
-    (T, 3, 3) of a human motion, by direct joint-angle mapping:
-    - hips: the SMPL hip rotation decomposed in H1's yaw (z) -> roll (x) -> pitch (y) order;
-    - knees and ankles: the flexion angle that bends the shank (foot) in H1's pitch plane;
-    - torso: the yaw (about z) of the spine chain (H1 cannot bend or tilt its waist);
-    - shoulders: the upper arm's orientation relative to H1's torso (which has only the
-      spine's yaw; taking the world orientation keeps the arm pointing where the human's
-      does), turned from SMPL's T-pose to H1's arms-down zero by +-90 deg about the forward
-      axis, less the 25 deg built-in roll, decomposed in H1's pitch (y) -> roll (x) -> yaw (z)
-      order;
-    - elbows: the angle that points H1's forearm (along +x at zero: a bent elbow) along the
-      human's forearm in H1's elbow plane; wrists, hands and head are dropped."""
+    (T, 3, 3) of a human motion, by direct joint-angle mapping: hips decomposed yaw-roll-pitch;
+    knees, ankles and elbows the bend in H1's joint plane; torso the spine chain's yaw; shoulders
+    the upper arm's world orientation relative to H1's torso, from SMPL's T-pose to H1's arms-down
+    zero, decomposed pitch-roll-yaw; wrists, hands and head dropped
+    (docs/clips_and_retargeting.md)."""
     _, G = smpl_forward_kinematics(motion)
     local = axis_angle_to_matrix(motion.body_pose)        # (T, 21, 3, 3), joint j at j - 1
     J = SMPL_JOINT
@@ -1874,12 +1734,10 @@ def clamp_to_joint_limits(joints: np.ndarray, model: mujoco.MjModel | None = Non
 
 def shift_yaw_to_torso(joints: np.ndarray, pelvis_rot: np.ndarray,
                        model: mujoco.MjModel | None = None):
-    """H1's hips turn only +-0.43 rad (25 deg) about their yaw axes, a person's about twice
-    that: when a person turns the pelvis over planted feet (golf, tennis), the mapped hip yaw
-    angles leave H1's range and clamping them would swing H1's feet round. Instead, turn H1's
-    pelvis back about its own z axis by the excess e, add e to both hip yaws (the legs keep
-    their pose) and to the torso yaw (the chest keeps its orientation): the turn moves from
-    the hips into H1's waist, which has +-2.35 rad."""
+    """H1's hips turn only +-0.43 rad about their yaw axes, a person's about twice that:
+    where the mapped hip yaws leave H1's range, turn the pelvis back about its z axis by the
+    excess e and add e to both hip yaws and the torso yaw, so the legs and the chest keep their
+    orientation and the turn moves into H1's waist (+-2.35 rad) instead of swinging the feet."""
     model = model or load_model()
     col = JOINT
     lo, hi = model.jnt_range[1 + col["left_hip_yaw"]]
@@ -1923,29 +1781,18 @@ def balance_over_feet(joints: np.ndarray, pelvis_pos: np.ndarray, pelvis_quat: n
                       planted: np.ndarray, model: mujoco.MjModel | None = None,
                       iterations: int = 3, max_shift: float = 0.15, smooth: int = 0,
                       hold_feet: bool = False):
-    """Make each frame statically balanced fore and aft, with the planted feet flat on the
-    floor. A person's mass is spread differently from H1's (H1 carries 18 kg of torso over a
-    short foot), so a human pose copied joint by joint can put H1's centre of mass behind its
-    heels, where H1 falls backwards whatever its controller does; and H1's wider hips can
-    leave one foot in the air where the person stands on both. Per frame: each foot the person
-    has planted (planted, (T, 2)) gets its ankle target on the floor, the pelvis moves along
-    its heading until the centre of mass is over the middle of the planted feet, and the legs
-    follow by inverse kinematics (hip roll, hip pitch, knee: damped least squares on MuJoCo's
-    Jacobian of each ankle), and the ankles level the planted feet. The upper body's pose and
-    orientation do not change. The shift is limited to max_shift (m): where the feet cannot
-    carry the centre of mass (a pose the legs cannot reach), the frame stays nearer the
-    person's instead of the inverse kinematics running away.
-    smooth (frames, 0: off): the frame-by-frame shift jumps where a foot is put down or lifted
-    (the middle of the feet moves at once by half a stance), and a leg asked to reach past its
-    length can flip to another solution (a straight knee and the thigh swung up). With smooth,
-    the shifts are averaged over that many frames (the weight moves over the stance foot
-    before the other lifts, as a person's does), then every frame is solved again for its
-    averaged shift with the pelvis height free as well, so the planted legs bend instead of
-    over-reaching. hold_feet (with smooth): each planted foot is also held where it was put
-    down, its ankle at the place and its heading at the turn it had in the first frame of
-    its time on the floor (the legs reach for it, the hip yaw turns it back), so a foot the
-    data lets slide or swivel under load stays put. Returns joints, pelvis positions and the
-    shift per frame (m)."""
+    """Make each frame statically balanced fore and aft with the planted feet (planted,
+    (T, 2)) flat on the floor: the pelvis moves along its heading until the centre of mass is
+    over the middle of the planted feet (at most max_shift, m), the legs follow by damped
+    least-squares inverse kinematics (hip roll, hip pitch, knee) and the ankles level the feet;
+    the upper body does not change. A human pose copied joint by joint can put H1's centre of
+    mass behind its heels, where it falls whatever its controller does.
+    smooth (frames, 0: off): the shifts averaged over that many frames and every frame solved
+    again for its averaged shift, the pelvis height free, so a foot put down or lifted moves the
+    weight over several frames and an over-reaching leg bends instead of flipping. hold_feet
+    (with smooth): each planted foot also held where, and at the heading, it was put down.
+    Returns joints, pelvis positions and the shift per frame (m). The details and why:
+    docs/real_motion.md."""
     model = model or load_model()
     data = mujoco.MjData(model)
     original_joints, original_pos = joints, pelvis_pos
@@ -2098,9 +1945,9 @@ SOLE_GEOMS = tuple(f"{side}_{part}" for side in ("left", "right")
 
 def h1_kinematics(joints: np.ndarray, pelvis_pos: np.ndarray, pelvis_quat: np.ndarray,
                   model: mujoco.MjModel | None = None, with_hips: bool = False):
-    """H1's forward kinematics in MuJoCo, frame by frame: the keypoint sites (T, 8, 3), the
-    lowest point of each foot's soles (T, 2) and, with_hips, the middle of the two hip-pitch
-    joints (T, 3); world frame."""
+    """H1's forward kinematics frame by frame, world frame: the keypoint sites (T, 8, 3),
+    each foot's lowest sole point (T, 2) and, with_hips, the middle of the hip-pitch joints
+    (T, 3)."""
     model = model or load_model()
     data = mujoco.MjData(model)
     sites = [model.site(name).id for name in KEYPOINTS]
@@ -2117,8 +1964,7 @@ def h1_kinematics(joints: np.ndarray, pelvis_pos: np.ndarray, pelvis_quat: np.nd
 
 
 def sole_heights(model: mujoco.MjModel, data: mujoco.MjData, geoms: np.ndarray) -> np.ndarray:
-    """The lowest point of each foot's sole capsules (2,), after mj_kinematics: a capsule's
-    lowest point is its centre, less half its length along the axis's z, less its radius."""
+    """The lowest point of each foot's sole capsules (2,), after mj_kinematics."""
     axis_z = data.geom_xmat[geoms, 8] * model.geom_size[geoms, 1]
     return np.min(data.geom_xpos[geoms, 2] - np.abs(axis_z) - model.geom_size[geoms, 0], axis=1)
 
@@ -2141,39 +1987,11 @@ def standing_feet(lowest: np.ndarray, planted_tol: float) -> np.ndarray:
     return lowest < lowest.min(axis=1, keepdims=True) + planted_tol
 
 
-def one_foot_support(clip: Clip, model: mujoco.MjModel,
-                     planted_tol: float = 0.05) -> tuple[float, float]:
-    """Where a clip stands on one foot (standing_feet), how far beside that foot's centre
-    line its centre of mass is, sideways. H1 has no ankle roll, and its foot touches the
-    floor on the centre line at the heel and on a toe bar 8.8 cm wide (h1/h1.xml), so
-    sideways it can carry the weight only within about 2 cm of that line: a clip that asks
-    for more falls sideways whatever the joints do, unless the policy moves the weight.
-    Returns the share of frames on one foot and the largest sideways offset (m)."""
-    _, lowest = h1_kinematics(clip.joints, clip.pelvis_pos, clip.pelvis_quat, model)
-    planted = standing_feet(lowest, planted_tol)
-    one = np.flatnonzero(planted.sum(axis=1) == 1)
-    data = mujoco.MjData(model)
-    feet = [(model.body(f"{side}_ankle_link").id, model.site(f"{side}_foot").id)
-            for side in ("left", "right")]
-    beside = 0.0
-    for t in one:
-        pose_h1(model, data, clip.pelvis_pos[t], clip.pelvis_quat[t], clip.joints[t], com=True)
-        body, site = feet[int(np.argmax(planted[t]))]
-        sideways = data.xmat[body].reshape(3, 3)[:, 1]            # the foot's y axis
-        beside = max(beside, abs((data.subtree_com[1] - data.site_xpos[site])[:2]
-                                 @ sideways[:2]) / max(np.hypot(*sideways[:2]), 1e-9))
-    return len(one) / max(len(clip.time), 1), float(beside)
-
-
 def anchor_planted_feet(clip: Clip, planted: np.ndarray, model: mujoco.MjModel):
-    """Keep the standing feet where they were put down. The H2O retargeter clips H1's hip yaw
-    at +-25 degrees, so where the person turns the pelvis over planted feet (golf, tennis) it
-    turns H1's feet on the floor instead, by up to 70 degrees, and lets them slide. A loaded
-    foot cannot swivel, so the pelvis falls behind its reference and Eq. (6) ends the episode
-    at the swing. Here, whenever a foot stands in two frames running, the turn and the slide
-    of the standing feet between those frames are taken out of the pelvis (turned back about
-    its own z axis, moved back), and the turn is put into the waist (torso joint) so the chest
-    keeps its orientation: the same idea as shift_yaw_to_torso in our own retargeting.
+    """Keep the standing feet where they were put down: wherever a foot stands in two
+    frames running, the turn and slide of the standing feet between them are taken out of the
+    pelvis and the turn is put into the waist (as shift_yaw_to_torso). The H2O retargeter clips
+    H1's hip yaw and turns its loaded feet on the floor instead, which H1 cannot follow.
     Returns the clip and the largest turn (deg) and slide (m) taken out."""
     both = planted[1:] & planted[:-1]                    # (T-1, 2) standing in both frames
     count = np.maximum(both.sum(axis=1), 1)
@@ -2203,20 +2021,13 @@ def anchor_planted_feet(clip: Clip, planted: np.ndarray, model: mujoco.MjModel):
 def prepare_clip(clip: Clip, model: mujoco.MjModel | None = None,
                  planted_tol: float = 0.05, anchor_feet: bool = True,
                  smooth_s: float = 0.3, hold_feet: bool = False) -> tuple[Clip, float]:
-    """An imported H1 clip (an H2O folder, a .clip.npz) made playable by H1's own body, with
-    the same two corrections this project's retargeting applies to human motion: per frame,
-    the feet that stand (lowest sole point within planted_tol of the other foot's) are put
-    flat on the floor and the centre of mass over the middle of them (balance_over_feet),
-    then the lower sole is put on the floor. Why: the H2O clips float the soles 0.6-2.5 cm
-    above the floor at their first frame and 4 cm below to 4.4 cm above it later, never
-    drive the ankles (so a standing foot is tilted by the leg's lean), and let the centre of
-    mass wander towards a foot's edge; replayed, the robot drops, rocks on a heel or a toe
-    and falls (violin), and the policy has to learn to undo the data before it can learn the
-    motion. anchor_feet: first keep the standing feet from turning and sliding on the floor
-    (anchor_planted_feet); hold_feet: then hold each standing foot where it was put down
-    (balance_over_feet's hold_feet). smooth_s: the balance shift is averaged over this many seconds
-    (balance_over_feet's smooth; 0: frame by frame, which flips a leg in the real tennis
-    clip). Returns the clip and the largest fore-aft pelvis shift (m)."""
+    """An imported H1 clip (H2O folder, .clip.npz) made playable by H1's own body, with the
+    corrections this project's retargeting applies to human motion: the standing feet (lowest
+    sole point within planted_tol of the other's) kept from turning and sliding (anchor_feet,
+    anchor_planted_feet), put flat on the floor with the centre of mass over them
+    (balance_over_feet, its shift averaged over smooth_s seconds; hold_feet: each held where it
+    was put down), then the lower sole on the floor. Why: docs/real_motion.md. Returns the clip
+    and the largest fore-aft pelvis shift (m)."""
     model = model or load_model()
     _, lowest = h1_kinematics(clip.joints, clip.pelvis_pos, clip.pelvis_quat, model)
     planted = standing_feet(lowest, planted_tol)
@@ -2243,13 +2054,11 @@ class RetargetReport:
 
 def retarget(motion: HumanMotion, model: mujoco.MjModel | None = None,
              dt: float | None = 0.02, balance: bool = True) -> tuple[Clip, RetargetReport]:
-    """A human motion as an H1 clip: the joint angles by direct mapping, clamped to H1's joint
-    limits; the pelvis orientation the human's; the pelvis position the human's, scaled to
-    H1's leg length, with its height chosen frame by frame so that the lower foot's soles rest
-    on the floor (by H1's own kinematics). balance: then move the pelvis fore or aft over the
-    planted feet until H1's centre of mass is over the middle of its feet
-    (balance_over_feet). Resampled to dt (None: keep the file's rate). Also measures the
-    retargeting's quality (RetargetReport)."""
+    """A human motion as an H1 clip: the joint angles by direct mapping (retarget_angles,
+    shift_yaw_to_torso), clamped to H1's limits; the pelvis orientation the human's, its position
+    the human's scaled to H1's leg length, at the height that puts the lower sole on the floor;
+    balance: then the centre of mass over the planted feet (balance_over_feet). Resampled to dt
+    (None: the file's rate). Also measures the retargeting's quality (RetargetReport)."""
     model = model or load_model()
     human_pos, _ = smpl_forward_kinematics(motion)
     raw, pelvis_rot = retarget_angles(motion)
@@ -2427,9 +2236,8 @@ def load_motion(path: str | os.PathLike, model: mujoco.MjModel | None = None,
                 anchor_feet: bool = True, hold_feet: bool = False
                 ) -> tuple[Clip, RetargetReport | None]:
     """Any motion the project reads, as an H1 clip: an AMASS file (retargeted), an H2O clip
-    folder, or a .clip.npz. prepare: pass an imported H1 clip (H2O, .clip.npz) through
-    prepare_clip (AMASS files get the same corrections from retarget). Returns the clip and,
-    for AMASS files, the retargeting report."""
+    folder or a .clip.npz (prepare: through prepare_clip). Returns the clip and, for AMASS files,
+    the retargeting report."""
     path = Path(path)
     if path.is_dir() or path.name.endswith(".clip.npz"):
         clip = load_h2o_folder(path) if path.is_dir() else load_clip_file(path)
@@ -2455,7 +2263,7 @@ MOTIONS = {  # short name -> file or folder name prefix (the KIT / reference nam
 }
 
 
-# The paper's seven by kind (leave-out folds hold a kind out together).
+# The paper's seven by kind (the clip library and the leave-out folds use them).
 PAPER_FAMILY = {"golf": "swing", "tennis": "swing", "guitar": "instrument",
                 "violin": "instrument", "wave_both": "wave", "wave_left": "wave",
                 "wave_right": "wave"}
@@ -2472,8 +2280,8 @@ def parse_motions(text: str) -> list[str]:
 
 
 def find_motion(name: str, folder: str | os.PathLike = CLIPS_DIR) -> Path:
-    """The clip for motion `name` in folder: the first file or folder (sorted) whose name
-    starts with the motion's prefix (an AMASS .npz, an H2O folder or a .clip.npz)."""
+    """The clip of motion `name` in folder: the first entry (sorted) whose name starts with the
+    motion's prefix and is an AMASS .npz, an H2O folder or a .clip.npz."""
     folder = Path(folder)
     if not folder.is_dir():
         raise MotionFileError(f"{folder}: not a folder of clips")
@@ -2498,12 +2306,17 @@ def clip_name(path: Path) -> str:
     return path.name.removesuffix(".clip.npz").removesuffix(".npz")
 
 
+def _resolve(folder: str) -> Path:
+    """A clips folder relative to the working directory, or else to this file."""
+    path = Path(folder)
+    return path if path.is_dir() or path.is_absolute() else HERE / path
+
+
 def motion_paths(spec: str, clips_dir: str | os.PathLike = CLIPS_DIR) -> dict[str, Path]:
-    """The motions of --motions, in the order given: {name: clip path}. spec is comma-separated,
-    mixed: 'all' (the paper's seven, found by name in clips_dir), motion names (the same),
-    clip paths (AMASS .npz, H2O folder, .clip.npz; named after the file) and folders (every
-    clip in them, sorted). The same clip twice is kept once; two clips of one name are an
-    error (the name identifies a motion in logs, metrics and tables)."""
+    """The motions of --motions, in the order given: {name: clip path}. spec mixes 'all' and
+    motion names (found by name in clips_dir), clip paths (named after the file) and folders (every
+    clip in them, sorted). The same clip twice is kept once; two clips of one name are an error
+    (the name identifies a motion in logs, metrics and tables)."""
     found: dict[str, Path] = {}
 
     def add(name: str, path: Path) -> None:
@@ -2557,26 +2370,10 @@ def load_motions(cfg: Config, spec: str | None = None, model: mujoco.MjModel | N
 # 13. Plumbing: settings checks, files written whole, run folders, checkpoints
 # =============================================================================================
 
-# What each setting may be: an interval, "[" and "]" ends included, "(" and ")" excluded.
-# check_config tests them whenever a Config is made: from the flags, from a checkpoint, in a
-# notebook, by dataclasses.replace. Settings not listed only need the right type.
-CONFIG_RANGES = {
-    "k_b": "[0, 360]", "k_k": "[0, 1)", "k_r": "[0, inf)", "k_p": "[0, inf)",
-    "switch_window": "[0, inf)", "max_angle_deg": "(0, 180]", "max_pos_err": "(0, inf)",
-    "max_episode_steps": "[1, inf)", "random_start": "[0, 1]",
-    "num_envs": "[1, inf)", "control_dt": "(0, 1]", "physics_dt": "(0, 1]", "threads": "[0, inf)",
-    "seed": "[0, inf)", "planted_tol": "(0, inf)", "slot_seconds": "(0, inf)",
-    "fast_slot_seconds": "(0, inf)", "fast_phase_fraction": "[0, 1)",
-    "steps": "[1, inf)", "buffer_size": "[1, inf)", "minibatch_size": "[1, inf)",
-    "epochs": "[1, inf)", "learning_rate": "(0, inf)", "clip_epsilon": "(0, 1]",
-    "entropy_beta": "[0, inf)", "gamma": "[0, 1]", "gae_lambda": "[0, 1]",
-    "value_coef": "[0, inf)", "max_grad_norm": "(0, inf)", "init_log_std": "[-20, 5]",
-    "action_clip": "(0, inf)", "checkpoint_every": "[1, inf)", "torch_threads": "[0, inf)",
-    "start_noise_deg": "[0, 180]", "ff_noise_deg": "[0, 180]", "ff_shift": "[0, inf)",
-    "ff_posture_deg": "[0, 90]", "push_impulse": "[0, inf)", "push_interval": "(0, inf)",
-    "mass_scale_min": "(0, inf)", "mass_scale_max": "(0, inf)",
-    "friction_scale_min": "(0, inf)", "friction_scale_max": "(0, inf)",
-}
+# What each setting may be (Config's `setting`): check_config tests it whenever a Config is
+# made: from the flags, from a checkpoint, in a notebook, by dataclasses.replace.
+CONFIG_RANGES = {f.name: f.metadata["range"] for f in dataclasses.fields(Config)
+                 if "range" in f.metadata}
 
 
 def in_interval(value: float, interval: str) -> bool:
@@ -2603,8 +2400,9 @@ def check_config(cfg) -> None:
                 raise fail(f.name, "a whole number" if whole else "a number")
             if not np.isfinite(value):
                 raise fail(f.name, "a finite number")
-            if f.name in CONFIG_RANGES and not in_interval(value, CONFIG_RANGES[f.name]):
-                raise fail(f.name, "in " + CONFIG_RANGES[f.name])
+            interval = f.metadata.get("range")
+            if interval and not in_interval(value, interval):
+                raise fail(f.name, "in " + interval)
         if kind is str and not isinstance(value, str):
             raise fail(f.name, "text")
     substeps = cfg.control_dt / cfg.physics_dt
@@ -2637,6 +2435,12 @@ def add_config_flags(parser: argparse.ArgumentParser, cls=Config) -> None:
                                 help=help_)
         else:
             parser.add_argument(flag, type=type(f.default), default=f.default, help=help_)
+
+
+def given_settings(argv: list[str], cls=Config) -> set[str]:
+    """The names of the settings a command line gives (--k-b 10 or --k-b=10: k_b)."""
+    given = {a[2:].split("=")[0].replace("-", "_") for a in argv if a.startswith("--")}
+    return given & {f.name for f in dataclasses.fields(cls)}
 
 
 def config_from_args(args: argparse.Namespace, cls=Config):
@@ -2874,15 +2678,14 @@ def load_checkpoint(path: str | os.PathLike, for_training: bool = False,
         raise fail(f"its config is invalid: {error}") from None
     if not isinstance(state["agent"], dict):
         raise fail("its 'agent' is not a table of network weights")
+    shape = lambda x: tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__  # noqa
     expected = make_agent(cfg).state_dict()
     found = state["agent"]
     for key in expected:
         if key not in found:
             raise fail(f"network weight {key!r} is missing")
-        if not isinstance(found[key], torch.Tensor) or found[key].shape != expected[key].shape:
-            shape = tuple(found[key].shape) if isinstance(found[key], torch.Tensor) else \
-                type(found[key]).__name__
-            raise fail(f"network weight {key!r} has shape {shape}, expected "
+        if shape(found[key]) != tuple(expected[key].shape):
+            raise fail(f"network weight {key!r} has shape {shape(found[key])}, expected "
                        f"{tuple(expected[key].shape)} for its config")
         if not torch.isfinite(found[key]).all():
             raise fail(f"network weight {key!r} holds NaN or infinite values")
@@ -2891,10 +2694,9 @@ def load_checkpoint(path: str | os.PathLike, for_training: bool = False,
         raise fail(f"unexpected network weights {extra} for its config")
     for key in ("obs_mean", "obs_var"):
         value = state[key]
-        if not isinstance(value, torch.Tensor) or tuple(value.shape) != (cfg.obs_size,):
-            shape = tuple(value.shape) if isinstance(value, torch.Tensor) else type(value).__name__
-            raise fail(f"{key} has shape {shape}, expected ({cfg.obs_size},) (the observation "
-                       f"size of its config)")
+        if shape(value) != (cfg.obs_size,):
+            raise fail(f"{key} has shape {shape(value)}, expected ({cfg.obs_size},) (the "
+                       f"observation size of its config)")
         if not torch.isfinite(value).all() or (key == "obs_var" and (value < 0).any()):
             raise fail(f"{key} holds NaN, infinite{' or negative' * (key == 'obs_var')} values")
     for key in ("step", "obs_count", "wall_seconds") + (("iteration",) if for_training else ()):
