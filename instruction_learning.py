@@ -1178,11 +1178,13 @@ TRAINING_PERTURBATIONS = {"random_start": 0.0, "start_noise_deg": 0.0, "ff_noise
 def load_policy(checkpoint: str | os.PathLike):
     """(agent, normaliser, config) of a checkpoint, ready to act; the config is the run's,
     without its training perturbations (TRAINING_PERTURBATIONS)."""
+    import torch
     state = load_checkpoint(checkpoint)
     cfg = config_from_checkpoint(state, Config, **TRAINING_PERTURBATIONS)
     agent, norm = make_agent(cfg), RunningNorm(cfg.obs_size)
     _restore(agent, None, norm, state)
     agent.eval()
+    torch.set_num_threads(1)     # it acts on a few rows at a time (see evaluate_clip)
     return agent, norm, cfg
 
 
@@ -1205,6 +1207,8 @@ def evaluate_clip(cfg: Config, clip: Clip, agent=None, norm=None, episodes: int 
     also episode 0 step by step (result["trace"]). env_class: a variant of InstructionEnv."""
     cfg = dataclasses.replace(cfg, num_envs=episodes, threads=min(cfg.threads or 0, episodes),
                               random_start=0.0)
+    import torch
+    torch.set_num_threads(1)     # a few rows per forward pass: more threads only spin-wait
     env = (env_class or InstructionEnv)(cfg, clip)
     rng = np.random.default_rng(seed)
     obs = env.reset()
@@ -2237,8 +2241,29 @@ def load_motion(path: str | os.PathLike, model: mujoco.MjModel | None = None,
                 ) -> tuple[Clip, RetargetReport | None]:
     """Any motion the project reads, as an H1 clip: an AMASS file (retargeted), an H2O clip
     folder or a .clip.npz (prepare: through prepare_clip). Returns the clip and, for AMASS files,
-    the retargeting report."""
+    the retargeting report. Within one process a file is read and retargeted once (that takes
+    seconds: a notebook or an evaluation asks for the same clips again and again); each call
+    gets its own copy."""
     path = Path(path)
+    settings = (dt, prepare, planted_tol, anchor_feet, hold_feet)
+    if model is not None or not path.exists():    # another model, or an error to report
+        return _read_motion(path, model, *settings)
+    key = _file_key(path) + settings
+    if key not in _LOADED:
+        _LOADED[key] = _read_motion(path, model, *settings)
+    return copy.deepcopy(_LOADED[key])
+
+
+_LOADED: dict = {}     # (file stats, settings) -> (clip, report), filled by load_motion
+
+
+def _file_key(path: Path) -> tuple:
+    files = sorted(path.iterdir()) if path.is_dir() else [path]
+    return (str(path.resolve()),) + tuple((f.name, f.stat().st_mtime_ns, f.stat().st_size)
+                                          for f in files if f.is_file())
+
+
+def _read_motion(path: Path, model, dt, prepare, planted_tol, anchor_feet, hold_feet):
     if path.is_dir() or path.name.endswith(".clip.npz"):
         clip = load_h2o_folder(path) if path.is_dir() else load_clip_file(path)
         if prepare:

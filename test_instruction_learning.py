@@ -923,6 +923,20 @@ def test_clip_file_roundtrip_and_errors(tmp_path):
     assert not list(tmp_path.glob("*.tmp*"))
 
 
+def test_a_motion_read_twice_is_a_fresh_copy_and_a_changed_file_is_read_again(tmp_path):
+    path = tmp_path / "wave.clip.npz"
+    il.save_clip(_waving_clip(), path, source="test")
+    first, _ = il.load_motion(path)
+    first.joints[:] = 0.0                          # the caller's copy, not the cache's
+    again, _ = il.load_motion(path)
+    assert np.abs(again.joints).max() > 0.1
+    changed = _waving_clip()
+    changed.joints[:, 0] += 0.05
+    il.save_clip(changed, path, source="test")     # a new file (new mtime, rename)
+    os.utime(path, ns=(1, 1))                      # (even where the clock is coarse)
+    np.testing.assert_allclose(il.load_motion(path)[0].joints, changed.joints)
+
+
 def test_the_seven_motions_are_found_by_name():
     paths = {name: il.find_motion(name) for name in il.MOTIONS}
     assert paths["golf"].name == "golf_drive01_poses.npz"
