@@ -223,6 +223,47 @@ def play_beside_replay(checkpoint: str, target: str, clips_dir: str, path: str |
     return result
 
 
+def pelvis_error_parts(checkpoint: str | None, motions: str, clips_dir: str,
+                       replay: bool = False, log=print) -> dict:
+    """Where a pelvis position error comes from: one episode per motion from the clip's start
+    (mean action; replay, or no checkpoint: pure replay, with the checkpoint's clip settings
+    where one is given), its error vectors e = p_b - p_ref split into
+    a constant offset (their mean, by axis: x forward, y left, z up, in the world frame) and
+    the sway about it (RMS of e minus the offset), plus the mean feedback k_b u_fb (deg) of
+    the joints the policy moves most. mean |e| is what --eval reports."""
+    agent, norm, cfg = load_policy(checkpoint) if checkpoint else (None, None, Config())
+    if replay or agent is None:
+        agent, cfg = None, dataclasses.replace(cfg, k_b=0.0)
+    cfg = dataclasses.replace(cfg, threads=1, num_envs=1, clips=clips_dir, random_start=0.0)
+    results = {}
+    for name, clip in load_motions(cfg, motions).items():
+        env = InstructionEnv(cfg, clip)
+        obs, errors, feedback, ended = env.reset(), [], [], False
+        while not ended:
+            u_nn = np.zeros((1, NUM_JOINTS)) if agent is None \
+                else mean_action(agent, norm, obs, cfg.action_clip)
+            obs, _, term, trunc, _ = env.step(u_nn)
+            ended = bool(term[0] or trunc[0])
+            if not ended:                   # (an ended copy has been reset already)
+                errors.append(env.qpos[0, 0:3] - env.reference(env.step_count)[1][0])
+                feedback.append(cfg.k_b * env.u_fb[0])
+        e, fb = np.array(errors), np.array(feedback)
+        offset = e.mean(axis=0)
+        biggest = np.argsort(-np.abs(fb.mean(axis=0)))[:3]
+        results[name] = {
+            "completed": bool(trunc[0]), "steps": len(e) + 1,
+            "pos_err_mean": float(np.linalg.norm(e, axis=1).mean()),
+            "offset": offset.tolist(), "offset_norm": float(np.linalg.norm(offset)),
+            "sway_rms": float(np.sqrt(((e - offset) ** 2).sum(axis=1).mean())),
+            "feedback_mean_deg": {JOINT_NAMES[j]: float(fb[:, j].mean()) for j in biggest}}
+        r = results[name]
+        log(f"{name:12s} {'completed' if r['completed'] else 'fell':9s} mean |e| "
+            f"{r['pos_err_mean']:.3f} m = offset {r['offset_norm']:.3f} m (x {offset[0]:+.3f} "
+            f"y {offset[1]:+.3f} z {offset[2]:+.3f}) + sway {r['sway_rms']:.3f} m rms; "
+            f"feedback " + ", ".join(f"{j} {v:+.1f}" for j, v in r["feedback_mean_deg"].items()))
+    return results
+
+
 def paper_figures(run_dir: str | os.PathLike, checkpoint: str | os.PathLike | None,
                   out_dir: str | os.PathLike, episodes: int = 5, log=print) -> dict:
     """Figs. 3, 5 and 6 of the paper, drawn with matplotlib into out_dir:
@@ -254,15 +295,21 @@ def paper_figures(run_dir: str | os.PathLike, checkpoint: str | os.PathLike | No
     ax.plot(steps / 1e6, [r["episode_reward"] for r in rows], lw=1)
     palette = plt.cm.tab10.colors if len(names) <= 10 else plt.cm.tab20.colors
     colours = {name: palette[i % len(palette)] for i, name in enumerate(names)}
-    for i, r in enumerate(rows):               # shade each slot by its motion
-        if i == 0 or r["motion"] != rows[i - 1]["motion"] or r["slot"] != rows[i - 1]["slot"]:
+    mixed = all(r["motion"] not in colours for r in rows)   # --mix-motions: no switches
+    for i, r in enumerate(rows):               # a line at each slot, in its motion's colour
+        if r["motion"] in colours and (i == 0 or r["motion"] != rows[i - 1]["motion"]
+                                       or r["slot"] != rows[i - 1]["slot"]):
             ax.axvline(r["step"] / 1e6, color=colours[r["motion"]], lw=0.8, alpha=0.8)
-    for name, colour in colours.items():
-        ax.plot([], [], color=colour, label=name)
     ax.set_xlabel("environment steps (millions)")
     ax.set_ylabel("mean episode reward")
-    ax.set_title("Fig. 3: cumulative reward during training (lines: motion switches)")
-    ax.legend(fontsize=7, ncol=min(len(names), 7), loc="lower right")
+    if mixed:
+        ax.set_title("Fig. 3: cumulative reward during training (motions mixed in every "
+                     "update: no switches)")
+    else:
+        for name, colour in colours.items():
+            ax.plot([], [], color=colour, label=name)
+        ax.set_title("Fig. 3: cumulative reward during training (lines: motion switches)")
+        ax.legend(fontsize=7, ncol=min(len(names), 7), loc="lower right")
     fig.tight_layout()
     save(fig, "fig3_cumulative_reward")
 

@@ -1524,6 +1524,14 @@ def test_mix_motions_gives_each_copy_its_own_motion_by_the_curriculum_weights(tm
     assert any("wave_left 1/3, guitar 2/3" in line for line in lines)
     metrics = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     assert {m["motion"] for m in metrics} == {"mixed"}
+    # the paper's figures of a mixed run: no motion switches to mark, the figures drawn
+    import experiments as ex
+    logged = []
+    evaluation = ex.paper_figures(tmp_path / "run", None, tmp_path / "fig", episodes=1,
+                                  log=logged.append)
+    assert set(evaluation) == {"wave_left", "guitar"} and len(logged) == 3
+    assert all((tmp_path / "fig" / f"{n}.png").stat().st_size > 10_000 for n in (
+        "fig3_cumulative_reward", "fig5_tracking_error", "fig6_error_over_time"))
 
 
 @pytest.mark.slow
@@ -1641,9 +1649,9 @@ def test_notebook_runs_top_to_bottom(path):
     start = _time.perf_counter()
     NotebookClient(nb, timeout=600, kernel_name="python3",
                    resources={"metadata": {"path": str(path.parent)}}).execute()
-    # each notebook runs in a few minutes: the slowest (6) took 1-2 min on the AMD EPYC
-    # and 3.8 min on a 2-core Intel Xeon whose host took half its CPU
-    assert _time.perf_counter() - start < 360
+    # each notebook runs in under 3 minutes (a class period's budget; the slowest, 6, takes
+    # about 2 min on this project's 2-core machine)
+    assert _time.perf_counter() - start < 180
     assert path.stat().st_size < 2_000_000        # and stays small
 
 
