@@ -767,7 +767,8 @@ def actor_mean(agent, obs, bf16: bool = False):
 
 
 def policy(agent, obs, bf16: bool = False):
-    """The Gaussian policy pi(u_nn | o) and the value V(o), for normalised observations."""
+    """The Gaussian policy pi(a | o) over the network's output a (u_nn = clip(a, -3, 3) / 3)
+    and the value V(o), for normalised observations."""
     import torch
     mean = actor_mean(agent, obs, bf16)
     return torch.distributions.Normal(mean, agent.log_std.exp().expand_as(mean)), \
@@ -900,7 +901,8 @@ def start_run(cfg: Config, run_dir: Path, resume: bool = False, log=print,
                               f"{motions}")
     env = env_class(cfg, list(clips.values()))
     cur = make_curriculum(cfg)
-    log(f"curriculum ({len(cur.slots)} slots per cycle): {', '.join(cur.slots)}")
+    log(f"curriculum ({len(cur.slots)} slot{'s' * (len(cur.slots) != 1)} per cycle): "
+        f"{', '.join(cur.slots)}")
     if cfg.mix_motions:     # the slots become weights: each episode draws its motion
         counts = np.array([cur.slots.count(m) for m in motions], dtype=float)
         env.motion_weights = counts / counts.sum()
