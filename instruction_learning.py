@@ -687,8 +687,9 @@ def curriculum_slot(cur: Curriculum, step: int) -> tuple[int, str, int]:
 # =============================================================================================
 # 8. PPO (Sec. 2.2), written out
 # =============================================================================================
-# Actor: MLP 46 -> 512 -> 512 -> 512 -> 19, the mean of a Gaussian over u_nn, with a learned
-# state-independent log std; critic: a separate MLP 46 -> 128 -> 128 -> 1 (paper Sec. 2.2 B).
+# Actor: MLP 46 -> 512 -> 512 -> 512 -> 19, the mean of a Gaussian over the output a (Eq. 3
+# takes u_nn = clip(a, -3, 3) / 3), with a learned state-independent log std; critic: a
+# separate MLP 46 -> 128 -> 128 -> 1 (paper Sec. 2.2 B).
 # SiLU (swish) activations, as ML-Agents, which the paper used.
 
 class RunningNorm:
