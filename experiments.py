@@ -214,7 +214,8 @@ def play_beside_replay(checkpoint: str, target: str, clips_dir: str, path: str |
                     renderer.update_scene(datas[i], camera)
                     tile = renderer.render().copy()
                     tiles.append(tile // 2 if ended[i] else tile)
-                frames.append(np.concatenate(tiles, axis=1))
+                frames.append(_label(np.concatenate(tiles, axis=1),
+                                     {0: "replay", width: "policy"}))
     write_gif(frames, path, 1.0 / (every * cfg.control_dt))
     result = {side: {"steps": ended[i][0], "outcome": ended[i][1]}
               for i, side in enumerate(("replay", "policy"))}
@@ -262,6 +263,16 @@ def pelvis_error_parts(checkpoint: str | None, motions: str, clips_dir: str,
             f"y {offset[1]:+.3f} z {offset[2]:+.3f}) + sway {r['sway_rms']:.3f} m rms; "
             f"feedback " + ", ".join(f"{j} {v:+.1f}" for j, v in r["feedback_mean_deg"].items()))
     return results
+
+
+def _label(frame: np.ndarray, labels: dict[int, str]) -> np.ndarray:
+    """The frame with each text written at the top left of the tile at its x offset."""
+    from PIL import Image, ImageDraw
+    image = Image.fromarray(frame)
+    draw = ImageDraw.Draw(image)
+    for x, text in labels.items():
+        draw.text((x + 6, 4), text, fill=(255, 255, 255))
+    return np.asarray(image)
 
 
 def paper_figures(run_dir: str | os.PathLike, checkpoint: str | os.PathLike | None,

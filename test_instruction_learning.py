@@ -1656,6 +1656,30 @@ def test_notebook_runs_top_to_bottom(path):
 
 
 @pytest.mark.slow
+def test_replay_beside_the_policy_same_start_one_gif(tmp_path):
+    import imageio.v3 as iio
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))  # (before mujoco loads)
+    gif = tmp_path / "golf.gif"
+    code = ("import json, experiments as ex; print(json.dumps(ex.play_beside_replay("
+            f"'shipped/policy.pt', 'golf', 'clips', {str(gif)!r}, fps=1, width=64, height=48,"
+            " log=lambda *a: None)))")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=300, env=env, cwd=Path(__file__).resolve().parent)
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(proc.stdout)
+    # pure replay falls on golf (as --eval none --k-b 0 says), the shipped policy plays it
+    assert result["replay"]["outcome"] == "terminated" and result["policy"] == {
+        "steps": 345, "outcome": "completed"}
+    frames = iio.imread(gif, index=None)
+    assert frames.shape[1:3] == (48, 128) and len(frames) == 345 // 50 + 1
+    # the replay side is dimmed once its episode has ended (step 300: replay has, the policy
+    # not yet), and both in the last frame
+    assert frames[-2][:, :64].mean() < 0.7 * frames[0][:, :64].mean()
+    assert frames[-2][:, 64:].mean() > 0.8 * frames[0][:, 64:].mean()
+    assert frames[-1][:, 64:].mean() < 0.7 * frames[0][:, 64:].mean()
+
+
+@pytest.mark.slow
 def test_play_writes_a_video_of_the_policy(tmp_path, tiny_run):
     env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
     video = tmp_path / "play.gif"
