@@ -859,6 +859,7 @@ class Run:
     last_print: float = 0.0
     episodes: list = field(default_factory=list)    # (return, length, completed), last 100
     episodes_before: int = 0       # episodes that have left that list
+    by_motion: dict = field(default_factory=dict)   # mix_motions: name -> [episodes, completed]
     row: dict = field(default_factory=dict)         # the last metrics row
     ep_return: np.ndarray = None   # (N,) return and length of each copy's current episode
     ep_length: np.ndarray = None
@@ -1002,6 +1003,7 @@ def collect_rollout(run: Run) -> dict[str, np.ndarray]:
         noise = run.rng.standard_normal(mean.shape, dtype=np.float32)
         action = mean + std * noise
         logp = (-0.5 * noise ** 2 - log_std - HALF_LOG_2PI).sum(-1)
+        playing = env.clip_id.copy()      # the copies' clips (an ended episode resets)
         obs, reward, term, trunc, info = env.step(
             network_to_u_nn(action.astype(np.float64), cfg.action_clip))
         buf["obs"][t], buf["actions"][t], buf["logp"][t] = o, action, logp
@@ -1019,6 +1021,10 @@ def collect_rollout(run: Run) -> dict[str, np.ndarray]:
         for i in np.flatnonzero(done):    # (return, length, reached the end)
             run.episodes.append((run.ep_return[i], run.ep_length[i], bool(trunc[i])))
             run.ep_return[i], run.ep_length[i] = 0.0, 0
+            if cfg.mix_motions:           # which of many motions end their episodes
+                counts = run.by_motion.setdefault(run.motions[playing[i]], [0, 0])
+                counts[0] += 1
+                counts[1] += int(trunc[i])
         run.step += N
     run.obs = obs
     with torch.no_grad():
@@ -1080,7 +1086,8 @@ EPISODE_WINDOW = 100
 def log_update(run: Run, update: dict, log=print) -> dict:
     """Append the update's metrics row to metrics.jsonl (and print a progress line every
     30 s): the curriculum's slot, the mean return, length and completion of the last
-    EPISODE_WINDOW episodes, the schedule and the losses."""
+    EPISODE_WINDOW episodes, the schedule and the losses (with mix_motions, also per motion
+    the episodes that ended in this update and how many of them completed: `by_motion`)."""
     cfg = run.cfg
     slot, motion, phase = curriculum_slot(run.cur, run.step - cfg.num_envs)  # the last step's
     if cfg.mix_motions:
@@ -1093,6 +1100,8 @@ def log_update(run: Run, update: dict, log=print) -> dict:
            "episode_length": mean(1), "completed": mean(2),
            "episodes": run.episodes_before + len(run.episodes), "faults": run.env.faults,
            **update}
+    if cfg.mix_motions:     # per motion: [episodes ended, of them completed] in this update
+        row["by_motion"], run.by_motion = dict(sorted(run.by_motion.items())), {}
     run.episodes_before += max(0, len(run.episodes) - EPISODE_WINDOW)
     run.episodes = recent
     try:

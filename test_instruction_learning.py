@@ -1524,6 +1524,11 @@ def test_mix_motions_gives_each_copy_its_own_motion_by_the_curriculum_weights(tm
     assert any("wave_left 1/3, guitar 2/3" in line for line in lines)
     metrics = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     assert {m["motion"] for m in metrics} == {"mixed"}
+    # per motion, the episodes each update ended and completed: every episode counted once
+    ended = [n for m in metrics for n in m["by_motion"].values()]
+    assert {k for m in metrics for k in m["by_motion"]} == {"wave_left", "guitar"}
+    assert sum(n[0] for n in ended) == metrics[-1]["episodes"] > 0
+    assert all(0 <= n[1] <= n[0] for n in ended)
     # the paper's figures of a mixed run: no motion switches to mark, the figures drawn
     import experiments as ex
     logged = []
