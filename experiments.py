@@ -265,6 +265,38 @@ def pelvis_error_parts(checkpoint: str | None, motions: str, clips_dir: str,
     return results
 
 
+def training_progress(run_dir: str | os.PathLike, every: int = 2_000_000) -> dict:
+    """Per motion of a --mix-motions run, from its metrics' `by_motion`: the training episodes
+    that ended in each stretch of `every` steps and how many completed. Returns {"ends": the
+    stretches' last steps, "motions": {name: [[episodes, completed] per stretch]}}. Training
+    episodes carry the run's perturbations and half start late (random_start): a learning
+    curve per motion, not an evaluation."""
+    if not (Path(run_dir) / "metrics.jsonl").is_file():
+        raise OutputError(f"{run_dir}: no metrics.jsonl there (expected a training run folder)")
+    rows = [r for r in read_metrics(run_dir) if "by_motion" in r]
+    if not rows:
+        raise OutputError(f"{run_dir}: its metrics have no per-motion counts (by_motion): "
+                          "only runs with --mix-motions true log them")
+    stretch = lambda step: (step - 1) // every       # noqa: E731
+    count = stretch(rows[-1]["step"]) + 1
+    motions: dict[str, list] = {}
+    for row in rows:
+        for name, (ended, completed) in row["by_motion"].items():
+            per = motions.setdefault(name, [[0, 0] for _ in range(count)])
+            per[stretch(row["step"])][0] += ended
+            per[stretch(row["step"])][1] += completed
+    ends = [min((k + 1) * every, rows[-1]["step"]) for k in range(count)]
+    return {"ends": ends, "motions": dict(sorted(motions.items()))}
+
+
+def print_progress(progress: dict, log=print) -> None:
+    """The share of each motion's training episodes that completed, per stretch of steps."""
+    log(f"{'motion':38s}" + "".join(f"{e / 1e6:>7.1f}M" for e in progress["ends"]))
+    for name, per in progress["motions"].items():
+        log(f"{name:38s}" + "".join(f"{c / n:>8.0%}" if n else f"{'-':>8s}" for n, c in per))
+    log("(share of the training episodes that completed, in the stretch of steps ending there)")
+
+
 def _label(frame: np.ndarray, labels: dict[int, str]) -> np.ndarray:
     """The frame with each text written at the top left of the tile at its x offset."""
     from PIL import Image, ImageDraw
@@ -1221,6 +1253,11 @@ def _run(args: argparse.Namespace, argv: list[str], parser: argparse.ArgumentPar
                     iio.imwrite(tmp, contact_sheet(frames, 8, 4))
                 print(f"wrote {args.frames}")
         return 0
+    if args.command == "progress":
+        if args.every < 1:
+            parser.error(f"--every must be positive, got {args.every}")
+        print_progress(training_progress(args.run_dir, args.every))
+        return 0
     if args.command == "export":
         check_output(args.output, "output")
         export_policy(args.checkpoint, args.output)
@@ -1455,6 +1492,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--min-completed", type=float, default=0.9,
                    help="a setting passes when at least this share of episodes completes")
     p.add_argument("--json", metavar="PATH", help="also write the table as JSON")
+
+    p = sub.add_parser("progress", allow_abbrev=False,
+                       help="per motion of a --mix-motions run: the share of its training "
+                       "episodes that completed, per stretch of steps")
+    p.add_argument("run_dir", help="a run folder")
+    p.add_argument("--every", type=int, default=2_000_000, help="steps per stretch")
 
     p = sub.add_parser("export", allow_abbrev=False,
                        help="write a checkpoint's policy alone (no optimiser), "

@@ -1373,7 +1373,7 @@ def _learning_command(args: argparse.Namespace, argv: list[str],
 
 # The tools around the method live in experiments.py; these commands are forwarded there.
 EXPERIMENT_COMMANDS = ("clips", "bench", "drives", "show", "play", "figures", "ablation",
-                       "leaveout", "robustness", "export")
+                       "leaveout", "robustness", "progress", "export")
 
 
 def main(argv: list[str] | None = None) -> int:

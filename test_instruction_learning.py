@@ -1529,8 +1529,18 @@ def test_mix_motions_gives_each_copy_its_own_motion_by_the_curriculum_weights(tm
     assert {k for m in metrics for k in m["by_motion"]} == {"wave_left", "guitar"}
     assert sum(n[0] for n in ended) == metrics[-1]["episodes"] > 0
     assert all(0 <= n[1] <= n[0] for n in ended)
-    # the paper's figures of a mixed run: no motion switches to mark, the figures drawn
+    # ... and the progress command adds them up per stretch of steps
     import experiments as ex
+    progress = ex.training_progress(tmp_path / "run", every=2048)
+    assert progress["ends"][-1] == metrics[-1]["step"]
+    assert sum(n for per in progress["motions"].values() for n, _ in per) == sum(
+        n[0] for n in ended)
+    result = run_cli("progress", str(tmp_path / "run"), "--every", "2048")
+    assert result.returncode == 0 and result.stdout.splitlines()[1].startswith("guitar"), \
+        result.stdout + result.stderr
+    result = run_cli("progress", "shipped")           # a run without per-motion counts
+    assert result.returncode == 2 and "only runs with --mix-motions true" in result.stderr
+    # the paper's figures of a mixed run: no motion switches to mark, the figures drawn
     logged = []
     evaluation = ex.paper_figures(tmp_path / "run", None, tmp_path / "fig", episodes=1,
                                   log=logged.append)
