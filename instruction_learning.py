@@ -158,6 +158,8 @@ class Config:
                               "this, s (the reference of Eqs. 5-6 is not)")
     ff_posture_deg: float = setting(0.0, "[0, 90]", "training: u_ff stood straighter or more "
                                     "bent by d in [-x, x] deg per episode (POSTURE_DIRECTION)")
+    ff_arms_deg: float = setting(0.0, "[0, 180]", "training: a smooth random motion of up to "
+                                 "this, deg, added to u_ff of the torso and arms per episode")
     push_impulse: float = setting(0.0, "[0, inf)", "horizontal push of the pelvis, N s, in a "
                                   "random direction over one control step")
     push_interval: float = setting(2.0, "(0, inf)", "seconds between two pushes of a copy")
@@ -359,6 +361,13 @@ POSTURE_DIRECTION = np.array([{"hip_pitch": -0.5, "knee": 1.0, "ankle": -0.5}.ge
     name.removeprefix("left_").removeprefix("right_"), 0.0) for name in JOINT_NAMES])
 
 
+# ff_arms_deg: the joints it moves (the upper body: a stance stays balanced) and the frequency
+# range of its two sines per joint, Hz (people move their arms at about 0.2-1 Hz in the clips).
+UPPER_BODY = np.array([JOINT["torso"]] + [JOINT[f"{side}_{part}"] for side in ("left", "right")
+                      for part in ("shoulder_pitch", "shoulder_roll", "shoulder_yaw", "elbow")])
+ARMS_HZ = (0.1, 1.0)
+
+
 class InstructionEnv:
     """N copies of H1 playing clips, with the paper's observation, action, reward and
     termination. All copies are stepped together by mujoco.batch.Batch on a thread pool, so
@@ -417,6 +426,8 @@ class InstructionEnv:
         self.ff_offset = np.zeros(self.n, dtype=np.int64)     # feedforward time shift, steps
         self.ff_posture = np.zeros((self.n, NUM_JOINTS))      # feedforward posture offset, rad
         self.push_step = np.zeros(self.n, dtype=np.int64)     # episode step of the next push
+        self.arms_amp = np.zeros((self.n, NUM_JOINTS))        # ff_arms: amplitude, rad
+        self.arms_hz = np.zeros((self.n, NUM_JOINTS, 2))      # ... and two frequencies, Hz
         self.pelvis = self.model.body("pelvis").id
         if cfg.push_impulse:
             self.xfrc = self.batch.bind("xfrc_applied")       # (N, nbody, 6), part of the state
@@ -518,6 +529,11 @@ class InstructionEnv:
         if cfg.ff_posture_deg:    # knees d, hips and ankles -d/2: pitches still sum to 0
             d = np.radians(cfg.ff_posture_deg) * self.rng.uniform(-1, 1, len(ids))
             self.ff_posture[ids] = d[:, None] * POSTURE_DIRECTION
+        if cfg.ff_arms_deg:       # up to the amplitude on each upper-body joint
+            self.arms_amp[ids] = 0.0
+            self.arms_amp[np.ix_(ids, UPPER_BODY)] = np.radians(cfg.ff_arms_deg) * \
+                self.rng.uniform(0, 1, (len(ids), len(UPPER_BODY)))
+            self.arms_hz[ids] = self.rng.uniform(*ARMS_HZ, (len(ids), NUM_JOINTS, 2))
         if cfg.push_impulse:
             every = max(1, int(round(cfg.push_interval / cfg.control_dt)))
             self.push_step[ids] = cfg.switch_window + self.rng.integers(1, every + 1, len(ids))
@@ -535,6 +551,9 @@ class InstructionEnv:
             u_ff = u_ff + np.radians(cfg.ff_noise_deg) * self.rng.standard_normal(u_ff.shape)
         if cfg.ff_posture_deg:
             u_ff = u_ff + self.ff_posture
+        if cfg.ff_arms_deg:   # the mean of two sines, 0 at the episode start: no jump there
+            t = ((k - self.start_step) * cfg.control_dt)[:, None, None]
+            u_ff = u_ff + self.arms_amp * np.sin(2 * np.pi * self.arms_hz * t).mean(-1)
         return u_ff
 
     def step(self, u_nn: np.ndarray):
@@ -1182,7 +1201,8 @@ def train(cfg: Config, run_dir: str | os.PathLike, resume: bool = False, log=pri
 # What a run may have trained with to make the policy robust; evaluation turns them off
 # (a flag such as --push-impulse turns one on again).
 TRAINING_PERTURBATIONS = {"random_start": 0.0, "start_noise_deg": 0.0, "ff_noise_deg": 0.0,
-                          "ff_shift": 0.0, "ff_posture_deg": 0.0, "push_impulse": 0.0,
+                          "ff_shift": 0.0, "ff_posture_deg": 0.0, "ff_arms_deg": 0.0,
+                          "push_impulse": 0.0,
                           "mass_scale_min": 1.0, "mass_scale_max": 1.0, "friction_scale_min": 1.0,
                           "friction_scale_max": 1.0}
 

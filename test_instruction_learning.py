@@ -2075,6 +2075,30 @@ def test_feedforward_posture_offset_bends_knees_hips_and_ankles_together():
     assert il.TRAINING_PERTURBATIONS["ff_posture_deg"] == 0.0     # evaluation turns it off
 
 
+def test_feedforward_arm_motion_moves_the_upper_body_smoothly_from_zero():
+    """ff_arms_deg: per episode, a random motion (the mean of two sines per joint, 0.1-1 Hz) of
+    up to the amplitude on the torso and arms, 0 at the episode start; the legs untouched."""
+    clip = _waving_clip(seconds=3.0)
+    env = small_env(num_envs=8, clips=clip, k_b=0.0, ff_arms_deg=30.0)
+    offsets, steps = [], []
+    for _ in range(100):
+        k = env.step_count + 1
+        offsets.append(np.degrees(env.feedforward(k) - env.refs[0][k, :19]))
+        steps.append(k)
+        env.step(np.zeros((8, 19)))
+    offsets = np.array(offsets)                                # (steps, copies, joints)
+    same_episode = (np.diff(steps, axis=0) == 1)[:, :, None]   # (a copy that fell restarts)
+    legs = [i for i in range(19) if i not in il.UPPER_BODY]
+    assert np.abs(offsets[:, :, legs]).max() < 1e-9
+    upper = offsets[:, :, il.UPPER_BODY]
+    assert np.abs(upper).max() <= 30 and upper.std() > 3         # moves, within the bound
+    assert np.abs(upper[0]).max() < 30 * 2 * np.pi * 1.0 * 0.02 + 1e-9   # starts near 0
+    assert same_episode.mean() > 0.9
+    assert np.abs(np.diff(upper, axis=0) * same_episode).max() < 30 * 2 * np.pi * 0.02  # smooth
+    assert upper[:, 0].std(0).std() > 0.5                        # each copy its own motion
+    assert il.TRAINING_PERTURBATIONS["ff_arms_deg"] == 0.0        # evaluation turns it off
+
+
 @pytest.mark.slow
 def test_robustness_command_sweeps_and_reports(tmp_path):
     path = tmp_path / "stand.clip.npz"
