@@ -695,11 +695,14 @@ def ablation_report(run_dir: str | os.PathLike, completed: int = 9, pos_err: flo
 # motions are really new (no near-copy of them was trained on).
 
 def motion_family(name: str, path: Path) -> str:
-    """What kind of motion a clip is: the paper's seven by name (swing, instrument, wave),
-    a library clip by the 'Family: X.' of its note (clips/library.toml), any other clip is a
-    family of its own (its name)."""
+    """What kind of motion a clip is: the paper's seven by name (swing, instrument, wave) or by
+    their file names (the real clips' "guitar_right15_poses"), a library clip by the 'Family:
+    X.' of its note (clips/library.toml), any other clip is a family of its own (its name)."""
     if name in PAPER_FAMILY:
         return PAPER_FAMILY[name]
+    for short, prefix in MOTIONS.items():
+        if name.startswith(prefix):
+            return PAPER_FAMILY[short]
     if path.is_file() and path.suffix == ".npz" and not path.name.endswith(".clip.npz"):
         with np.load(path, allow_pickle=False) as npz:
             note = str(npz["stand_in_note"]) if "stand_in_note" in npz.files else ""

@@ -2142,6 +2142,10 @@ def test_leaveout_folds_by_family_hold_out_whole_kinds_of_motion(tmp_path):
     assert ex.expand_folds([["one_leg", "golf"], ["wave"]], f"all,{LIBRARY}", il.CLIPS_DIR) == [
         ["knee_raises", "stand_left_leg", "stand_right_leg", "golf"],
         ["wave_both", "wave_left", "wave_right"]]
+    # the paper's clips by their file names (the real clips' folders) are of their family
+    assert ex.motion_family("guitar_right15_poses", Path("x/guitar_right15_poses")) == \
+        "instrument"
+    assert ex.motion_family("golf_drive01_poses", Path("golf_drive01_poses")) == "swing"
     # a straight-legged variant is held out with its original (it carries the family)
     fold, = ex.expand_folds([["swing", "one_leg"]], f"all,{LIBRARY},{STRAIGHT}", il.CLIPS_DIR)
     assert sorted(fold) == sorted(
