@@ -962,8 +962,8 @@ def shipped():
 
 
 @pytest.mark.slow
-def test_shipped_clips_regenerate_identically_from_their_keyframes():
-    """The seven and the motion library: every file is exactly what its keyframes give."""
+def test_shipped_clips_regenerate_from_their_keyframes():
+    """The seven and the motion library: every file is what its keyframes give (to 1e-9)."""
     sys.path.insert(0, str(Path(il.__file__).parent / "clips"))
     import make_clips
     specs = make_clips.load_specs()
@@ -975,8 +975,9 @@ def test_shipped_clips_regenerate_identically_from_their_keyframes():
     for name, (spec, path, note) in everything.items():
         arrays = make_clips.author(name, spec, note)
         with np.load(path, allow_pickle=False) as npz:
-            for key, value in arrays.items():
-                np.testing.assert_array_equal(npz[key], value, err_msg=f"{name}: {key}")
+            for key, value in arrays.items():      # the same up to the last bits (the CPU's)
+                assert make_clips.same_values(npz[key], value), f"{name}: {key}"
+    assert not make_clips.same_values(np.zeros(3), np.full(3, 1e-6))   # but not a real change
 
 
 @pytest.mark.slow

@@ -351,6 +351,20 @@ def write(arrays: dict, path: Path) -> None:
     tmp.replace(path)
 
 
+# Floating point differs in the last bits between CPUs (AMD and Intel numpy kernels: ~1e-14
+# rad seen); a clip is "the same" within 1e-9, far below anything a motion could show.
+SAME_TOLERANCE = 1e-9
+
+
+def same_values(stored: np.ndarray, made: np.ndarray) -> bool:
+    """Whether a stored array is what the keyframes make: numbers within SAME_TOLERANCE,
+    text exactly."""
+    if np.issubdtype(np.asarray(made).dtype, np.number):
+        return stored.shape == np.shape(made) and np.allclose(stored, made, rtol=0,
+                                                              atol=SAME_TOLERANCE)
+    return np.array_equal(stored, made)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--check", action="store_true",
@@ -383,8 +397,8 @@ def main(argv=None) -> int:
                 bad += 1
                 continue
             with np.load(path, allow_pickle=False) as npz:
-                same = all(np.array_equal(npz[k], v) for k, v in arrays.items())
-            print(f"{path.name}: {'identical' if same else 'DIFFERS from its keyframes'}")
+                same = all(same_values(npz[k], v) for k, v in arrays.items())
+            print(f"{path.name}: {'the same' if same else 'DIFFERS from its keyframes'}")
             bad += not same
         else:
             write(arrays, path)
