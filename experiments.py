@@ -281,10 +281,11 @@ def training_progress(run_dir: str | os.PathLike, every: int = 2_000_000) -> dic
     count = stretch(rows[-1]["step"]) + 1
     motions: dict[str, list] = {}
     for row in rows:
+        k = stretch(row["step"])
         for name, (ended, completed) in row["by_motion"].items():
             per = motions.setdefault(name, [[0, 0] for _ in range(count)])
-            per[stretch(row["step"])][0] += ended
-            per[stretch(row["step"])][1] += completed
+            per[k][0] += ended
+            per[k][1] += completed
     ends = [min((k + 1) * every, rows[-1]["step"]) for k in range(count)]
     return {"ends": ends, "motions": dict(sorted(motions.items()))}
 

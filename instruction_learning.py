@@ -1022,7 +1022,7 @@ def collect_rollout(run: Run) -> dict[str, np.ndarray]:
         noise = run.rng.standard_normal(mean.shape, dtype=np.float32)
         action = mean + std * noise
         logp = (-0.5 * noise ** 2 - log_std - HALF_LOG_2PI).sum(-1)
-        playing = env.clip_id.copy()      # the copies' clips (an ended episode resets)
+        playing = env.clip_id.copy() if cfg.mix_motions else None   # (an ended episode resets)
         obs, reward, term, trunc, info = env.step(
             network_to_u_nn(action.astype(np.float64), cfg.action_clip))
         buf["obs"][t], buf["actions"][t], buf["logp"][t] = o, action, logp
