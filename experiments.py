@@ -309,13 +309,16 @@ def _label(frame: np.ndarray, labels: dict[int, str]) -> np.ndarray:
 
 
 def paper_figures(run_dir: str | os.PathLike, checkpoint: str | os.PathLike | None,
-                  out_dir: str | os.PathLike, episodes: int = 5, log=print) -> dict:
+                  out_dir: str | os.PathLike, episodes: int = 5, log=print,
+                  motions: str | None = None, clips_dir: str | None = None) -> dict:
     """Figs. 3, 5 and 6 of the paper, drawn with matplotlib into out_dir:
     fig3_cumulative_reward.png: mean episode reward over training, motion switches marked;
     fig5_tracking_error.png: average and max pelvis position and orientation error per task;
     fig6_error_over_time.png: position and orientation error over time, guitar and violin
     (the paper's choice: its smallest and largest error), or for another motion set the
     motions with the smallest and the largest mean position error.
+    motions / clips_dir: the motions of Figs. 5 and 6 (default: the run's own; a policy
+    trained on a large library is drawn on the paper's seven with motions="all").
     Returns the evaluation used for Fig. 5."""
     import matplotlib
     matplotlib.use("Agg")
@@ -331,7 +334,8 @@ def paper_figures(run_dir: str | os.PathLike, checkpoint: str | os.PathLike | No
         log(f"wrote {out_dir / (name + '.png')}")
 
     agent, norm, cfg = load_policy(checkpoint)
-    clips = load_motions(cfg)
+    cfg = dataclasses.replace(cfg, clips=clips_dir or cfg.clips)
+    clips = load_motions(cfg, motions)
     names = list(clips)
     rows = [r for r in read_metrics(run_dir) if r.get("episode_reward") is not None]
     fig, ax = plt.subplots(figsize=(10, 4))
@@ -1291,7 +1295,10 @@ def _run(args: argparse.Namespace, argv: list[str], parser: argparse.ArgumentPar
         if Path(args.out).exists() and not Path(args.out).is_dir():
             parser.error(f"--out {args.out}: is a file; expected a folder for the figures")
         check_output(Path(args.out) / "fig3_cumulative_reward.png", "--out")
-        paper_figures(args.run, args.checkpoint, args.out, args.episodes)
+        if args.motions:
+            motion_paths(args.motions, args.clips or Config.clips)
+        paper_figures(args.run, args.checkpoint, args.out, args.episodes,
+                      motions=args.motions, clips_dir=args.clips)
         return 0
     if args.command == "play":
         overrides = {k: getattr(args, k) for k in given_settings(argv) - {"motions", "clips"}}
@@ -1444,6 +1451,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--checkpoint", help="checkpoint to evaluate (default: RUN/checkpoint.pt)")
     p.add_argument("--out", default="figures", help="output folder (default: figures/)")
     p.add_argument("--episodes", type=int, default=5, help="evaluation episodes per task")
+    p.add_argument("--motions", help="motions of Figs. 5 and 6 (default: the run's own), as "
+                   "for training: names, clip paths, folders")
+    p.add_argument("--clips", metavar="DIR", help="where motion names are looked up "
+                   "(default: the run's)")
 
     p = sub.add_parser("ablation", allow_abbrev=False,
                        help="what instruction learning buys: train each variant "

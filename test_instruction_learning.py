@@ -1672,6 +1672,34 @@ def test_notebook_runs_top_to_bottom(path):
 
 
 @pytest.mark.slow
+def test_shipped_generalist_plays_golf_and_tennis_by_path_within_the_papers_bars(tmp_path):
+    """The generalist (shipped/generalist/) evaluated on clips given by path: golf and tennis
+    10/10 within 0.10 m and 10 degrees mean error, as its eval.json says (to 1 cm: other
+    CPUs round differently and ten seconds of physics amplify it), and --play by path."""
+    path = tmp_path / "eval.json"
+    result = run_cli("--eval", "shipped/generalist/policy.pt", "--motions",
+                     "clips/golf_drive01_poses.npz,clips/tennis_forehand_left01_poses.npz",
+                     "--episodes", "10", "--json", str(path))
+    assert result.returncode == 0, result.stderr
+    rows = json.loads(path.read_text())["motions"]
+    shipped = json.loads(Path("shipped/generalist/eval.json").read_text())["motions"]
+    for name, stem in (("golf", "golf_drive01_poses"), ("tennis", "tennis_forehand_left01_poses")):
+        row = rows[stem]                     # a motion given by path is named by its file
+        assert row["completed"] == 10 == shipped[name]["completed"]
+        assert row["pos_err_mean"] <= 0.10 and row["rot_err_mean_deg"] <= 10
+        assert abs(row["pos_err_mean"] - shipped[name]["pos_err_mean"]) < 0.01
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+    video = tmp_path / "reach.gif"
+    result = subprocess.run([sys.executable, "instruction_learning.py", "--play",
+                             "shipped/generalist/policy.pt", "--motion",
+                             "clips/library/reach_high.npz", "--video", str(video),
+                             "--max-episode-steps", "10"],
+                            capture_output=True, text=True, timeout=300, env=env)
+    assert result.returncode == 0, result.stderr
+    assert video.stat().st_size > 1000
+
+
+@pytest.mark.slow
 def test_replay_beside_the_policy_same_start_one_gif(tmp_path):
     import imageio.v3 as iio
     env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))  # (before mujoco loads)
@@ -1723,6 +1751,9 @@ def test_figures_command_draws_figs_3_5_and_6(tmp_path, tiny_run):
         assert (tmp_path / "fig" / f"{name}.png").stat().st_size > 10_000
     result = run_cli("figures", str(tmp_path))
     assert result.returncode == 2 and "not a training run folder" in result.stderr
+    result = run_cli("figures", str(tiny_run), "--motions", "golf,nosuch",
+                     "--out", str(tmp_path / "fig2"))
+    assert result.returncode == 2 and "'nosuch' is neither" in result.stderr
 
 
 @pytest.mark.slow
