@@ -176,6 +176,9 @@ class Config:
                              "(bf16 where the CPU has bf16 instructions)")
     checkpoint_every: int = setting(400_000, "[1, inf)", "steps between checkpoints")
     seed: int = setting(1, "[0, inf)", "random seed")
+    init_from: str = setting("", "", "fine-tuning: a new run whose networks, observation "
+                             "statistics (and optimiser, from a training checkpoint) start "
+                             "as this checkpoint's; the schedules start again over --steps")
 
     def __post_init__(self):
         for f in dataclasses.fields(self):     # Config(init_log_std=-1): a float all the same
@@ -935,6 +938,14 @@ def start_run(cfg: Config, run_dir: Path, resume: bool = False, log=print,
     run = Run(cfg, run_dir, env, cur, motions, agent, optimizer, RunningNorm(cfg.obs_size),
               rng, obs=None, ep_return=np.zeros(cfg.num_envs),
               ep_length=np.zeros(cfg.num_envs, dtype=np.int64))
+    if state is None and cfg.init_from:     # fine-tuning: what was learnt, a new schedule
+        start = load_checkpoint(cfg.init_from)
+        try:
+            _restore(agent, optimizer if "optimizer" in start else None, run.norm, start)
+        except (CheckpointError, RuntimeError) as error:   # (networks of another shape)
+            raise CheckpointError(f"--init-from {cfg.init_from}: {error}") from None
+        log(f"init: networks{', optimiser' * ('optimizer' in start)} and observation "
+            f"statistics from {cfg.init_from} (step {int(start['step']):,})")
     if state is not None:
         try:
             _restore(agent, optimizer, run.norm, state)
@@ -1379,6 +1390,8 @@ def _learning_command(args: argparse.Namespace, argv: list[str],
     except ValueError as error:
         parser.error(str(error))
     names = list(motion_paths(cfg.motions, cfg.clips))   # a clear error before training
+    if cfg.init_from:
+        load_checkpoint(cfg.init_from)
     unknown = sorted(set(cfg.curriculum.split(",")) - set(names)) if cfg.curriculum else []
     if unknown:
         parser.error(f"--curriculum: {unknown} are not among the motions {names}")

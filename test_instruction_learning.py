@@ -2357,6 +2357,28 @@ def test_resume_flags_that_change_what_is_learned_are_refused(capsys, tmp_path, 
         assert snapshot(run) == before
 
 
+@pytest.mark.slow
+def test_init_from_fine_tunes_a_new_run_from_a_checkpoint(capsys, tmp_path, tiny_run):
+    """--init-from: a new run (its own config, a new schedule from step 0) that starts from
+    a checkpoint's networks, optimiser and observation statistics, and says so."""
+    start = il.load_checkpoint(tiny_run)
+    run = tmp_path / "fine"
+    rc, out, err = run_main(capsys, "--motions", "wave_left", "--init-from", tiny_run / "checkpoint.pt",
+                            "--steps", "960", "--k-p", "5", "--run-dir", run, *SMALL)
+    assert rc == 0, err
+    assert f"init: networks, optimiser and observation statistics from {tiny_run}" in out
+    state = il.load_checkpoint(run)
+    assert state["step"] == 960 and state["config"]["k_p"] == 5.0
+    assert state["config"]["init_from"] == str(tiny_run / "checkpoint.pt")
+    # the observation statistics went on from the checkpoint's: one more update's 960 samples
+    assert state["obs_count"] == pytest.approx(start["obs_count"] + 960)
+    rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [960]
+    rc, _, err = run_main(capsys, "--motions", "wave_left", "--init-from", tmp_path / "no.pt",
+                          "--run-dir", tmp_path / "run2", *SMALL)
+    assert rc == 2 and "no such checkpoint" in err and not (tmp_path / "run2").exists()
+
+
 def write_h2o_with(folder, row, values):
     write_h2o(folder)
     lines = (folder / "root_rot.csv").read_text().splitlines()
