@@ -1218,12 +1218,18 @@ TRAINING_PERTURBATIONS = {"random_start": 0.0, "start_noise_deg": 0.0, "ff_noise
                           "friction_scale_max": 1.0}
 
 
+# A policy is judged by the paper's Eq. (6), whatever termination it trained with (a tighter
+# one is a training choice); give --max-pos-err / --max-angle-deg to --eval to judge by another.
+PAPER_TERMINATION = {"max_angle_deg": 30.0, "max_pos_err": 0.3}
+
+
 def load_policy(checkpoint: str | os.PathLike):
     """(agent, normaliser, config) of a checkpoint, ready to act; the config is the run's,
-    without its training perturbations (TRAINING_PERTURBATIONS)."""
+    without its training perturbations (TRAINING_PERTURBATIONS) and with the paper's
+    termination (PAPER_TERMINATION)."""
     import torch
     state = load_checkpoint(checkpoint)
-    cfg = config_from_checkpoint(state, Config, **TRAINING_PERTURBATIONS)
+    cfg = config_from_checkpoint(state, Config, **TRAINING_PERTURBATIONS, **PAPER_TERMINATION)
     agent, norm = make_agent(cfg), RunningNorm(cfg.obs_size)
     _restore(agent, None, norm, state)
     agent.eval()

@@ -2364,7 +2364,8 @@ def test_init_from_fine_tunes_a_new_run_from_a_checkpoint(capsys, tmp_path, tiny
     start = il.load_checkpoint(tiny_run)
     run = tmp_path / "fine"
     rc, out, err = run_main(capsys, "--motions", "wave_left", "--init-from", tiny_run / "checkpoint.pt",
-                            "--steps", "960", "--k-p", "5", "--run-dir", run, *SMALL)
+                            "--steps", "960", "--k-p", "5", "--max-pos-err", "0.2",
+                            "--run-dir", run, *SMALL)
     assert rc == 0, err
     assert f"init: networks, optimiser and observation statistics from {tiny_run}" in out
     state = il.load_checkpoint(run)
@@ -2374,6 +2375,8 @@ def test_init_from_fine_tunes_a_new_run_from_a_checkpoint(capsys, tmp_path, tiny
     assert state["obs_count"] == pytest.approx(start["obs_count"] + 960)
     rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == [960]
+    # it trained with a tighter termination; it is judged by the paper's Eq. (6)
+    assert state["config"]["max_pos_err"] == 0.2 and il.load_policy(run)[2].max_pos_err == 0.3
     rc, _, err = run_main(capsys, "--motions", "wave_left", "--init-from", tmp_path / "no.pt",
                           "--run-dir", tmp_path / "run2", *SMALL)
     assert rc == 2 and "no such checkpoint" in err and not (tmp_path / "run2").exists()
