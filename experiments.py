@@ -231,7 +231,8 @@ def pelvis_error_parts(checkpoint: str | None, motions: str, clips_dir: str,
     where one is given), its error vectors e = p_b - p_ref split into
     a constant offset (their mean, by axis: x forward, y left, z up, in the world frame) and
     the sway about it (RMS of e minus the offset), plus the mean feedback k_b u_fb (deg) of
-    the joints the policy moves most. mean |e| is what --eval reports."""
+    the joints the policy moves most, and how far each foot has moved after the first
+    second (a policy that re-places its feet does it then). mean |e| is what --eval reports."""
     agent, norm, cfg = load_policy(checkpoint) if checkpoint else (None, None, Config())
     if replay or agent is None:
         agent, cfg = None, dataclasses.replace(cfg, k_b=0.0)
@@ -240,6 +241,14 @@ def pelvis_error_parts(checkpoint: str | None, motions: str, clips_dir: str,
     for name, clip in load_motions(cfg, motions).items():
         env = InstructionEnv(cfg, clip)
         obs, errors, feedback, ended = env.reset(), [], [], False
+        ankles = [env.model.body(f"{side}_ankle_link").id for side in ("left", "right")]
+        data = mujoco.MjData(env.model)
+
+        def feet_xy():
+            data.qpos[:] = env.qpos[0]
+            mujoco.mj_kinematics(env.model, data)
+            return data.xpos[ankles, :2].copy()
+        feet_start, feet_moved = feet_xy(), None
         while not ended:
             u_nn = np.zeros((1, NUM_JOINTS)) if agent is None \
                 else mean_action(agent, norm, obs, cfg.action_clip)
@@ -248,6 +257,8 @@ def pelvis_error_parts(checkpoint: str | None, motions: str, clips_dir: str,
             if not ended:                   # (an ended copy has been reset already)
                 errors.append(env.qpos[0, 0:3] - env.reference(env.step_count)[1][0])
                 feedback.append(cfg.k_b * env.u_fb[0])
+                if len(errors) == round(1.0 / cfg.control_dt):
+                    feet_moved = np.linalg.norm(feet_xy() - feet_start, axis=1)
         e, fb = np.array(errors), np.array(feedback)
         offset = e.mean(axis=0)
         biggest = np.argsort(-np.abs(fb.mean(axis=0)))[:3]
@@ -256,12 +267,15 @@ def pelvis_error_parts(checkpoint: str | None, motions: str, clips_dir: str,
             "pos_err_mean": float(np.linalg.norm(e, axis=1).mean()),
             "offset": offset.tolist(), "offset_norm": float(np.linalg.norm(offset)),
             "sway_rms": float(np.sqrt(((e - offset) ** 2).sum(axis=1).mean())),
-            "feedback_mean_deg": {JOINT_NAMES[j]: float(fb[:, j].mean()) for j in biggest}}
+            "feedback_mean_deg": {JOINT_NAMES[j]: float(fb[:, j].mean()) for j in biggest},
+            "feet_moved_1s_m": None if feet_moved is None else feet_moved.tolist()}
         r = results[name]
         log(f"{name:12s} {'completed' if r['completed'] else 'fell':9s} mean |e| "
             f"{r['pos_err_mean']:.3f} m = offset {r['offset_norm']:.3f} m (x {offset[0]:+.3f} "
             f"y {offset[1]:+.3f} z {offset[2]:+.3f}) + sway {r['sway_rms']:.3f} m rms; "
-            f"feedback " + ", ".join(f"{j} {v:+.1f}" for j, v in r["feedback_mean_deg"].items()))
+            f"feedback " + ", ".join(f"{j} {v:+.1f}" for j, v in r["feedback_mean_deg"].items())
+            + ("" if feet_moved is None else
+               f"; feet moved in 1 s: left {feet_moved[0]:.3f}, right {feet_moved[1]:.3f} m"))
     return results
 
 

@@ -1672,6 +1672,24 @@ def test_notebook_runs_top_to_bottom(path):
 
 
 @pytest.mark.slow
+def test_pelvis_error_parts_splits_the_error_and_sees_the_policy_re_place_its_feet():
+    """Replay keeps the feet where they stand (a few mm from the servos' give); the shipped
+    generalist widens its stance in the first second (its hip rolls spread the legs), the
+    move behind the constant pelvis offset of its quiet motions."""
+    replay = ex.pelvis_error_parts(None, "violin", "clips", log=lambda *a: None)["violin"]
+    policy = ex.pelvis_error_parts("shipped/generalist/policy.pt", "violin", "clips",
+                                   log=lambda *a: None)["violin"]
+    for r in (replay, policy):
+        assert r["completed"] and r["offset_norm"] <= r["pos_err_mean"] + 1e-12
+        # mean |e| <= |offset| + rms sway (the triangle inequality, then Jensen's)
+        assert r["pos_err_mean"] <= r["offset_norm"] + r["sway_rms"] + 1e-12
+    assert max(replay["feet_moved_1s_m"]) < 0.01
+    assert min(policy["feet_moved_1s_m"]) > 0.05
+    assert policy["feedback_mean_deg"]["left_hip_roll"] > 5 > -5 > \
+        policy["feedback_mean_deg"]["right_hip_roll"]
+
+
+@pytest.mark.slow
 def test_shipped_generalist_plays_golf_and_tennis_by_path_within_the_papers_bars(tmp_path):
     """The generalist (shipped/generalist/) evaluated on clips given by path: golf and tennis
     10/10 within 0.10 m and 10 degrees mean error, as its eval.json says (to 1 cm: other
