@@ -103,6 +103,8 @@ class Config:
     k_k: float = setting(0.9, "[0, 1)", "Eq. (3): low-pass coefficient of u_fb (0: no filter)")
     k_r: float = setting(0.01, "[0, inf)", "Eq. (5): weight per degree of orientation error")
     k_p: float = setting(1.0, "[0, inf)", "Eq. (5): weight per metre of position error")
+    k_f: float = setting(0.0, "[0, inf)", "ours, not the paper's: weight per metre of the "
+                         "feet's horizontal distance from the clip's feet (0: Eq. (5) as published)")
     switch_window: int = setting(3, "[0, inf)", "Sec. 2.3: W steps after each episode start "
                                  "with the alive reward only and no termination")
     hold_pelvis: bool = setting(True, "", "weld the pelvis to its reference in the switching "
@@ -322,9 +324,13 @@ def quat_angle_deg(q_b: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
 
 
 def reward(angle_deg: np.ndarray, pos_err: np.ndarray, k_r: float, k_p: float,
-           in_window: np.ndarray | bool = False) -> np.ndarray:
+           in_window: np.ndarray | bool = False, feet_err: np.ndarray | float = 0.0,
+           k_f: float = 0.0) -> np.ndarray:
     r_alive = 1.0                                 # r_a = 1 at every step before termination
     r_body = -k_r * angle_deg - k_p * pos_err     # Eq. (5): r_b = -k_r angle - k_p |p_b - p_ref|
+    # Ours, off by default (k_f = 0): Eq. (5) leaves the feet free, and a policy learns to
+    # widen its stance for the hard motions and does it in every motion (docs/generalist.md).
+    r_body = r_body - k_f * feet_err
     # Sec. 2.3: during the switching window only the alive term counts.
     return r_alive + np.where(in_window, 0.0, r_body)
 
@@ -403,6 +409,10 @@ class InstructionEnv:
         self.clip_last = np.array([len(r) - 1 for r in self.refs])   # last step of each clip
         self.model = load_model(cfg.physics_dt)
         self.n = cfg.num_envs
+        # Ours (k_f > 0): where each clip puts the ankles, (x, y) per control step.
+        self.feet = [self.model.body(f"{side}_ankle_link").id for side in ("left", "right")]
+        self.ref_feet = [feet_yaw_and_position(c, self.model)[1] for c in self.clips] \
+            if cfg.k_f else None
         self.batch = mujoco.batch.Batch(self.model, self.n, nthread=cfg.threads)
         # Live (N, ...) views of the batch's state rows: writing them sets the simulation state.
         self.qpos, self.qvel, self.ctrl = self.batch.qpos, self.batch.qvel, self.batch.ctrl
@@ -608,7 +618,13 @@ class InstructionEnv:
             self.faults += int(fault.sum())
             obs[fault], angle[fault], pos_err[fault] = 0.0, 0.0, 0.0
 
-        rew = reward(angle, pos_err, cfg.k_r, cfg.k_p, in_window)          # Eq. (5)
+        feet_err = np.zeros(self.n)
+        if cfg.k_f:   # ours: both ankles' horizontal distance from the clip's, summed (the
+            # positions of the last physics substep's start, 5 ms old: what MuJoCo keeps)
+            ref_feet = np.stack([self.ref_feet[c][k] for c, k in zip(self.clip_id, k_next)])
+            away = self.batch.xpos[:, self.feet, :2] - ref_feet
+            feet_err = np.sqrt(np.einsum("nfi,nfi->nf", away, away)).sum(axis=1)
+        rew = reward(angle, pos_err, cfg.k_r, cfg.k_p, in_window, feet_err, cfg.k_f)  # Eq. (5)
         term = terminated(angle, pos_err, cfg.max_angle_deg, cfg.max_pos_err, in_window) \
             | fault                                                       # Eq. (6)
         # Truncated, not terminated, at the clip's end and at the step cap: the value of the
@@ -618,7 +634,7 @@ class InstructionEnv:
             rew[fault] = 0.0
 
         info = {"angle_deg": angle, "pos_err": pos_err, "fault": fault, "in_window": in_window,
-                "final_obs": obs}
+                "feet_err": feet_err, "final_obs": obs}
         done = np.flatnonzero(term | trunc)
         if len(done):
             info["final_obs"] = obs.copy()

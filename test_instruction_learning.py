@@ -279,6 +279,39 @@ def test_environment_reward_is_eq5_of_the_pelvis_error_after_the_step():
     assert (pos_err > 1e-4).all() and (rew < 1.0).all()     # the robot moved: not a trivial 1
 
 
+def test_feet_term_ours_is_off_by_default_and_charges_k_f_per_metre_of_both_feet():
+    assert il.Config().k_f == 0.0                       # Eq. (5) as published
+    # 0.1 m of feet away at k_f = 2: 0.2 off; in the switching window only the alive term
+    assert il.reward(np.array([0.0]), np.array([0.0]), 0.01, 1.0, False, np.array([0.1]),
+                     2.0)[0] == pytest.approx(0.8)
+    assert il.reward(np.array([0.0]), np.array([0.0]), 0.01, 1.0, np.array([True]),
+                     np.array([0.1]), 2.0)[0] == 1.0
+    env = small_env(num_envs=2, switch_window=0, hold_pelvis=False, k_f=2.0)
+    rng = np.random.default_rng(0)
+    env.step(np.zeros((2, 19)))                          # (MuJoCo's positions after a step)
+    for _ in range(5):
+        k = env.step_count + 1
+        _, rew, term, trunc, info = env.step(rng.uniform(-1, 1, (2, 19)))
+        assert not (term | trunc).any()
+        data = mujoco.MjData(env.model)                  # the ankles, from the state reached
+        for i in range(2):
+            data.qpos[:] = env.qpos[i]
+            mujoco.mj_kinematics(env.model, data)
+            away = data.xpos[env.feet, :2] - env.ref_feet[env.clip_id[i]][k[i]]
+            # (MuJoCo keeps the positions of the last substep's start: 5 ms of motion off,
+            # a few mm at these random actions)
+            assert info["feet_err"][i] == pytest.approx(np.linalg.norm(away, axis=1).sum(),
+                                                        abs=0.01)
+        np.testing.assert_allclose(rew, il.reward(info["angle_deg"], info["pos_err"], 0.01,
+                                                  1.0) - 2.0 * info["feet_err"], atol=1e-12)
+    assert (info["feet_err"] > 1e-4).all()
+    replay = small_env(num_envs=1, k_f=2.0, k_b=0.0)     # replay stands where the clip does
+    replay.reset()
+    for _ in range(20):
+        _, _, _, _, info = replay.step(np.zeros((1, 19)))
+    assert 0 < info["feet_err"][0] < 0.005
+
+
 # ------------------------------------------------------------------------------ Eq. (6)
 
 @pytest.mark.parametrize("angle, pos, expected", [
