@@ -160,6 +160,8 @@ class Config:
                               "this, s (the reference of Eqs. 5-6 is not)")
     ff_posture_deg: float = setting(0.0, "[0, 90]", "training: u_ff stood straighter or more "
                                     "bent by d in [-x, x] deg per episode (POSTURE_DIRECTION)")
+    ff_yaw_deg: float = setting(0.0, "[0, 90]", "training: each hip yaw of u_ff turned by its "
+                                "own y in [-x, x] deg per episode (feet turned in or out)")
     ff_arms_deg: float = setting(0.0, "[0, 180]", "training: a smooth random motion of up to "
                                  "this, deg, added to u_ff of the torso and arms per episode")
     push_impulse: float = setting(0.0, "[0, inf)", "horizontal push of the pelvis, N s, in a "
@@ -368,6 +370,7 @@ def load_model(physics_dt: float | None = None) -> mujoco.MjModel:
 # pelvis's) is unchanged and, with thigh and shank of equal length, the ankle stays under the hip.
 POSTURE_DIRECTION = np.array([{"hip_pitch": -0.5, "knee": 1.0, "ankle": -0.5}.get(
     name.removeprefix("left_").removeprefix("right_"), 0.0) for name in JOINT_NAMES])
+HIP_YAWS = [JOINT_NAMES.index("left_hip_yaw"), JOINT_NAMES.index("right_hip_yaw")]  # ff_yaw_deg
 
 
 # ff_arms_deg: the joints it moves (the upper body: a stance stays balanced) and the frequency
@@ -542,6 +545,9 @@ class InstructionEnv:
         if cfg.ff_posture_deg:    # knees d, hips and ankles -d/2: pitches still sum to 0
             d = np.radians(cfg.ff_posture_deg) * self.rng.uniform(-1, 1, len(ids))
             self.ff_posture[ids] = d[:, None] * POSTURE_DIRECTION
+        if cfg.ff_yaw_deg:        # real clips stand with the feet turned out 8-15 deg
+            self.ff_posture[np.ix_(ids, HIP_YAWS)] = np.radians(cfg.ff_yaw_deg) * \
+                self.rng.uniform(-1, 1, (len(ids), 2))
         if cfg.ff_arms_deg:       # up to the amplitude on each upper-body joint
             self.arms_amp[ids] = 0.0
             self.arms_amp[np.ix_(ids, UPPER_BODY)] = np.radians(cfg.ff_arms_deg) * \
@@ -562,7 +568,7 @@ class InstructionEnv:
             u_ff = self.reference(np.clip(k + self.ff_offset, 0, last))[0]
         if cfg.ff_noise_deg:
             u_ff = u_ff + np.radians(cfg.ff_noise_deg) * self.rng.standard_normal(u_ff.shape)
-        if cfg.ff_posture_deg:
+        if cfg.ff_posture_deg or cfg.ff_yaw_deg:
             u_ff = u_ff + self.ff_posture
         if cfg.ff_arms_deg:   # the mean of two sines, 0 at the episode start: no jump there
             t = ((k - self.start_step) * cfg.control_dt)[:, None, None]
@@ -1228,7 +1234,8 @@ def train(cfg: Config, run_dir: str | os.PathLike, resume: bool = False, log=pri
 # What a run may have trained with to make the policy robust; evaluation turns them off
 # (a flag such as --push-impulse turns one on again).
 TRAINING_PERTURBATIONS = {"random_start": 0.0, "start_noise_deg": 0.0, "ff_noise_deg": 0.0,
-                          "ff_shift": 0.0, "ff_posture_deg": 0.0, "ff_arms_deg": 0.0,
+                          "ff_shift": 0.0, "ff_posture_deg": 0.0, "ff_yaw_deg": 0.0,
+                          "ff_arms_deg": 0.0,
                           "push_impulse": 0.0,
                           "mass_scale_min": 1.0, "mass_scale_max": 1.0, "friction_scale_min": 1.0,
                           "friction_scale_max": 1.0}

@@ -2182,6 +2182,25 @@ def test_feedforward_arm_motion_moves_the_upper_body_smoothly_from_zero():
     assert il.TRAINING_PERTURBATIONS["ff_arms_deg"] == 0.0        # evaluation turns it off
 
 
+def test_feedforward_hip_yaw_offset_turns_each_foot_by_its_own_constant():
+    """ff_yaw_deg: per episode, each hip yaw of u_ff offset by its own constant in [-x, x]
+    (the real clips stand with the feet turned out); nothing else moves."""
+    env = small_env(num_envs=16, k_b=0.0, ff_yaw_deg=15.0)
+    env.reset()
+    k = env.step_count + 1
+    offsets = np.degrees(env.feedforward(k) - env.reference(k)[0])      # (copies, joints)
+    others = [i for i in range(19) if i not in il.HIP_YAWS]
+    assert np.abs(offsets[:, others]).max() < 1e-9
+    yaws = offsets[:, il.HIP_YAWS]
+    assert np.abs(yaws).max() <= 15 and yaws.std() > 3
+    assert np.corrcoef(yaws.T)[0, 1] < 0.9                    # left and right their own
+    env.step(np.zeros((16, 19)))
+    k = env.step_count + 1
+    np.testing.assert_allclose(np.degrees(env.feedforward(k) - env.reference(k)[0])[
+        :, il.HIP_YAWS], yaws, atol=1e-9)                     # constant over the episode
+    assert il.TRAINING_PERTURBATIONS["ff_yaw_deg"] == 0.0      # evaluation turns it off
+
+
 @pytest.mark.slow
 def test_robustness_command_sweeps_and_reports(tmp_path):
     path = tmp_path / "stand.clip.npz"
