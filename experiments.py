@@ -279,6 +279,19 @@ def pelvis_error_parts(checkpoint: str | None, motions: str, clips_dir: str,
     return results
 
 
+def leg_posture(motions: str, clips_dir: str, log=print) -> dict:
+    """How a motion set stands: per clip (prepared as training prepares it), the mean over
+    its frames of each leg's hip yaw (toes turned out: left > 0, right < 0), hip roll and
+    knee, degrees. A policy sees these angles (Eq. 2) and meets only the postures it trained on."""
+    joints = [f"{side}_{j}" for j in ("hip_yaw", "hip_roll", "knee") for side in ("left", "right")]
+    rows = {}
+    for name, clip in load_motions(Config(clips=clips_dir), motions).items():
+        mean = np.degrees(clip.joints.mean(axis=0))
+        rows[name] = {j: float(mean[JOINT_NAMES.index(j)]) for j in joints}
+        log(f"{name:30s} " + " ".join(f"{j} {v:+5.1f}" for j, v in rows[name].items()))
+    return rows
+
+
 def training_progress(run_dir: str | os.PathLike, every: int = 2_000_000) -> dict:
     """Per motion of a --mix-motions run, from its metrics' `by_motion`: the training episodes
     that ended in each stretch of `every` steps and how many completed. Returns {"ends": the

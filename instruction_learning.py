@@ -545,7 +545,7 @@ class InstructionEnv:
         if cfg.ff_posture_deg:    # knees d, hips and ankles -d/2: pitches still sum to 0
             d = np.radians(cfg.ff_posture_deg) * self.rng.uniform(-1, 1, len(ids))
             self.ff_posture[ids] = d[:, None] * POSTURE_DIRECTION
-        if cfg.ff_yaw_deg:        # real clips stand with the feet turned out 8-15 deg
+        if cfg.ff_yaw_deg:        # the real clips' hip yaws stand 10-20 deg from ours
             self.ff_posture[np.ix_(ids, HIP_YAWS)] = np.radians(cfg.ff_yaw_deg) * \
                 self.rng.uniform(-1, 1, (len(ids), 2))
         if cfg.ff_arms_deg:       # up to the amplitude on each upper-body joint

@@ -2182,9 +2182,24 @@ def test_feedforward_arm_motion_moves_the_upper_body_smoothly_from_zero():
     assert il.TRAINING_PERTURBATIONS["ff_arms_deg"] == 0.0        # evaluation turns it off
 
 
+def test_leg_posture_reads_how_a_clip_stands():
+    rows = ex.leg_posture("guitar,violin", "clips", log=lambda *a: None)
+    for row in rows.values():        # our neutral stance: knees bent ~35 deg, toes a little out
+        assert 30 < row["left_knee"] < 40 and 30 < row["right_knee"] < 40
+        assert 0 < row["left_hip_yaw"] < 5 and -5 < row["right_hip_yaw"] < 0
+
+
+@pytest.mark.skipif(not REAL_CLIPS.is_dir(), reason="../shared/real_clips is not here")
+def test_real_clips_stand_toes_in_where_ours_stand_toes_out():
+    """What the generalist meets on the real clips and never trained on (docs/generalist.md)."""
+    rows = ex.leg_posture("all", str(REAL_CLIPS), log=lambda *a: None)
+    for name, row in rows.items():
+        assert row["left_hip_yaw"] < -5 and row["right_hip_yaw"] > 5, name
+
+
 def test_feedforward_hip_yaw_offset_turns_each_foot_by_its_own_constant():
     """ff_yaw_deg: per episode, each hip yaw of u_ff offset by its own constant in [-x, x]
-    (the real clips stand with the feet turned out); nothing else moves."""
+    (the real clips' hip yaws stand 10-20 deg from ours); nothing else moves."""
     env = small_env(num_envs=16, k_b=0.0, ff_yaw_deg=15.0)
     env.reset()
     k = env.step_count + 1
