@@ -104,7 +104,7 @@ class Config:
     k_r: float = setting(0.01, "[0, inf)", "Eq. (5): weight per degree of orientation error")
     k_p: float = setting(1.0, "[0, inf)", "Eq. (5): weight per metre of position error")
     k_f: float = setting(0.0, "[0, inf)", "ours, not the paper's: weight per metre of the "
-                         "feet's horizontal distance from the clip's feet (0: Eq. (5) as published)")
+                         "feet's horizontal distance from the clip's (0: Eq. (5) as published)")
     switch_window: int = setting(3, "[0, inf)", "Sec. 2.3: W steps after each episode start "
                                  "with the alive reward only and no termination")
     hold_pelvis: bool = setting(True, "", "weld the pelvis to its reference in the switching "
@@ -331,7 +331,8 @@ def reward(angle_deg: np.ndarray, pos_err: np.ndarray, k_r: float, k_p: float,
     r_alive = 1.0                                 # r_a = 1 at every step before termination
     r_body = -k_r * angle_deg - k_p * pos_err     # Eq. (5): r_b = -k_r angle - k_p |p_b - p_ref|
     # Ours, off by default (k_f = 0): Eq. (5) leaves the feet free, and a policy learns to
-    # widen its stance for the hard motions and does it in every motion (docs/generalist.md).
+    # re-place them, harmless on its own clips, the start of its falls on others
+    # (docs/generalist.md).
     r_body = r_body - k_f * feet_err
     # Sec. 2.3: during the switching window only the alive term counts.
     return r_alive + np.where(in_window, 0.0, r_body)
@@ -1235,8 +1236,7 @@ def train(cfg: Config, run_dir: str | os.PathLike, resume: bool = False, log=pri
 # (a flag such as --push-impulse turns one on again).
 TRAINING_PERTURBATIONS = {"random_start": 0.0, "start_noise_deg": 0.0, "ff_noise_deg": 0.0,
                           "ff_shift": 0.0, "ff_posture_deg": 0.0, "ff_yaw_deg": 0.0,
-                          "ff_arms_deg": 0.0,
-                          "push_impulse": 0.0,
+                          "ff_arms_deg": 0.0, "push_impulse": 0.0,
                           "mass_scale_min": 1.0, "mass_scale_max": 1.0, "friction_scale_min": 1.0,
                           "friction_scale_max": 1.0}
 
