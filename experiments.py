@@ -241,13 +241,12 @@ def pelvis_error_parts(checkpoint: str | None, motions: str, clips_dir: str,
     for name, clip in load_motions(cfg, motions).items():
         env = InstructionEnv(cfg, clip)
         obs, errors, feedback, ended = env.reset(), [], [], False
-        ankles = [env.model.body(f"{side}_ankle_link").id for side in ("left", "right")]
         data = mujoco.MjData(env.model)
 
-        def feet_xy():
+        def feet_xy():                      # the ankles (env.feet) of the state reached
             data.qpos[:] = env.qpos[0]
             mujoco.mj_kinematics(env.model, data)
-            return data.xpos[ankles, :2].copy()
+            return data.xpos[env.feet, :2].copy()
         feet_start, feet_moved = feet_xy(), None
         while not ended:
             u_nn = np.zeros((1, NUM_JOINTS)) if agent is None \
@@ -1322,8 +1321,6 @@ def _run(args: argparse.Namespace, argv: list[str], parser: argparse.ArgumentPar
         if Path(args.out).exists() and not Path(args.out).is_dir():
             parser.error(f"--out {args.out}: is a file; expected a folder for the figures")
         check_output(Path(args.out) / "fig3_cumulative_reward.png", "--out")
-        if args.motions:
-            motion_paths(args.motions, args.clips or Config.clips)
         paper_figures(args.run, args.checkpoint, args.out, args.episodes,
                       motions=args.motions, clips_dir=args.clips)
         return 0

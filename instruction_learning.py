@@ -1243,7 +1243,8 @@ TRAINING_PERTURBATIONS = {"random_start": 0.0, "start_noise_deg": 0.0, "ff_noise
 
 # A policy is judged by the paper's Eq. (6), whatever termination it trained with (a tighter
 # one is a training choice); give --max-pos-err / --max-angle-deg to --eval to judge by another.
-PAPER_TERMINATION = {"max_angle_deg": 30.0, "max_pos_err": 0.3}
+PAPER_TERMINATION = {f.name: f.default for f in dataclasses.fields(Config)   # 30 deg, 0.3 m:
+                     if f.name in ("max_angle_deg", "max_pos_err")}          # Config's defaults
 
 
 def load_policy(checkpoint: str | os.PathLike):
