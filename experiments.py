@@ -453,7 +453,7 @@ class AblationConfig(Config):
 
     @property
     def obs_size(self) -> int:
-        return OBS_SIZE + int(self.observe_phase)
+        return super().obs_size + int(self.observe_phase)
 
 
 class AblationEnv(InstructionEnv):

@@ -105,6 +105,9 @@ class Config:
     k_p: float = setting(1.0, "[0, inf)", "Eq. (5): weight per metre of position error")
     k_f: float = setting(0.0, "[0, inf)", "ours, not the paper's: weight per metre of the "
                          "feet's horizontal distance from the clip's (0: Eq. (5) as published)")
+    observe_ff: bool = setting(False, "", "ours, not the paper's: append u_ff - Theta to "
+                               "Eq. (2), each joint's distance from the feedforward target it "
+                               "was last given (65 values)")
     switch_window: int = setting(3, "[0, inf)", "Sec. 2.3: W steps after each episode start "
                                  "with the alive reward only and no termination")
     hold_pelvis: bool = setting(True, "", "weld the pelvis to its reference in the switching "
@@ -198,7 +201,8 @@ class Config:
 
     @property
     def obs_size(self) -> int:
-        return OBS_SIZE        # Eq. (2); a variant may observe more (experiments.AblationConfig)
+        # Eq. (2), + 19 with observe_ff; a variant may observe more (experiments.AblationConfig)
+        return OBS_SIZE + NUM_JOINTS * self.observe_ff
 
 
 # =============================================================================================
@@ -428,6 +432,7 @@ class InstructionEnv:
         self.step_count = np.zeros(self.n, dtype=np.int64)
         self.start_step = np.zeros(self.n, dtype=np.int64)     # the frame each episode began at
         self.u_fb = np.zeros((self.n, NUM_JOINTS))
+        self.u_ff = np.zeros((self.n, NUM_JOINTS))      # the feedforward last applied
         self.episode_steps = np.zeros(self.n, dtype=np.int64)   # when each episode truncates
         self.faults = 0             # numerical faults (MuJoCo warning or NaN), each reset
         self.all_ids = np.arange(self.n)
@@ -513,8 +518,17 @@ class InstructionEnv:
         return self.observation()
 
     def observation(self) -> np.ndarray:
-        """The observation of every copy's current state (Eq. 2, plus the phase if asked)."""
-        return observe(self.qpos, self.qvel)
+        """The observation of every copy's current state (Eq. 2; a variant may add to it)."""
+        return self._observe(self.all_ids)
+
+    def _observe(self, ids: np.ndarray) -> np.ndarray:
+        """Eq. (2) of copies ids, and with observe_ff (ours) u_ff - Theta: the policy then sees
+        what the feedforward asks of each joint, so a posture it never met in training is a
+        familiar small distance from its target."""
+        obs = observe(self.qpos[ids], self.qvel[ids])
+        if self.cfg.observe_ff:
+            obs = np.hstack([obs, self.u_ff[ids] - obs[:, OBS_JOINT_POS]])
+        return obs
 
     def _reset(self, ids: np.ndarray | None = None) -> None:
         ids = self.all_ids if ids is None else np.asarray(ids)
@@ -557,6 +571,8 @@ class InstructionEnv:
         if cfg.push_impulse:
             every = max(1, int(round(cfg.push_interval / cfg.control_dt)))
             self.push_step[ids] = cfg.switch_window + self.rng.integers(1, every + 1, len(ids))
+        if cfg.observe_ff:        # the start frame's feedforward, as the servos hold it
+            self.u_ff[ids] = self.feedforward(self.step_count)[ids]
 
     # ------------------------------------------------------------------ step
     def feedforward(self, k: np.ndarray) -> np.ndarray:
@@ -584,6 +600,7 @@ class InstructionEnv:
 
         self.u_fb = feedback_filter(self.u_fb, u_nn, cfg.k_k)             # Eq. (3)
         self.ctrl[:] = joint_targets(self.u_fb, u_ff, cfg.k_b)            # Eq. (4)
+        self.u_ff = u_ff
         # (MuJoCo clamps each target to its joint's range: ctrlrange = joint range.)
 
         in_window = k_next - self.start_step <= cfg.switch_window         # Sec. 2.3
@@ -609,7 +626,7 @@ class InstructionEnv:
             fault[error.ids] = True
         self.step_count = k_next
 
-        obs = observe(self.qpos, self.qvel)
+        obs = self._observe(self.all_ids)
         angle = quat_angle_deg(self.qpos[:, 3:7], ref_quat)
         offset = self.qpos[:, 0:3] - ref_pos
         pos_err = np.sqrt(np.einsum("ij,ij->i", offset, offset))
@@ -646,7 +663,7 @@ class InstructionEnv:
         if len(done):
             info["final_obs"] = obs.copy()
             self._reset(done)
-            obs[done] = observe(self.qpos[done], self.qvel[done])
+            obs[done] = self._observe(done)
         return obs, rew, term, trunc, info
 
 
@@ -963,6 +980,12 @@ def start_run(cfg: Config, run_dir: Path, resume: bool = False, log=print,
               ep_length=np.zeros(cfg.num_envs, dtype=np.int64))
     if state is None and cfg.init_from:     # fine-tuning: what was learnt, a new schedule
         start = load_checkpoint(cfg.init_from)
+        observed = int(start["obs_mean"].shape[0])
+        if observed != cfg.obs_size:
+            raise CheckpointError(f"--init-from {cfg.init_from}: its networks observe "
+                                  f"{observed} values, this run's {cfg.obs_size} (give the "
+                                  f"same --observe-ff as it was trained with: "
+                                  f"{bool(start['config'].get('observe_ff', False))})")
         try:
             _restore(agent, optimizer if "optimizer" in start else None, run.norm, start)
         except (CheckpointError, RuntimeError) as error:   # (networks of another shape)

@@ -2216,6 +2216,30 @@ def test_feedforward_hip_yaw_offset_turns_each_foot_by_its_own_constant():
     assert il.TRAINING_PERTURBATIONS["ff_yaw_deg"] == 0.0      # evaluation turns it off
 
 
+def test_observe_ff_appends_the_feedforward_target_minus_the_joints():
+    """observe_ff (ours): Eq. (2) + u_ff - Theta, u_ff the target last given (with its
+    perturbations), so an unfamiliar posture is seen as a distance from its target."""
+    clip = il.load_motions(il.Config(), "golf")["golf"]
+    env = small_env([clip], num_envs=3, observe_ff=True, ff_yaw_deg=15.0, switch_window=0)
+    obs = env.reset()
+    assert obs.shape == (3, 65) == (3, env.cfg.obs_size)
+    plain = il.observe(env.qpos, env.qvel)
+    np.testing.assert_array_equal(obs[:, :46], plain)
+    # at the start the joints stand at the clip's frame, the target is it + the yaw offset
+    np.testing.assert_allclose(obs[:, 46:], env.ff_posture, atol=1e-12)
+    assert np.abs(np.degrees(obs[:, 46:][:, il.HIP_YAWS])).max() > 1
+    u_nn = np.random.default_rng(0).uniform(-1, 1, (3, 19))
+    u_ff = env.feedforward(env.step_count + 1)
+    obs, _, term, trunc, info = env.step(u_nn)
+    live = ~(term | trunc)
+    np.testing.assert_allclose(obs[live, 46:], (u_ff - env.qpos[:, 7:])[live], atol=1e-12)
+    np.testing.assert_allclose(info["final_obs"][:, 46:], u_ff - info["final_obs"][:, 8:27],
+                               atol=1e-12)
+    agent = il.make_agent(env.cfg)
+    assert agent["actor"][0].in_features == agent["critic"][0].in_features == 65
+    assert not il.Config().observe_ff and il.Config().obs_size == 46 == plain.shape[1]
+
+
 @pytest.mark.slow
 def test_robustness_command_sweeps_and_reports(tmp_path):
     path = tmp_path / "stand.clip.npz"
@@ -2465,6 +2489,13 @@ def test_init_from_fine_tunes_a_new_run_from_a_checkpoint(capsys, tmp_path, tiny
     rc, _, err = run_main(capsys, "--motions", "wave_left", "--init-from", tmp_path / "no.pt",
                           "--run-dir", tmp_path / "run2", *SMALL)
     assert rc == 2 and "no such checkpoint" in err and not (tmp_path / "run2").exists()
+    # a network of another observation size (--observe-ff) is refused in one line
+    rc, _, err = run_main(capsys, "--motions", "wave_left", "--init-from", tiny_run / "checkpoint.pt",
+                          "--observe-ff", "true", "--run-dir", tmp_path / "run3", *SMALL)
+    assert rc == 2 and not (tmp_path / "run3").exists()
+    assert err.strip().splitlines() == [f"error: --init-from {tiny_run / 'checkpoint.pt'}: its "
+                                        f"networks observe 46 values, this run's 65 (give the "
+                                        f"same --observe-ff as it was trained with: False)"]
 
 
 def write_h2o_with(folder, row, values):
