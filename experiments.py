@@ -298,10 +298,11 @@ def training_progress(run_dir: str | os.PathLike, every: int = 2_000_000) -> dic
     episodes carry the run's perturbations and half start late (random_start): a learning
     curve per motion, not an evaluation."""
     if not (Path(run_dir) / "metrics.jsonl").is_file():
-        raise OutputError(f"{run_dir}: no metrics.jsonl there (expected a training run folder)")
+        raise FileNotFoundError(f"{run_dir}: no metrics.jsonl there (expected a training run "
+                                "folder)")
     rows = [r for r in read_metrics(run_dir) if "by_motion" in r]
     if not rows:
-        raise OutputError(f"{run_dir}: its metrics have no per-motion counts (by_motion): "
+        raise ValueError(f"{run_dir}: its metrics have no per-motion counts (by_motion): "
                           "only runs with --mix-motions true log them")
     stretch = lambda step: (step - 1) // every       # noqa: E731
     count = stretch(rows[-1]["step"]) + 1
@@ -1290,7 +1291,11 @@ def _run(args: argparse.Namespace, argv: list[str], parser: argparse.ArgumentPar
     if args.command == "progress":
         if args.every < 1:
             parser.error(f"--every must be positive, got {args.every}")
-        print_progress(training_progress(args.run_dir, args.every))
+        try:                              # (bad input, not a place it cannot write)
+            progress = training_progress(args.run_dir, args.every)
+        except (FileNotFoundError, ValueError) as error:
+            parser.error(str(error))
+        print_progress(progress)
         return 0
     if args.command == "export":
         check_output(args.output, "output")

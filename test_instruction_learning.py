@@ -1574,6 +1574,8 @@ def test_mix_motions_gives_each_copy_its_own_motion_by_the_curriculum_weights(tm
         result.stdout + result.stderr
     result = run_cli("progress", "shipped")           # a run without per-motion counts
     assert result.returncode == 2 and "only runs with --mix-motions true" in result.stderr
+    result = run_cli("progress", str(tmp_path / "nosuch"))
+    assert result.returncode == 2 and "no metrics.jsonl there" in result.stderr
     # the paper's figures of a mixed run: no motion switches to mark, the figures drawn
     logged = []
     evaluation = ex.paper_figures(tmp_path / "run", None, tmp_path / "fig", episodes=1,
