@@ -165,6 +165,9 @@ class Config:
                                     "bent by d in [-x, x] deg per episode (POSTURE_DIRECTION)")
     ff_yaw_deg: float = setting(0.0, "[0, 90]", "training: each hip yaw of u_ff turned by its "
                                 "own y in [-x, x] deg per episode (feet turned in or out)")
+    ff_leg_deg: float = setting(0.0, "[0, 90]", "training: one leg of u_ff at a time shortened "
+                                "(knee bent by up to this, deg, hip and ankle half), left and "
+                                "right in turn at 0.1-0.3 Hz per episode: single support")
     ff_arms_deg: float = setting(0.0, "[0, 180]", "training: a smooth random motion of up to "
                                  "this, deg, added to u_ff of the torso and arms per episode")
     push_impulse: float = setting(0.0, "[0, inf)", "horizontal push of the pelvis, N s, in a "
@@ -376,6 +379,10 @@ def load_model(physics_dt: float | None = None) -> mujoco.MjModel:
 POSTURE_DIRECTION = np.array([{"hip_pitch": -0.5, "knee": 1.0, "ankle": -0.5}.get(
     name.removeprefix("left_").removeprefix("right_"), 0.0) for name in JOINT_NAMES])
 HIP_YAWS = [JOINT_NAMES.index("left_hip_yaw"), JOINT_NAMES.index("right_hip_yaw")]  # ff_yaw_deg
+# ff_leg_deg: POSTURE_DIRECTION on one leg only shortens it, the foot flat: it lifts that foot.
+SHORTEN_LEFT, SHORTEN_RIGHT = (POSTURE_DIRECTION * [n.startswith(side) for n in JOINT_NAMES]
+                               for side in ("left_", "right_"))
+LEG_HZ = (0.1, 0.3)
 
 
 # ff_arms_deg: the joints it moves (the upper body: a stance stays balanced) and the frequency
@@ -450,6 +457,8 @@ class InstructionEnv:
         self.push_step = np.zeros(self.n, dtype=np.int64)     # episode step of the next push
         self.arms_amp = np.zeros((self.n, NUM_JOINTS))        # ff_arms: amplitude, rad
         self.arms_hz = np.zeros((self.n, NUM_JOINTS, 2))      # ... and two frequencies, Hz
+        self.leg_amp = np.zeros(self.n)                       # ff_leg: amplitude, rad
+        self.leg_hz = np.zeros(self.n)                        # ... and frequency, Hz
         self.pelvis = self.model.body("pelvis").id
         if cfg.push_impulse:
             self.xfrc = self.batch.bind("xfrc_applied")       # (N, nbody, 6), part of the state
@@ -563,6 +572,9 @@ class InstructionEnv:
         if cfg.ff_yaw_deg:        # the real clips' hip yaws stand 10-20 deg from ours
             self.ff_posture[np.ix_(ids, HIP_YAWS)] = np.radians(cfg.ff_yaw_deg) * \
                 self.rng.uniform(-1, 1, (len(ids), 2))
+        if cfg.ff_leg_deg:        # up to the amplitude, each leg in turn
+            self.leg_amp[ids] = np.radians(cfg.ff_leg_deg) * self.rng.uniform(0, 1, len(ids))
+            self.leg_hz[ids] = self.rng.uniform(*LEG_HZ, len(ids))
         if cfg.ff_arms_deg:       # up to the amplitude on each upper-body joint
             self.arms_amp[ids] = 0.0
             self.arms_amp[np.ix_(ids, UPPER_BODY)] = np.radians(cfg.ff_arms_deg) * \
@@ -587,6 +599,11 @@ class InstructionEnv:
             u_ff = u_ff + np.radians(cfg.ff_noise_deg) * self.rng.standard_normal(u_ff.shape)
         if cfg.ff_posture_deg or cfg.ff_yaw_deg:
             u_ff = u_ff + self.ff_posture
+        if cfg.ff_leg_deg:    # s = sin(2 pi f t): the left leg shortened by a s^2 while s > 0,
+            t = (k - self.start_step) * cfg.control_dt       # the right while s < 0; 0 at t = 0
+            s = np.sin(2 * np.pi * self.leg_hz * t)
+            u_ff = u_ff + (self.leg_amp * s * s)[:, None] * np.where(
+                (s > 0)[:, None], SHORTEN_LEFT, SHORTEN_RIGHT)
         if cfg.ff_arms_deg:   # the mean of two sines, 0 at the episode start: no jump there
             t = ((k - self.start_step) * cfg.control_dt)[:, None, None]
             u_ff = u_ff + self.arms_amp * np.sin(2 * np.pi * self.arms_hz * t).mean(-1)
@@ -1259,7 +1276,7 @@ def train(cfg: Config, run_dir: str | os.PathLike, resume: bool = False, log=pri
 # (a flag such as --push-impulse turns one on again).
 TRAINING_PERTURBATIONS = {"random_start": 0.0, "start_noise_deg": 0.0, "ff_noise_deg": 0.0,
                           "ff_shift": 0.0, "ff_posture_deg": 0.0, "ff_yaw_deg": 0.0,
-                          "ff_arms_deg": 0.0, "push_impulse": 0.0,
+                          "ff_leg_deg": 0.0, "ff_arms_deg": 0.0, "push_impulse": 0.0,
                           "mass_scale_min": 1.0, "mass_scale_max": 1.0, "friction_scale_min": 1.0,
                           "friction_scale_max": 1.0}
 

@@ -2218,6 +2218,32 @@ def test_feedforward_hip_yaw_offset_turns_each_foot_by_its_own_constant():
     assert il.TRAINING_PERTURBATIONS["ff_yaw_deg"] == 0.0      # evaluation turns it off
 
 
+def test_feedforward_leg_shortening_lifts_one_leg_at_a_time():
+    """ff_leg_deg: u_ff of one leg at a time shortened along POSTURE_DIRECTION (knee bent by
+    up to x, hip and ankle pitch back by half: the foot stays flat), left then right, smooth
+    and 0 at the episode start; nothing else moves."""
+    env = small_env(num_envs=16, k_b=0.0, ff_leg_deg=30.0)
+    env.reset()
+    left = [il.JOINT[f"left_{j}"] for j in ("hip_pitch", "knee", "ankle")]
+    right = [il.JOINT[f"right_{j}"] for j in ("hip_pitch", "knee", "ankle")]
+    others = [i for i in range(19) if i not in left + right]
+    offsets = []
+    for step in range(1, 500):           # the 10 s clip: each leg's turn at least once (>= 0.1 Hz)
+        k = np.full(16, step)
+        offsets.append(np.degrees(env.feedforward(k) - env.reference(k)[0]))
+    d = np.array(offsets)                                  # (steps, copies, joints)
+    assert np.abs(d[0]).max() < 2.0                        # the first step: barely moved
+    assert np.abs(d[..., others]).max() < 1e-9
+    assert np.abs(d[..., left]).max() <= 30 + 1e-9 and d[..., il.JOINT["left_knee"]].min() >= 0
+    np.testing.assert_allclose(d[..., left[0]], -0.5 * d[..., left[1]], atol=1e-9)
+    np.testing.assert_allclose(d[..., left[2]], -0.5 * d[..., left[1]], atol=1e-9)
+    both = (d[..., left[1]] > 1e-9) & (d[..., right[1]] > 1e-9)
+    assert not both.any()                                  # never both legs at once
+    assert (d[..., left[1]] > 5).any() and (d[..., right[1]] > 5).any()
+    assert np.abs(np.diff(d, axis=0)).max() < 1.0          # smooth: under 1 deg per step
+    assert il.TRAINING_PERTURBATIONS["ff_leg_deg"] == 0.0   # evaluation turns it off
+
+
 def test_observe_ff_appends_the_feedforward_target_minus_the_joints():
     """observe_ff (ours): Eq. (2) + u_ff - Theta, u_ff the target last given (with its
     perturbations), so an unfamiliar posture is seen as a distance from its target."""
