@@ -528,10 +528,10 @@ class InstructionEnv:
 
     def observation(self) -> np.ndarray:
         """The observation of every copy's current state (Eq. 2; a variant may add to it)."""
-        return self._observe(self.all_ids)
+        return self._observe()
 
-    def _observe(self, ids: np.ndarray) -> np.ndarray:
-        """Eq. (2) of copies ids, and with observe_ff (ours) u_ff - Theta: the policy then sees
+    def _observe(self, ids: np.ndarray | slice = slice(None)) -> np.ndarray:
+        """Eq. (2) of copies ids (all: views, no copies), and with observe_ff (ours) u_ff - Theta: the policy then sees
         what the feedforward asks of each joint, so a posture it never met in training is a
         familiar small distance from its target."""
         obs = observe(self.qpos[ids], self.qvel[ids])
@@ -643,7 +643,7 @@ class InstructionEnv:
             fault[error.ids] = True
         self.step_count = k_next
 
-        obs = self._observe(self.all_ids)
+        obs = self._observe()
         angle = quat_angle_deg(self.qpos[:, 3:7], ref_quat)
         offset = self.qpos[:, 0:3] - ref_pos
         pos_err = np.sqrt(np.einsum("ij,ij->i", offset, offset))
