@@ -96,6 +96,31 @@ def setting(default, valid: str = "", doc: str = ""):
     return field(default=default, metadata={"help": doc, **({"range": valid} if valid else {})})
 
 
+# Named recipes, --preset NAME: the settings a preset gives; the flags given on the command line
+# override them. "paper" is the paper's method and schedule (every default below). "class" is
+# this project's recipe, not the paper's: the same method (Eqs. 2-6, k_b = 30, the 13 slots as
+# motion weights) trained to stop by itself once the seven motions meet the paper's bar, so a
+# class can retrain them in a lesson (docs/speed.md: what each setting buys).
+PRESETS = {
+    "paper": {},
+    "class": {"mix_motions": True, "random_start": 0.5, "init_log_std": -1.0,
+              "k_r": 0.03, "steps": 6_000_000, "eval_every": 500_000, "stop_at_bar": True},
+}
+
+
+def preset_config(name: str, **given) -> "Config":
+    """The Config of a preset with the settings given (the command line's flags) over it."""
+    if name not in PRESETS:
+        raise ValueError(f"preset (--preset) must be one of {', '.join(PRESETS)}, got {name!r}")
+    return Config(**{**PRESETS[name], "preset": name, **given})
+
+
+def describe_preset(name: str) -> str:
+    """A preset as the flags it sets, e.g. '--mix-motions true --steps 6000000'."""
+    flag = lambda k, v: f"--{k.replace('_', '-')} {str(v).lower() if isinstance(v, bool) else v}"
+    return " ".join(flag(k, v) for k, v in PRESETS[name].items()) or "the defaults"
+
+
 @dataclass
 class Config:
     # --- the method: Eqs. (3)-(6) and the switching window of Sec. 2.3
@@ -179,6 +204,19 @@ class Config:
     friction_scale_min: float = setting(1.0, "(0, inf)", "each copy's sliding friction scaled "
                                         "by U[min, max], drawn at every PPO update")
     friction_scale_max: float = setting(1.0, "(0, inf)", "see friction_scale_min")
+    # --- time to result (ours, not the paper's): evaluation during training, the paper's bar
+    eval_every: int = setting(0, "[0, inf)", "evaluate every motion every this many steps of "
+                              "training and at its end, as --eval does (0: never); evals.jsonl")
+    eval_episodes: int = setting(10, "[1, 1000]", "episodes per motion of those evaluations")
+    bar_pos_err: float = setting(0.10, "(0, inf)", "the bar a motion meets: every episode "
+                                 "complete, mean pelvis position error at most this, m")
+    bar_rot_err_deg: float = setting(10.0, "(0, 180]", "... and mean orientation error at "
+                                     "most this, deg (Fig. 6 of the paper: 'less than 0.1')")
+    stop_at_bar: bool = setting(False, "", "end training at the first evaluation where every "
+                                "motion meets the bar; its checkpoint is that policy")
+    preset: str = setting("paper", "", "the named settings the others start from, flags given "
+                          "override them: " + "; ".join(f"{n}: {describe_preset(n)}"
+                                                        for n in PRESETS))
     # --- system: how the run uses the machine (may change on --resume), reproducibility
     threads: int = setting(0, "[0, inf)", "physics threads (0: all cores)")
     torch_threads: int = setting(0, "[0, inf)", "threads for the networks (0: all cores)")
@@ -912,7 +950,8 @@ def schedule(start: float, end: float, progress: float) -> float:
 
 # What may change when a run is resumed: how it uses the machine, and its length (--steps, to
 # extend a run: the schedules of the learning rate, epsilon and beta then stretch to the new end).
-RESUME_OVERRIDES = ("threads", "torch_threads", "checkpoint_every", "steps")
+RESUME_OVERRIDES = ("threads", "torch_threads", "checkpoint_every", "steps", "eval_every",
+                    "eval_episodes", "stop_at_bar")
 
 
 @dataclass
@@ -943,6 +982,8 @@ class Run:
     ep_return: np.ndarray = None   # (N,) return and length of each copy's current episode
     ep_length: np.ndarray = None
     stop: str = ""                 # the name of the signal that asked the run to stop
+    clips: dict = field(default_factory=dict)       # name -> Clip, as loaded (for evaluation)
+    at_bar: dict | None = None     # the first evaluation at which every motion met the bar
 
     @property
     def end(self) -> int:
@@ -1033,6 +1074,10 @@ def start_run(cfg: Config, run_dir: Path, resume: bool = False, log=print,
         log(f"note: training runs whole PPO updates of "
             f"{cfg.buffer_size // cfg.num_envs * cfg.num_envs:,} steps; it ends at step "
             f"{run.end:,}")
+    run.clips = clips
+    if state is not None:
+        run.at_bar = state.get("at_bar")
+        repair_jsonl(run_dir / "evals.jsonl", run.step, log)
     run.started = run.last_print = time.perf_counter()
     if state is None:
         save_run(run)       # a run killed at any time can be resumed, even before update 1
@@ -1051,7 +1096,8 @@ def save_run(run: Run, tag: str = "", log=print) -> None:
         "obs_mean": torch.tensor(run.norm.mean), "obs_var": torch.tensor(run.norm.var),
         "obs_count": float(run.norm.count), "step": run.step, "iteration": run.iteration,
         "wall_seconds": run.wall_before + time.perf_counter() - run.started,
-        "numpy_rng": run.rng.bit_generator.state, "torch_rng": torch.get_rng_state()})
+        "numpy_rng": run.rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
+        "at_bar": run.at_bar})
     run.last_checkpoint = run.step
     if tag:
         log(f"checkpoint saved ({tag}) at step {run.step:,}: {run.run_dir / 'checkpoint.pt'}")
@@ -1263,9 +1309,32 @@ def train(cfg: Config, run_dir: str | os.PathLike, resume: bool = False, log=pri
     every checkpoint_every steps, at the end, on Ctrl-C / SIGTERM). resume: continue from
     run_dir/checkpoint.pt. Returns the last metrics row."""
     with training_run(cfg, run_dir, resume, log, resume_overrides) as run:
-        while run.step < run.cfg.steps and not run.stop:
+        while run.step < run.cfg.steps and not run.stop and not reached_bar(run):
             train_one_update(run, log)
+            if evaluation_due(run):     # ours: time to result (Config "time to result")
+                evaluate_run(run, log)
+        if reached_bar(run):
+            bar = run.at_bar
+            log(f"at the bar at step {bar['step']:,} after {bar['wall_seconds'] / 60:.1f} min: "
+                f"every motion {bar['episodes']}/{bar['episodes']}, mean error <= "
+                f"{run.cfg.bar_pos_err} m and {run.cfg.bar_rot_err_deg} deg; the checkpoint "
+                f"is that policy")
+        elif run.cfg.eval_every and not run.stop:
+            log(f"not at the bar after {run.step:,} steps")
     return run.row
+
+
+def reached_bar(run: Run) -> bool:
+    """Whether a run that stops at the bar (stop_at_bar) has met it."""
+    return bool(run.cfg.stop_at_bar and run.at_bar)
+
+
+def evaluation_due(run: Run) -> bool:
+    """eval_every > 0: the last update crossed a multiple of eval_every, or ended the run."""
+    every, per_update = run.cfg.eval_every, run.cfg.buffer_size // run.cfg.num_envs * \
+        run.cfg.num_envs
+    return bool(every) and (run.step // every > (run.step - per_update) // every or
+                            run.step >= run.cfg.steps)
 
 
 # =============================================================================================
@@ -1287,13 +1356,19 @@ PAPER_TERMINATION = {f.name: f.default for f in dataclasses.fields(Config)   # 3
                      if f.name in ("max_angle_deg", "max_pos_err")}          # Config's defaults
 
 
+def evaluation_config(cfg: Config) -> Config:
+    """A training config as evaluation plays it: no training perturbations, Eq. (6) as
+    published."""
+    return dataclasses.replace(cfg, **TRAINING_PERTURBATIONS, **PAPER_TERMINATION)
+
+
 def load_policy(checkpoint: str | os.PathLike):
     """(agent, normaliser, config) of a checkpoint, ready to act; the config is the run's,
     without its training perturbations (TRAINING_PERTURBATIONS) and with the paper's
     termination (PAPER_TERMINATION)."""
     import torch
     state = load_checkpoint(checkpoint)
-    cfg = config_from_checkpoint(state, Config, **TRAINING_PERTURBATIONS, **PAPER_TERMINATION)
+    cfg = evaluation_config(config_from_checkpoint(state, Config))
     agent, norm = make_agent(cfg), RunningNorm(cfg.obs_size)
     _restore(agent, None, norm, state)
     agent.eval()
@@ -1361,6 +1436,53 @@ def evaluate_clip(cfg: Config, clip: Clip, agent=None, norm=None, episodes: int 
         result["trace"]["time"] = np.arange(1, length[0] + 1) * cfg.control_dt
         result["trace"]["completed"] = bool(completed[0])
     return result
+
+
+def meets_bar(result: dict, cfg: Config) -> bool:
+    """The paper's bar for one motion (evaluate_clip's result): every episode completes, the
+    mean pelvis errors within bar_pos_err (m) and bar_rot_err_deg (deg)."""
+    return (result["completed"] == result["episodes"] and
+            result["pos_err_mean"] <= cfg.bar_pos_err and
+            result["rot_err_mean_deg"] <= cfg.bar_rot_err_deg)
+
+
+def evaluate_run(run, log=print) -> dict:
+    """Evaluation during training (ours, eval_every): the current policy on every motion of
+    the run, eval_episodes each, exactly as --eval plays a checkpoint (mean action, no
+    perturbations, Eq. (6) as published). A row in evals.jsonl, a line per motion (all of them
+    up to 10 motions, else those short of the bar), and run.at_bar set the first time every
+    motion meets the bar. It draws no random numbers of the run's, so training goes on as if
+    it had not happened."""
+    started = time.perf_counter()
+    cfg = evaluation_config(run.cfg)
+    results = {name: evaluate_clip(cfg, clip, run.agent, run.norm, run.cfg.eval_episodes)
+               for name, clip in run.clips.items()}
+    met = {name: meets_bar(r, cfg) for name, r in results.items()}
+    wall = run.wall_before + time.perf_counter() - run.started
+    row = {"step": run.step, "wall_seconds": round(wall, 1),
+           "eval_seconds": round(time.perf_counter() - started, 1),
+           "episodes": run.cfg.eval_episodes, "at_bar": all(met.values()),
+           "motions": {name: {"completed": r["completed"], "pos_err_mean": r["pos_err_mean"],
+                              "rot_err_mean_deg": r["rot_err_mean_deg"],
+                              "pos_err_max": r["pos_err_max"],
+                              "rot_err_max_deg": r["rot_err_max_deg"], "at_bar": met[name]}
+                       for name, r in results.items()}}
+    try:
+        append_jsonl(run.run_dir / "evals.jsonl", row)
+    except OSError as error:
+        raise OutputError(f"{run.run_dir / 'evals.jsonl'}: could not append "
+                          f"({error.strerror or error})") from None
+    log(f"eval at step {run.step:,} ({wall / 60:.1f} min, {row['eval_seconds']:.0f} s): "
+        f"{sum(met.values())}/{len(met)} motions at the bar ({run.cfg.eval_episodes}/"
+        f"{run.cfg.eval_episodes} done, <= {cfg.bar_pos_err} m, <= {cfg.bar_rot_err_deg} deg)")
+    shown = [n for n in results if len(results) <= 10 or not met[n]][:10]
+    for name in shown:
+        r = results[name]
+        log(f"  {name:24s} {r['completed']:>3d}/{r['episodes']:<3d} {r['pos_err_mean']:6.3f} m "
+            f"{r['rot_err_mean_deg']:6.2f} deg  {'at the bar' if met[name] else '-'}")
+    if row["at_bar"] and run.at_bar is None:
+        run.at_bar = {k: row[k] for k in ("step", "wall_seconds", "episodes")}
+    return row
 
 
 def tracking_trace(cfg: Config, clip: Clip, agent=None, norm=None) -> dict[str, np.ndarray]:
@@ -1456,7 +1578,7 @@ def _learning_command(args: argparse.Namespace, argv: list[str],
         train(Config(), args.resume, resume=True, resume_overrides=overrides)
         return 0
     try:
-        cfg = config_from_args(args)
+        cfg = preset_config(args.preset, **{k: getattr(args, k) for k in given})
     except ValueError as error:
         parser.error(str(error))
     names = list(motion_paths(cfg.motions, cfg.clips))   # a clear error before training
@@ -1470,6 +1592,9 @@ def _learning_command(args: argparse.Namespace, argv: list[str],
     run_dir = args.run_dir or str(HERE / "runs" / (label + "-" + time.strftime("%Y%m%d-%H%M%S")))
     print(f"training {cfg.motions} for {cfg.steps:,} steps with {cfg.num_envs} copies; "
           f"run folder {run_dir}")
+    if cfg.preset != "paper":
+        print(f"preset {cfg.preset} (this project's recipe, not the paper's): "
+              f"{describe_preset(cfg.preset)}")
     train(cfg, run_dir)
     return 0
 
@@ -2559,6 +2684,9 @@ def check_config(cfg) -> None:
     if cfg.buffer_size < cfg.num_envs:
         raise ValueError(f"buffer_size ({cfg.buffer_size}) must be at least num_envs "
                          f"({cfg.num_envs})")
+    if cfg.preset not in PRESETS:
+        raise ValueError(f"preset (--preset) must be one of {', '.join(PRESETS)}, got "
+                         f"{cfg.preset!r}")
     if cfg.precision not in ("auto", "bf16", "fp32"):
         raise ValueError(f"precision must be auto, bf16 or fp32, got {cfg.precision!r}")
     if not all(item.strip() for item in cfg.motions.split(",")):

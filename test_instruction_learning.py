@@ -2684,3 +2684,93 @@ def test_a_full_disk_while_saving_keeps_the_last_checkpoint(tmp_path, monkeypatc
     assert not any("ETA -" in line for line in lines)
     assert any("it ends at step 5,760" in line for line in lines)
     assert all("/5,760" in line for line in lines if line.startswith("step "))  # the real end
+
+
+# ------------------------------------------------------------------ time to result (ours)
+
+def test_meets_bar_needs_every_episode_and_both_mean_errors_within_the_bar():
+    cfg = il.Config()
+    good = {"episodes": 10, "completed": 10, "pos_err_mean": 0.10, "rot_err_mean_deg": 10.0}
+    assert il.meets_bar(good, cfg)                                    # the bar is inclusive
+    assert not il.meets_bar({**good, "completed": 9}, cfg)
+    assert not il.meets_bar({**good, "pos_err_mean": 0.101}, cfg)
+    assert not il.meets_bar({**good, "rot_err_mean_deg": 10.01}, cfg)
+    assert il.meets_bar({**good, "rot_err_mean_deg": 10.01}, il.Config(bar_rot_err_deg=11))
+
+
+def test_presets_set_their_settings_and_flags_given_override_them():
+    assert il.preset_config("paper") == il.Config()          # the paper: every default
+    cls = il.preset_config("class")
+    assert cls.preset == "class"
+    for name, value in il.PRESETS["class"].items():
+        assert getattr(cls, name) == value
+    assert cls.stop_at_bar and cls.eval_every > 0 and cls.k_b == il.Config().k_b
+    mine = il.preset_config("class", steps=1234, k_b=10.0)
+    assert (mine.steps, mine.k_b, mine.mix_motions) == (1234, 10.0, True)
+    with pytest.raises(ValueError, match=r"--preset\) must be one of paper, class, got 'fast'"):
+        il.preset_config("fast")
+    with pytest.raises(ValueError, match=r"--preset\) must be one of"):
+        il.Config(preset="fast")
+    assert "--mix-motions true" in il.describe_preset("class")
+    assert il.describe_preset("paper") == "the defaults"
+
+
+@pytest.mark.slow
+def test_help_lists_what_each_preset_sets_and_a_wrong_preset_is_one_line():
+    result = run_cli("--help")
+    text = " ".join(result.stdout.split())
+    assert "class: --mix-motions true" in text.replace("- ", "-")
+    result = run_cli("--preset", "fast", "--steps", "10")
+    assert result.returncode == 2 and "must be one of paper, class, got 'fast'" in result.stderr
+    assert "Traceback" not in result.stderr
+
+
+@pytest.mark.slow
+def test_evaluation_during_training_draws_nothing_from_the_run(tmp_path):
+    """The same seed with and without eval_every trains the same networks."""
+    plain = il.train(tiny_config(steps=1900), tmp_path / "plain", log=lambda *a: None)
+    lines = []
+    watched = il.train(tiny_config(steps=1900, eval_every=960, eval_episodes=2),
+                       tmp_path / "watched", log=lines.append)
+    keep = lambda row: {k: v for k, v in row.items() if k != "wall_seconds"}  # noqa: E731
+    assert keep(plain) == keep(watched)
+    a = il.load_checkpoint(tmp_path / "plain")["agent"]
+    b = il.load_checkpoint(tmp_path / "watched")["agent"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    evals = il.read_jsonl(tmp_path / "watched" / "evals.jsonl")
+    assert [e["step"] for e in evals] == [960, 1920]              # every 960 steps, and the end
+    assert any(line.startswith("eval at step 960") for line in lines)
+    assert any("wave_left" in line and "2/2" in line for line in lines)
+    assert not (tmp_path / "plain" / "evals.jsonl").exists()
+
+
+@pytest.mark.slow
+def test_a_run_stops_at_the_bar_and_its_checkpoint_is_that_policy(tmp_path):
+    """wave_left is played by replay, and so by the untrained policy (its mean action is small):
+    the first evaluation meets the bar and the run ends there."""
+    run = tmp_path / "run"
+    proc = train_cli("--motions", "wave_left", "--steps", "100000", "--run-dir", str(run),
+                     "--eval-every", "960", "--eval-episodes", "3", "--stop-at-bar", "true",
+                     *SMALL)
+    out, _ = proc.communicate(timeout=300)
+    assert proc.returncode == 0, out
+    assert "at the bar at step 960 after" in out, out
+    evals = il.read_jsonl(run / "evals.jsonl")
+    assert len(evals) == 1 and evals[0]["at_bar"] and evals[0]["motions"]["wave_left"]["at_bar"]
+    state = il.load_checkpoint(run)
+    assert state["step"] == 960 and state["at_bar"]["step"] == 960
+    # the evaluation during training is --eval of that checkpoint, number for number
+    report = il.evaluate(str(run / "checkpoint.pt"), "wave_left", "clips", 3, {},
+                         log=lambda *a: None)["motions"]["wave_left"]
+    for key in ("completed", "pos_err_mean", "rot_err_mean_deg", "pos_err_max"):
+        assert report[key] == evals[0]["motions"]["wave_left"][key]
+    # resumed, it is already there; with --stop-at-bar false it trains on
+    proc = train_cli("--resume", str(run))
+    out, _ = proc.communicate(timeout=300)
+    assert proc.returncode == 0 and "at the bar at step 960" in out, out
+    assert il.load_checkpoint(run)["step"] == 960
+    proc = train_cli("--resume", str(run), "--stop-at-bar", "false", "--steps", "1900")
+    out, _ = proc.communicate(timeout=300)
+    assert proc.returncode == 0, out
+    assert il.load_checkpoint(run)["step"] == 1920
+    assert [e["step"] for e in il.read_jsonl(run / "evals.jsonl")] == [960, 1920]
