@@ -569,6 +569,9 @@ def ablation_run(cfg: Config, clip: Clip, run_dir: Path, eval_every: int, episod
     return finished()
 
 
+ABLATION_EVAL_EVERY = 100_000     # steps between two evaluations of a variant (--eval-every)
+
+
 def steps_to_criterion(evals: list[dict], completed: int = 9, pos_err: float = 0.1):
     """The first evaluated step meeting the criterion, or None."""
     for row in evals:
@@ -1374,13 +1377,17 @@ def _run(args: argparse.Namespace, argv: list[str], parser: argparse.ArgumentPar
             seeds = [int(x) for x in args.seeds.split(",")]
         except ValueError:
             parser.error(f"--seeds: expected comma-separated integers, got {args.seeds!r}")
-        if args.eval_every < 1:
-            parser.error(f"--eval-every must be positive, got {args.eval_every}")
+        # the ablation evaluates its own way (10 episodes, evals.jsonl per variant) every
+        # --eval-every steps, 100,000 unless given
+        if "eval_every" not in given_settings(argv):
+            cfg = dataclasses.replace(cfg, eval_every=ABLATION_EVAL_EVERY)
+        if cfg.eval_every < 1:
+            parser.error(f"--eval-every must be positive, got {cfg.eval_every}")
         try:
             if args.report_only:
                 ablation_report(args.run_dir)
             else:
-                ablation(cfg, variants, seeds, cfg.steps, args.eval_every, args.run_dir)
+                ablation(cfg, variants, seeds, cfg.steps, cfg.eval_every, args.run_dir)
         except (FileNotFoundError, MotionFileError, CheckpointError, OutputError) as error:
             print(f"error: {error}", file=sys.stderr)
             return 2
@@ -1492,8 +1499,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--variants", default=",".join(ABLATION_VARIANTS),
                    help="comma-separated subset of " + ", ".join(ABLATION_VARIANTS))
     p.add_argument("--seeds", default="1", help="comma-separated seeds, one run each")
-    p.add_argument("--eval-every", type=int, default=100_000,
-                   help="evaluate (10 mean-action episodes) every this many steps")
     p.add_argument("--run-dir", default="runs/ablation", help="where the runs, ablation.json "
                    "and ablation.png go (default: runs/ablation)")
     p.add_argument("--report-only", action="store_true",

@@ -1133,9 +1133,7 @@ def collect_rollout(run: Run) -> dict[str, np.ndarray]:
         norm.update(obs)
         o = norm(obs).astype(np.float32)
         with torch.inference_mode():
-            x = torch.from_numpy(o)
-            mean = acting(x.to(act_dtype)).float().numpy()
-            value = critic(x).squeeze(-1).numpy()
+            mean = acting(torch.from_numpy(o).to(act_dtype)).float().numpy()
         # a ~ N(mean, std), and log pi(a) = sum -(a - mean)^2 / 2 std^2 - log std
         # - log(2 pi) / 2: written out in numpy, as torch.distributions costs more than the
         # network itself on 24 rows
@@ -1146,7 +1144,7 @@ def collect_rollout(run: Run) -> dict[str, np.ndarray]:
         obs, reward, term, trunc, info = env.step(
             network_to_u_nn(action.astype(np.float64), cfg.action_clip))
         buf["obs"][t], buf["actions"][t], buf["logp"][t] = o, action, logp
-        buf["values"][t], buf["rewards"][t] = value, reward
+        buf["rewards"][t] = reward
         done = term | trunc
         buf["dones"][t] = done
         # V(s_t+1) of a truncated copy: the value of its final observation (the reset obs
@@ -1166,7 +1164,10 @@ def collect_rollout(run: Run) -> dict[str, np.ndarray]:
                 counts[1] += int(trunc[i])
         run.step += N
     run.obs = obs
-    with torch.no_grad():
+    # V(s_t) of every step at once: the critic does not change during the rollout, so one
+    # pass over the T x N observations gives the values 853 passes of 24 rows would
+    with torch.inference_mode():
+        buf["values"][:] = critic(torch.from_numpy(buf["obs"].reshape(T * N, -1))).reshape(T, N)
         last_value = critic(torch.from_numpy(norm(obs).astype(np.float32))).numpy()
     following = np.concatenate([buf["values"][1:], last_value.T], axis=0)
     buf["next_values"] += (1.0 - buf["dones"]) * following
