@@ -1348,7 +1348,8 @@ def _run(args: argparse.Namespace, argv: list[str], parser: argparse.ArgumentPar
              frames_path=args.frames)
         return 0
     try:
-        cfg = config_from_args(args, AblationConfig if args.command == "ablation" else Config)
+        cfg = config_from_args(args, AblationConfig if args.command == "ablation" else Config,
+                               argv)
     except ValueError as error:
         parser.error(str(error))
     if args.command == "leaveout":

@@ -104,15 +104,16 @@ def setting(default, valid: str = "", doc: str = ""):
 PRESETS = {
     "paper": {},
     "class": {"mix_motions": True, "random_start": 0.5, "init_log_std": -1.0,
-              "k_r": 0.03, "steps": 6_000_000, "eval_every": 500_000, "stop_at_bar": True},
+              "k_r": 0.03, "steps": 4_000_000, "eval_every": 500_000, "stop_at_bar": True},
 }
 
 
-def preset_config(name: str, **given) -> "Config":
-    """The Config of a preset with the settings given (the command line's flags) over it."""
+def preset_config(name: str, config_class=None, **given) -> "Config":
+    """The Config (or config_class) of a preset with the settings given (the command line's
+    flags) over it."""
     if name not in PRESETS:
         raise ValueError(f"preset (--preset) must be one of {', '.join(PRESETS)}, got {name!r}")
-    return Config(**{**PRESETS[name], "preset": name, **given})
+    return (config_class or Config)(**{**PRESETS[name], "preset": name, **given})
 
 
 def describe_preset(name: str) -> str:
@@ -1579,7 +1580,7 @@ def _learning_command(args: argparse.Namespace, argv: list[str],
         train(Config(), args.resume, resume=True, resume_overrides=overrides)
         return 0
     try:
-        cfg = preset_config(args.preset, **{k: getattr(args, k) for k in given})
+        cfg = config_from_args(args, Config, argv)
     except ValueError as error:
         parser.error(str(error))
     names = list(motion_paths(cfg.motions, cfg.clips))   # a clear error before training
@@ -2712,8 +2713,12 @@ def given_settings(argv: list[str], cls=Config) -> set[str]:
     return given & {f.name for f in dataclasses.fields(cls)}
 
 
-def config_from_args(args: argparse.Namespace, cls=Config):
-    return cls(**{f.name: getattr(args, f.name) for f in dataclasses.fields(cls)})
+def config_from_args(args: argparse.Namespace, cls=Config, argv: list[str] | None = None):
+    """The config of parsed flags; with argv, the --preset's settings under the flags given."""
+    if argv is None:
+        return cls(**{f.name: getattr(args, f.name) for f in dataclasses.fields(cls)})
+    return preset_config(args.preset, cls, **{k: getattr(args, k)
+                                              for k in given_settings(argv, cls)})
 
 
 def _parse_bool(text: str) -> bool:
