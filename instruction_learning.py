@@ -1255,6 +1255,7 @@ def log_update(run: Run, update: dict, log=print) -> dict:
         run.last_print = now
         rate = (run.step - run.first_step) / (now - run.started)
         log(f"step {run.step:>11,}/{run.end:,}  {rate:6.0f} steps/s  ETA "
+            f"{'<=' if cfg.stop_at_bar else ''}"           # (it may stop at the bar before)
             f"{max(run.end - run.step, 0) / max(rate, 1e-9) / 60:6.1f} min  reward "
             f"{row['episode_reward'] or 0:7.2f}  length {row['episode_length'] or 0:6.1f}  " +
             (f"motions mixed ({len(run.motions)})" if cfg.mix_motions else
@@ -1475,8 +1476,8 @@ def evaluate_run(run, log=print) -> dict:
         raise OutputError(f"{run.run_dir / 'evals.jsonl'}: could not append "
                           f"({error.strerror or error})") from None
     log(f"eval at step {run.step:,} ({wall / 60:.1f} min, {row['eval_seconds']:.0f} s): "
-        f"{sum(met.values())}/{len(met)} motions at the bar ({run.cfg.eval_episodes}/"
-        f"{run.cfg.eval_episodes} done, <= {cfg.bar_pos_err} m, <= {cfg.bar_rot_err_deg} deg)")
+        f"{sum(met.values())}/{len(met)} motions at the bar (every episode of "
+        f"{run.cfg.eval_episodes} complete, <= {cfg.bar_pos_err} m, <= {cfg.bar_rot_err_deg} deg)")
     shown = [n for n in results if len(results) <= 10 or not met[n]][:10]
     for name in shown:
         r = results[name]
