@@ -1452,10 +1452,9 @@ def meets_bar(result: dict, cfg: Config) -> bool:
 def evaluate_run(run, log=print) -> dict:
     """Evaluation during training (ours, eval_every): the current policy on every motion of
     the run, eval_episodes each, exactly as --eval plays a checkpoint (mean action, no
-    perturbations, Eq. (6) as published). A row in evals.jsonl, a line per motion (all of them
-    up to 10 motions, else those short of the bar), and run.at_bar set the first time every
-    motion meets the bar. It draws no random numbers of the run's, so training goes on as if
-    it had not happened."""
+    perturbations, Eq. (6) as published). A row in evals.jsonl, its evaluation_lines printed,
+    and run.at_bar set the first time every motion meets the bar. It draws no random numbers
+    of the run's, so training goes on as if it had not happened."""
     started = time.perf_counter()
     cfg = evaluation_config(run.cfg)
     results = {name: evaluate_clip(cfg, clip, run.agent, run.norm, run.cfg.eval_episodes)
@@ -1475,17 +1474,27 @@ def evaluate_run(run, log=print) -> dict:
     except OSError as error:
         raise OutputError(f"{run.run_dir / 'evals.jsonl'}: could not append "
                           f"({error.strerror or error})") from None
-    log(f"eval at step {run.step:,} ({wall / 60:.1f} min, {row['eval_seconds']:.0f} s): "
-        f"{sum(met.values())}/{len(met)} motions at the bar (every episode of "
-        f"{run.cfg.eval_episodes} complete, <= {cfg.bar_pos_err} m, <= {cfg.bar_rot_err_deg} deg)")
-    shown = [n for n in results if len(results) <= 10 or not met[n]][:10]
-    for name in shown:
-        r = results[name]
-        log(f"  {name:24s} {r['completed']:>3d}/{r['episodes']:<3d} {r['pos_err_mean']:6.3f} m "
-            f"{r['rot_err_mean_deg']:6.2f} deg  {'at the bar' if met[name] else '-'}")
+    for line in evaluation_lines(row, cfg):
+        log(line)
     if row["at_bar"] and run.at_bar is None:
         run.at_bar = {k: row[k] for k in ("step", "wall_seconds", "episodes")}
     return row
+
+
+def evaluation_lines(row: dict, cfg: Config) -> list[str]:
+    """What evaluate_run prints of an evals.jsonl row: a summary, and a line per motion (all
+    of them up to 10 motions, else the first 10 short of the bar)."""
+    met = {name: r["at_bar"] for name, r in row["motions"].items()}
+    lines = [f"eval at step {row['step']:,} ({row['wall_seconds'] / 60:.1f} min, "
+             f"{row['eval_seconds']:.0f} s): {sum(met.values())}/{len(met)} motions at the bar "
+             f"(every episode of {row['episodes']} complete, <= {cfg.bar_pos_err} m, <= "
+             f"{cfg.bar_rot_err_deg} deg)"]
+    for name in [n for n in met if len(met) <= 10 or not met[n]][:10]:
+        r = row["motions"][name]
+        lines.append(f"  {name:24s} {r['completed']:>3d}/{row['episodes']:<3d} "
+                     f"{r['pos_err_mean']:6.3f} m {r['rot_err_mean_deg']:6.2f} deg  "
+                     f"{'at the bar' if met[name] else '-'}")
+    return lines
 
 
 def tracking_trace(cfg: Config, clip: Clip, agent=None, norm=None) -> dict[str, np.ndarray]:
