@@ -325,6 +325,41 @@ def print_progress(progress: dict, log=print) -> None:
     log("(share of the training episodes that completed, in the stretch of steps ending there)")
 
 
+def time_to_bar(run_dirs: list[str], log=print) -> list[dict]:
+    """Per run folder evaluated during training (--eval-every): when it first met the bar
+    (step, wall time) and that evaluation per motion (completed, mean errors), or the last
+    evaluation where it never did; printed as a Markdown table, one row per run (e.g. per
+    seed) and a column per motion. Returns the rows."""
+    rows = []
+    for run_dir in run_dirs:
+        path = Path(run_dir) / "evals.jsonl"
+        if not path.is_file():
+            raise FileNotFoundError(f"{run_dir}: no evals.jsonl there (expected a run trained "
+                                    f"with --eval-every)")
+        evals = read_jsonl(path)
+        if not evals:
+            raise FileNotFoundError(f"{path}: holds no evaluation yet")
+        config = json.loads((Path(run_dir) / "config.json").read_text())
+        at_bar = next((e for e in evals if e["at_bar"]), None)
+        shown = at_bar or evals[-1]
+        rows.append({"run": str(run_dir), "seed": config.get("seed"),
+                     "preset": config.get("preset", "paper"), "at_bar": at_bar is not None,
+                     "step": shown["step"], "wall_seconds": shown["wall_seconds"],
+                     "episodes": shown["episodes"], "motions": shown["motions"]})
+    names = list(rows[0]["motions"])
+    log("| run | seed | at the bar | steps | wall time (min) | " + " | ".join(names) + " |")
+    log("|---|---|---|---|---|" + "---|" * len(names))
+    for row in rows:
+        cells = [f"{m['completed']}/{row['episodes']}, {m['pos_err_mean']:.3f} m, "
+                 f"{m['rot_err_mean_deg']:.1f} deg" if m else "-"
+                 for m in (row["motions"].get(n) for n in names)]
+        log(f"| {row['run']} | {row['seed']} | {'yes' if row['at_bar'] else 'not yet'} | "
+            f"{row['step']:,} | {row['wall_seconds'] / 60:.1f} | " + " | ".join(cells) + " |")
+    log("(per motion: completed, mean position and orientation error, at the first "
+        "evaluation at the bar, else at the last one)")
+    return rows
+
+
 def _label(frame: np.ndarray, labels: dict[int, str]) -> np.ndarray:
     """The frame with each text written at the top left of the tile at its x offset."""
     from PIL import Image, ImageDraw
@@ -1300,6 +1335,16 @@ def _run(args: argparse.Namespace, argv: list[str], parser: argparse.ArgumentPar
             parser.error(str(error))
         print_progress(progress)
         return 0
+    if args.command == "bar":
+        if args.json:
+            check_output(args.json, "--json")
+        try:                              # (bad input, not a place it cannot write)
+            rows = time_to_bar(args.run_dirs)
+        except (FileNotFoundError, json.JSONDecodeError, KeyError) as error:
+            parser.error(f"{error}")
+        if args.json:
+            write_json_atomic(args.json, rows)
+        return 0
     if args.command == "export":
         check_output(args.output, "output")
         export_policy(args.checkpoint, args.output)
@@ -1548,6 +1593,13 @@ def main(argv: list[str] | None = None) -> int:
                        "episodes that completed, per stretch of steps")
     p.add_argument("run_dir", help="a run folder")
     p.add_argument("--every", type=int, default=2_000_000, help="steps per stretch")
+
+    p = sub.add_parser("bar", allow_abbrev=False,
+                       help="time to result: when each run evaluated during training "
+                       "(--eval-every) first met the paper's bar, with that evaluation per "
+                       "motion; a Markdown table, a row per run (e.g. per seed)")
+    p.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="run folders")
+    p.add_argument("--json", metavar="PATH", help="also write the rows as JSON")
 
     p = sub.add_parser("export", allow_abbrev=False,
                        help="write a checkpoint's policy alone (no optimiser), "

@@ -1613,7 +1613,7 @@ def _learning_command(args: argparse.Namespace, argv: list[str],
 
 # The tools around the method live in experiments.py; these commands are forwarded there.
 EXPERIMENT_COMMANDS = ("clips", "bench", "drives", "show", "play", "figures", "ablation",
-                       "leaveout", "robustness", "progress", "export")
+                       "leaveout", "robustness", "progress", "bar", "export")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -2774,3 +2774,31 @@ def test_a_run_stops_at_the_bar_and_its_checkpoint_is_that_policy(tmp_path):
     assert proc.returncode == 0, out
     assert il.load_checkpoint(run)["step"] == 1920
     assert [e["step"] for e in il.read_jsonl(run / "evals.jsonl")] == [960, 1920]
+
+
+def test_bar_command_tabulates_the_first_evaluation_at_the_bar(capsys, tmp_path):
+    def motion(completed, pos, at):
+        return {"completed": completed, "pos_err_mean": pos, "rot_err_mean_deg": 4.0,
+                "pos_err_max": pos, "rot_err_max_deg": 5.0, "at_bar": at}
+    for seed, rows in ((1, [(500, False), (1000, True), (1500, True)]), (2, [(500, False)])):
+        run = tmp_path / f"s{seed}"
+        run.mkdir()
+        (run / "config.json").write_text(json.dumps({"seed": seed, "preset": "class"}))
+        for step, at in rows:
+            il.append_jsonl(run / "evals.jsonl", {
+                "step": step, "wall_seconds": step * 0.6, "eval_seconds": 1.0, "episodes": 10,
+                "at_bar": at, "motions": {"golf": motion(10 if at else 3, 0.05, at),
+                                          "guitar": motion(10, 0.02, True)}})
+    rc = ex.main(["bar", str(tmp_path / "s1"), str(tmp_path / "s2"), "--json",
+                  str(tmp_path / "bar.json")])
+    out = capsys.readouterr().out
+    assert rc == 0
+    assert f"| {tmp_path / 's1'} | 1 | yes | 1,000 | 10.0 | 10/10, 0.050 m, 4.0 deg |" in out
+    assert f"| {tmp_path / 's2'} | 2 | not yet | 500 | 5.0 | 3/10, 0.050 m, 4.0 deg |" in out
+    rows = json.loads((tmp_path / "bar.json").read_text())
+    assert [r["step"] for r in rows] == [1000, 500] and rows[0]["at_bar"]
+    with pytest.raises(SystemExit) as stop:
+        ex.main(["bar", str(tmp_path)])
+    assert stop.value.code == 2
+    assert "no evals.jsonl there (expected a run trained with --eval-every)" in \
+        capsys.readouterr().err
