@@ -316,8 +316,9 @@ def feedback_filter(u_fb_last: np.ndarray, u_nn: np.ndarray, k_k: float) -> np.n
 
 
 def joint_targets(u_fb: np.ndarray, u_ff: np.ndarray, k_b_deg: float) -> np.ndarray:
-    # Eq. (4): u_total = k_b * u_fb + u_ff. k_b is in degrees as in the paper; MuJoCo's
-    # position servos take radians. k_b = 0 replays the feedforward exactly.
+    # Eq. (4): u_total = k_b * u_fb + u_ff. The paper gives k_b (30) no unit; k_b is in
+    # degrees here because the reference system adds k_b * u_fb to joint targets in degrees.
+    # MuJoCo's position servos take radians. k_b = 0 replays the feedforward exactly.
     return np.radians(k_b_deg) * u_fb + u_ff
 
 
