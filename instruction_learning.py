@@ -1167,6 +1167,7 @@ def ppo_update(run: Run, buf: dict[str, np.ndarray]) -> dict:
                 torch.nn.utils.clip_grad_norm_(run.agent[part].parameters(), cfg.max_grad_norm)
             run.optimizer.step()
             stats.append(info)
+    check_update(run, stats)      # a NaN stops the run here, before any checkpoint holds it
     run.iteration += 1
     return {"lr": lr, "epsilon": epsilon, "beta": beta,
             **{k: float(np.mean([s[k] for s in stats])) for k in stats[0]}}
@@ -1230,7 +1231,9 @@ def training_run(cfg: Config, run_dir: str | os.PathLike, resume: bool = False, 
     """with training_run(...) as run: the run folder claimed (claim_run_dir), the run
     started (start_run); Ctrl-C and SIGTERM set run.stop instead of killing the process, so
     the loop can finish its update; on the way out a checkpoint is saved (unless the disk
-    just refused one) and the folder released."""
+    just refused one, or an update failed: its networks are not to be trusted, so the last
+    good checkpoint stays, and a TrainingError says what failed) and the folder released.
+    An interrupted run's last row says by what: run.row["interrupted"] = "SIGINT"."""
     import signal
     run_dir = Path(run_dir)
     lock, created = claim_run_dir(run_dir, resume, log)
@@ -1241,15 +1244,25 @@ def training_run(cfg: Config, run_dir: str | os.PathLike, resume: bool = False, 
         def on_signal(signum, frame):
             run.stop = signal.Signals(signum).name
         previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-        write_failed = False
+        failed = False
         try:
             yield run
         except OutputError:          # a checkpoint or metrics row could not be written
-            write_failed = True
+            failed = True
             raise
+        except Exception as error:   # an update crashed or made NaN: keep the last checkpoint
+            failed = True
+            what = str(error) if isinstance(error, TrainingError) else \
+                f"update {run.iteration + 1} (step {run.step:,}) failed " \
+                f"({type(error).__name__}: {first_line(error)})"
+            raise TrainingError(f"{what}; nothing saved: {run_dir / 'checkpoint.pt'} keeps "
+                                f"the last good checkpoint (step {run.last_checkpoint:,})"
+                                ) from None
         finally:
-            if not write_failed:
+            if not failed:
                 save_run(run, f"interrupted by {run.stop}" if run.stop else "end", log)
+                if run.stop:
+                    run.row = {**run.row, "interrupted": run.stop}
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
@@ -1405,11 +1418,24 @@ def evaluate(checkpoint: str | None, motions: str | list[str], clips_dir: str, e
 # 11. Command line
 # =============================================================================================
 
+# Exit codes: 0 done; 2 bad input, or a place that cannot be written (one line, nothing
+# written); 3 training failed (an update crashed or made NaN; its last good checkpoint is
+# kept); 128 + the signal's number when interrupted: 130 Ctrl-C (SIGINT), 143 SIGTERM
+# (training saves its checkpoint first).
+EXIT_BAD_INPUT, EXIT_TRAINING_FAILED, EXIT_INTERRUPTED = 2, 3, 130
+
+
+def _exit_code(row: dict) -> int:
+    """A training's exit code from its last metrics row: 0, or 128 + the signal's number."""
+    import signal
+    return 128 + signal.Signals[row["interrupted"]] if row.get("interrupted") else 0
+
+
 def _convert_command(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     """An AMASS file or an H2O folder as a .clip.npz."""
     if not args.output.endswith(".clip.npz"):
         parser.error(f"the output must end in .clip.npz, got {args.output}")
-    check_output(args.output, "output")
+    check_output(args.output, "output", inputs=[args.input])
     clip, rep = load_motion(args.input, load_model())
     save_clip(clip, args.output, source=str(args.input))
     print(f"wrote {args.output}: {len(clip.time)} frames, {clip.duration:.2f} s")
@@ -1431,6 +1457,13 @@ def _learning_command(args: argparse.Namespace, argv: list[str],
         import experiments
         i = next(i for i, a in enumerate(argv) if a.split("=")[0] == "--play")
         return experiments.main(["play", args.play, *argv[:i], *argv[i + 2 - ("=" in argv[i]):]])
+    # the options of one mode only: refused elsewhere rather than silently ignored
+    mode = "--eval" if args.eval else "--resume" if args.resume else "training"
+    flags = {a.split("=")[0] for a in argv if a.startswith("--")}
+    for flag, used_by in (("--json", "--eval"), ("--episodes", "--eval"),
+                          ("--video", "--play"), ("--motion", "--play")):
+        if flag in flags and used_by != mode:
+            parser.error(f"{flag} is an option of {used_by} only; {mode} does not use it")
     given = given_settings(argv)
     overrides = {k: getattr(args, k) for k in given - {"motions", "clips"}}
     try:
@@ -1441,7 +1474,7 @@ def _learning_command(args: argparse.Namespace, argv: list[str],
         if args.episodes < 1:
             parser.error(f"--episodes must be at least 1, got {args.episodes}")
         if args.json:
-            check_output(args.json, "--json")
+            check_output(args.json, "--json", inputs=[args.eval])
         motion_paths(args.motions, args.clips)      # a clear error before loading anything
         checkpoint = None if args.eval.lower() == "none" else args.eval
         evaluate(checkpoint, args.motions, args.clips, args.episodes, overrides, args.json)
@@ -1453,8 +1486,7 @@ def _learning_command(args: argparse.Namespace, argv: list[str],
             flags = lambda names: ", ".join("--" + k.replace("_", "-") for k in names)  # noqa
             parser.error(f"--resume continues the run with its own config; only "
                          f"{flags(RESUME_OVERRIDES)} may be given with it, not {flags(other)}")
-        train(Config(), args.resume, resume=True, resume_overrides=overrides)
-        return 0
+        return _exit_code(train(Config(), args.resume, resume=True, resume_overrides=overrides))
     try:
         cfg = config_from_args(args)
     except ValueError as error:
@@ -1470,8 +1502,7 @@ def _learning_command(args: argparse.Namespace, argv: list[str],
     run_dir = args.run_dir or str(HERE / "runs" / (label + "-" + time.strftime("%Y%m%d-%H%M%S")))
     print(f"training {cfg.motions} for {cfg.steps:,} steps with {cfg.num_envs} copies; "
           f"run folder {run_dir}")
-    train(cfg, run_dir)
-    return 0
+    return _exit_code(train(cfg, run_dir))
 
 
 # The tools around the method live in experiments.py; these commands are forwarded there.
@@ -1480,6 +1511,22 @@ EXPERIMENT_COMMANDS = ("clips", "bench", "drives", "show", "play", "figures", "a
 
 
 def main(argv: list[str] | None = None) -> int:
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:    # Ctrl-C outside training (which stops by itself, saved)
+        print("interrupted (Ctrl-C); nothing was written", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+def _unknown_flag(parser: argparse.ArgumentParser, argv: list[str]) -> str | None:
+    """The first --flag the parser does not know (argparse would blame the value after it,
+    taken for a COMMAND)."""
+    known = {option for action in parser._actions for option in action.option_strings}
+    return next((a.split("=")[0] for a in argv
+                 if a.startswith("--") and a.split("=")[0] not in known), None)
+
+
+def _main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv and argv[0] in EXPERIMENT_COMMANDS:
         import experiments
@@ -1517,6 +1564,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("input", help="AMASS *_poses.npz / *_stageii.npz, or an H2O clip folder")
     p.add_argument("output", help="output path, ending in .clip.npz")
 
+    unknown = _unknown_flag(parser, argv if "convert" not in argv else
+                            argv[:argv.index("convert")])
+    if unknown:
+        parser.error(f"unknown option {unknown} (the options: --help)")
     args = parser.parse_args(argv)
     if args.command is None and not argv:
         parser.print_help()
@@ -1528,7 +1579,10 @@ def main(argv: list[str] | None = None) -> int:
             return _learning_command(args, argv, parser)
     except (MotionFileError, CheckpointError, OutputError) as error:
         print(f"error: {error}", file=sys.stderr)
-        return 2
+        return EXIT_BAD_INPUT
+    except TrainingError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return EXIT_TRAINING_FAILED
 
 
 # =============================================================================================
@@ -2595,6 +2649,32 @@ def _parse_bool(text: str) -> bool:
     raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
 
 
+# --- training that cannot go on
+class TrainingError(RuntimeError):
+    """An update crashed or made a loss or a weight NaN or infinite; the message names the
+    update and the number. The run's last good checkpoint is kept."""
+
+
+def first_line(error: BaseException, width: int = 200) -> str:
+    return (str(error).strip().splitlines() or [""])[0][:width]
+
+
+def check_update(run, stats: list[dict]) -> None:
+    """After the minibatch steps of an update: every loss finite, every weight finite."""
+    import torch
+    where = f"update {run.iteration + 1} (step {run.step:,})"
+    for info in stats:
+        for key, value in info.items():
+            if not np.isfinite(value):
+                raise TrainingError(f"{where}: the {key.replace('_', ' ')} is {value} (a "
+                                    f"smaller --learning-rate or a larger --minibatch-size "
+                                    f"may help)")
+    for name, tensor in run.agent.state_dict().items():
+        if not torch.isfinite(tensor).all():
+            raise TrainingError(f"{where}: network weight {name!r} holds NaN or infinite "
+                                f"values")
+
+
 # --- files: written whole or not at all
 # Every file the program writes goes to a temporary file beside it, renamed onto it when
 # complete: an interrupted write (Ctrl-C, a kill, a full disk) leaves the old file as it was.
@@ -2606,11 +2686,25 @@ class OutputError(RuntimeError):
     output path that is a folder, no permission, a full disk. The message names it."""
 
 
+def refuse_special(path: str | os.PathLike, flag: str = "") -> None:
+    """A rename would replace whatever is at path: a device (/dev/full), a pipe, a symlink
+    (which would become a plain file, its target untouched). Only a regular file or nothing
+    may be there."""
+    path, name = Path(path), (flag + " " if flag else "") + str(path)
+    if path.is_symlink():
+        raise OutputError(f"{name}: is a symbolic link; give the path of its target "
+                          f"({os.path.realpath(path)}) or a new file")
+    if path.exists() and not path.is_file():
+        raise OutputError(f"{name}: is not a regular file (a device, a pipe or a socket); "
+                          f"expected a file path")
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike, suffix: str = ".tmp"):
     """with atomic_path(p) as tmp: write tmp (a path beside p ending in suffix, for writers
     that pick a format by it); it replaces p if the block succeeds and is removed if not."""
     path = Path(path)
+    refuse_special(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=suffix)
     os.close(fd)
@@ -2624,8 +2718,12 @@ def atomic_path(path: str | os.PathLike, suffix: str = ".tmp"):
 
 
 def write_json_atomic(path: str | os.PathLike, obj) -> None:
-    with atomic_path(path) as tmp, open(tmp, "w") as f:
-        json.dump(obj, f, indent=2)
+    try:
+        with atomic_path(path) as tmp, open(tmp, "w") as f:
+            json.dump(obj, f, indent=2)
+    except OSError as error:      # a full disk: the file there before, if any, is unchanged
+        raise OutputError(f"{path}: could not write ({error.strerror or error}); the file "
+                          f"there before, if any, is unchanged") from None
 
 
 def append_jsonl(path: str | os.PathLike, row: dict) -> None:
@@ -2681,12 +2779,20 @@ def repair_jsonl(path: Path, step: int, log=print) -> None:
         f.writelines(kept)
 
 
-def check_output(path: str | os.PathLike, flag: str) -> Path:
+def check_output(path: str | os.PathLike, flag: str, inputs=()) -> Path:
     """Before the work: fail at once if an output file cannot be written where asked (a
-    folder is there, or the place is not writable); create its folder."""
+    folder, a device or a symlink is there, the place is not writable, or it is one of the
+    command's own input files); create its folder."""
     path = Path(path)
     if path.is_dir():
         raise OutputError(f"{flag} {path}: is a folder; expected a file path")
+    refuse_special(path, flag)
+    for source in inputs:
+        source = Path(source)
+        source = source / "checkpoint.pt" if source.is_dir() else source
+        if path.exists() and source.exists() and os.path.samefile(path, source):
+            raise OutputError(f"{flag} {path}: is this command's input ({source}); writing "
+                              f"there would destroy it: give another path")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         with tempfile.NamedTemporaryFile(dir=path.parent, prefix=".write-test-"):
@@ -2701,21 +2807,25 @@ def check_output(path: str | os.PathLike, flag: str) -> Path:
 RUN_LOCK = "run.lock"
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:     # someone else's process, alive
-        return True
-    return True
+# The lock is an flock on run.lock, held by the open file for the run's whole life: the
+# kernel gives it to one process only, and takes it back when that process ends however it
+# ends (kill -9 included). So there is no moment where two processes both hold it, and no
+# need to guess from a pid whether its holder is alive (pids are reused). The file also
+# holds the pid, for the messages.
+_HELD_LOCKS: dict[str, int] = {}     # lock path -> the open file descriptor holding it
+
+
+def _lock_text(fd: int) -> str:
+    os.lseek(fd, 0, os.SEEK_SET)
+    return os.read(fd, 100).decode(errors="replace").strip()
 
 
 def claim_run_dir(run_dir: Path, resume: bool, log=print) -> tuple[Path, bool]:
     """Make sure run_dir can take this training and hold it: a fresh run refuses a folder
-    holding a run; a lock file (with our pid) keeps a second training out while this one
-    lives; a lock left by a process that is gone is taken over. Returns the lock and whether
-    the folder was created here."""
+    holding a run; a lock (an flock on run.lock, which also names our pid) keeps a second
+    training out while this one lives; a lock file left by a process that is gone is taken
+    over. Returns the lock and whether the folder was created here."""
+    import fcntl
     if run_dir.exists() and not run_dir.is_dir():
         raise OutputError(f"{run_dir}: is a file, not a run folder")
     if resume and not (run_dir / "checkpoint.pt").is_file():
@@ -2730,35 +2840,46 @@ def claim_run_dir(run_dir: Path, resume: bool, log=print) -> tuple[Path, bool]:
     lock = run_dir / RUN_LOCK
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
-        for _ in range(2):
+        refuse_special(lock)
+        while True:
+            fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
             try:
-                fd = os.open(lock, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
-            except FileExistsError:
-                text = lock.read_text().split()
-                pid = int(text[0]) if text and text[0].isdigit() else None
-                if pid is not None and _pid_alive(pid):
-                    raise OutputError(f"{run_dir}: in use by another training (pid {pid}, see "
-                                      f"{lock}); wait for it to end or stop it first") from None
-                log(f"note: {lock}: taking over the lock of process {pid}, which is gone")
-                lock.unlink(missing_ok=True)
-                continue
-            with os.fdopen(fd, "w") as f:
-                f.write(f"{os.getpid()}\n")
-            return lock, created
-        raise OutputError(f"{lock}: could not take the lock")
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                pid = _lock_text(fd) or "?"
+                os.close(fd)
+                raise OutputError(f"{run_dir}: in use by another training (pid {pid}, see "
+                                  f"{lock}); wait for it to end or stop it first") from None
+            try:        # still the file at that path, not one a finishing run just removed?
+                if os.path.samestat(os.fstat(fd), os.stat(lock)):
+                    break
+            except FileNotFoundError:
+                pass
+            os.close(fd)
+        old = _lock_text(fd)
+        if old:
+            log(f"note: {lock}: taking over the lock of process {old}, which is gone")
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        _HELD_LOCKS[str(lock)] = fd
+        return lock, created
     except OSError as error:
         raise OutputError(f"{run_dir}: cannot write there ({error.strerror or error})") from None
 
 
 def release_run_dir(lock: Path, created: bool) -> None:
     """Remove our lock; remove the folder too if we made it and nothing was written."""
+    fd = _HELD_LOCKS.pop(str(lock), None)
+    if fd is None:
+        return
     try:
-        if lock.read_text().split()[:1] == [str(os.getpid())]:
-            lock.unlink()
+        lock.unlink()           # while still holding it: a waiting claim then sees a new file
         if created and not any(lock.parent.iterdir()):
             lock.parent.rmdir()
     except OSError:
         pass
+    finally:
+        os.close(fd)
 
 
 class CheckpointError(ValueError):
@@ -2777,6 +2898,8 @@ def save_checkpoint(path: Path, state: dict) -> None:
     try:
         with atomic_path(path) as tmp:
             torch.save(state, tmp)
+    except OutputError:                        # (not a regular file there)
+        raise
     except (OSError, RuntimeError) as error:   # torch reports a full disk as RuntimeError
         detail = getattr(error, "strerror", None) or "is the disk full? torch: " + \
             str(error).strip().splitlines()[-1][:100]
@@ -2798,11 +2921,22 @@ def load_checkpoint(path: str | os.PathLike, for_training: bool = False,
     if not path.is_file():
         raise CheckpointError(f"{path}: no such checkpoint file")
     fail = lambda problem: CheckpointError(f"{path}: {problem}")  # noqa: E731
+    if not zipfile.is_zipfile(path):    # torch.save writes a zip archive
+        what = "the file is empty" if path.stat().st_size == 0 else \
+            "not a file written by torch.save, which writes a zip archive"
+        raise fail(f"not a readable checkpoint ({what})")
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as error:  # torch raises many kinds for a damaged or foreign file
+        # weights_only refuses any pickled object but tensors and plain data; its message
+        # suggests loading without that protection, which would run the file's code: no
         detail = (str(error).strip().splitlines() or ["empty or cut short"])[0][:200]
-        raise fail(f"not a readable checkpoint ({type(error).__name__}: {detail})") from None
+        if "weights_only" in str(error) or "Weights only" in str(error):
+            detail = "it holds Python objects other than tensors and plain data; refused " \
+                     "unread, as no checkpoint of this project holds any"
+        else:
+            detail = f"{type(error).__name__}: {detail}"
+        raise fail(f"not a readable checkpoint ({detail})") from None
     if not isinstance(state, dict) or state.get("format") != "instruction-learning-1":
         raise fail("not a checkpoint of this project (expected a dict with format "
                    "'instruction-learning-1')")
