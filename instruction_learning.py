@@ -101,9 +101,9 @@ class Config:
     # --- the method: Eqs. (3)-(6) and the switching window of Sec. 2.3
     k_b: float = setting(30.0, "[0, 360]", "Eq. (4): feedback gain, DEGREES (u_fb in [-1, 1])")
     k_k: float = setting(0.9, "[0, 1)", "Eq. (3): low-pass coefficient of u_fb (0: no filter)")
-    k_r: float = setting(0.01, "[0, inf)", "Eq. (5): weight per degree of orientation error")
-    k_p: float = setting(1.0, "[0, inf)", "Eq. (5): weight per metre of position error")
-    k_f: float = setting(0.0, "[0, inf)", "ours, not the paper's: weight per metre of the "
+    k_r: float = setting(0.01, "[0, 10]", "Eq. (5): weight per degree of orientation error")
+    k_p: float = setting(1.0, "[0, 1000]", "Eq. (5): weight per metre of position error")
+    k_f: float = setting(0.0, "[0, 1000]", "ours, not the paper's: weight per metre of the "
                          "feet's horizontal distance from the clip's (0: Eq. (5) as published)")
     observe_ff: bool = setting(False, "", "ours, not the paper's: append u_ff - Theta to "
                                "Eq. (2), each joint's distance from the feedforward target it "
@@ -113,7 +113,7 @@ class Config:
     hold_pelvis: bool = setting(True, "", "weld the pelvis to its reference in the switching "
                                 "window (as the reference system)")
     max_angle_deg: float = setting(30.0, "(0, 180]", "Eq. (6): the largest orientation error")
-    max_pos_err: float = setting(0.3, "(0, inf)", "Eq. (6): the largest position error, m")
+    max_pos_err: float = setting(0.3, "(0, 100]", "Eq. (6): the largest position error, m")
     max_episode_steps: int = setting(1000, "[1, inf)", "truncate an episode after this many "
                                      "control steps (the reference's MaxStep)")
     control_dt: float = setting(0.02, "(0, 1]", "control step, s (paper: 0.02)")
@@ -124,7 +124,7 @@ class Config:
     clips: str = setting("clips", "", "folder where motion names are looked up (name prefix)")
     prepare_clips: bool = setting(True, "", "imported H1 clips: soles flat, centre of mass over "
                                   "the feet (prepare_clip); false: as they are")
-    planted_tol: float = setting(0.05, "(0, inf)", "prepare_clip: a foot stands within this "
+    planted_tol: float = setting(0.05, "(0, 1]", "prepare_clip: a foot stands within this "
                                  "many m of the other foot's sole")
     anchor_feet: bool = setting(True, "", "prepare_clip: standing feet do not turn or slide "
                                 "(the turn goes into the waist)")
@@ -146,20 +146,20 @@ class Config:
     buffer_size: int = setting(20480, "[1, inf)", "samples collected per PPO update")
     minibatch_size: int = setting(2048, "[1, inf)", "PPO minibatch ('batch size')")
     epochs: int = setting(3, "[1, inf)", "passes over the buffer per update")
-    learning_rate: float = setting(3e-4, "(0, inf)", "Adam step size, decays linearly to 0")
+    learning_rate: float = setting(3e-4, "(0, 1]", "Adam step size, decays linearly to 0")
     clip_epsilon: float = setting(0.2, "(0, 1]", "PPO clip range, decays linearly to 0.1")
-    entropy_beta: float = setting(0.005, "[0, inf)", "entropy bonus, decays linearly to 1e-5")
+    entropy_beta: float = setting(0.005, "[0, 1]", "entropy bonus, decays linearly to 1e-5")
     gamma: float = setting(0.995, "[0, 1]", "discount factor")
     gae_lambda: float = setting(0.95, "[0, 1]", "GAE lambda")
-    value_coef: float = setting(0.5, "[0, inf)", "weight of the value loss")
-    max_grad_norm: float = setting(0.5, "(0, inf)", "gradient norm clip")
+    value_coef: float = setting(0.5, "[0, 100]", "weight of the value loss")
+    max_grad_norm: float = setting(0.5, "(0, 1000]", "gradient norm clip")
     init_log_std: float = setting(0.0, "[-20, 5]", "initial log std of the Gaussian over a")
-    action_clip: float = setting(3.0, "(0, inf)", "u_nn = clip(a, -c, c) / c (the reference: 3)")
+    action_clip: float = setting(3.0, "(0, 100]", "u_nn = clip(a, -c, c) / c (the reference: 3)")
     # --- robustness (not in the paper): what a stabiliser should withstand, to train and test
     start_noise_deg: float = setting(0.0, "[0, 180]", "training: joint angles at each episode "
                                      "start perturbed by up to this, deg (uniform)")
     ff_noise_deg: float = setting(0.0, "[0, 180]", "Gaussian noise on u_ff every step, std deg")
-    ff_shift: float = setting(0.0, "[0, inf)", "each episode's u_ff shifted in time by up to "
+    ff_shift: float = setting(0.0, "[0, 60]", "each episode's u_ff shifted in time by up to "
                               "this, s (the reference of Eqs. 5-6 is not)")
     ff_posture_deg: float = setting(0.0, "[0, 90]", "training: u_ff stood straighter or more "
                                     "bent by d in [-x, x] deg per episode (POSTURE_DIRECTION)")
@@ -170,15 +170,15 @@ class Config:
                                 "right in turn at 0.1-0.3 Hz per episode: single support")
     ff_arms_deg: float = setting(0.0, "[0, 180]", "training: a smooth random motion of up to "
                                  "this, deg, added to u_ff of the torso and arms per episode")
-    push_impulse: float = setting(0.0, "[0, inf)", "horizontal push of the pelvis, N s, in a "
+    push_impulse: float = setting(0.0, "[0, 1000]", "horizontal push of the pelvis, N s, in a "
                                   "random direction over one control step")
-    push_interval: float = setting(2.0, "(0, inf)", "seconds between two pushes of a copy")
-    mass_scale_min: float = setting(1.0, "(0, inf)", "each copy's masses and inertias scaled "
+    push_interval: float = setting(2.0, "(0, 3600]", "seconds between two pushes of a copy")
+    mass_scale_min: float = setting(1.0, "(0, 10]", "each copy's masses and inertias scaled "
                                     "by U[min, max], drawn at every PPO update")
-    mass_scale_max: float = setting(1.0, "(0, inf)", "see mass_scale_min")
-    friction_scale_min: float = setting(1.0, "(0, inf)", "each copy's sliding friction scaled "
+    mass_scale_max: float = setting(1.0, "(0, 10]", "see mass_scale_min")
+    friction_scale_min: float = setting(1.0, "(0, 10]", "each copy's sliding friction scaled "
                                         "by U[min, max], drawn at every PPO update")
-    friction_scale_max: float = setting(1.0, "(0, inf)", "see friction_scale_min")
+    friction_scale_max: float = setting(1.0, "(0, 10]", "see friction_scale_min")
     # --- system: how the run uses the machine (may change on --resume), reproducibility
     threads: int = setting(0, "[0, inf)", "physics threads (0: all cores)")
     torch_threads: int = setting(0, "[0, inf)", "threads for the networks (0: all cores)")
@@ -218,6 +218,13 @@ class Config:
 # A clip is what the robot should do: per frame, the 19 joint angles (this is the feedforward
 # u_ff of Eq. 4) and the pelvis pose (the reference p_ref, q_ref of Eqs. 5-6).
 
+# What a clip may hold: beyond these a value is a unit mistake or a damaged file, not a
+# motion (H1's joints turn less than 4.5 rad from zero; a quaternion is normalised when read,
+# so only its direction counts, but a huge one overflows).
+CLIP_LIMITS = {"joints": 2 * np.pi, "pelvis_pos": 1000.0, "pelvis_quat": 1e6}
+MAX_CLIP_SECONDS = 3600.0
+
+
 @dataclass
 class Clip:
     name: str
@@ -231,21 +238,33 @@ class Clip:
         return float(self.time[-1])
 
     def __post_init__(self):
-        T = len(self.time)
+        T = len(self.time) if np.ndim(self.time) == 1 else -1     # (-1: time is not a list)
         shapes = {"time": (T,), "joints": (T, NUM_JOINTS), "pelvis_pos": (T, 3),
                   "pelvis_quat": (T, 4)}
         for key, shape in shapes.items():
-            value = np.asarray(getattr(self, key), dtype=np.float64)
+            value = np.asarray(getattr(self, key))
+            if np.iscomplexobj(value) or not np.issubdtype(value.dtype, np.number):
+                raise ValueError(f"clip {self.name!r}: {key} must hold real numbers, got "
+                                 f"dtype {value.dtype}")
+            value = value.astype(np.float64)
             if value.shape != shape:
                 raise ValueError(f"clip {self.name!r}: {key} has shape {value.shape}, "
-                                 f"expected {shape}")
+                                 f"expected {shape if T >= 0 else '(T,) seconds'}")
             if not np.all(np.isfinite(value)):
                 raise ValueError(f"clip {self.name!r}: {key} contains NaN or infinite values")
+            if key in CLIP_LIMITS and np.abs(value).max() > CLIP_LIMITS[key]:
+                row = int(np.abs(value).max(axis=1).argmax())
+                raise ValueError(f"clip {self.name!r}: {key} row {row} holds "
+                                 f"{value[row][np.abs(value[row]).argmax()]:g}; expected "
+                                 f"values within +-{CLIP_LIMITS[key]:g}")
             setattr(self, key, value)
         if T < 2:
             raise ValueError(f"clip {self.name!r}: needs at least 2 frames, got {T}")
         if abs(self.time[0]) > 1e-9 or np.any(np.diff(self.time) <= 0):
             raise ValueError(f"clip {self.name!r}: time must start at 0 and increase")
+        if self.time[-1] > MAX_CLIP_SECONDS:   # (resampled to the control step it would
+            raise ValueError(f"clip {self.name!r}: lasts {self.time[-1]:g} s; expected at "
+                             f"most {MAX_CLIP_SECONDS:g} s")      # fill gigabytes)
         norms = np.linalg.norm(self.pelvis_quat, axis=1, keepdims=True)
         if norms.min() < 1e-6:    # not a rotation: normalising would give NaN
             raise ValueError(f"clip {self.name!r}: pelvis_quat row {int(norms.argmin())} is "
@@ -1344,6 +1363,7 @@ def evaluate_clip(cfg: Config, clip: Clip, agent=None, norm=None, episodes: int 
     obs = env.observation()
     alive = np.ones(episodes, dtype=bool)
     completed = np.zeros(episodes, dtype=bool)
+    faulted = np.zeros(episodes, dtype=bool)    # ended by a non-finite state (env.step)
     pos_err, rot_err, joint_dev = [], [], []     # per step, of the copies still playing
     length = np.zeros(episodes, dtype=np.int64)
     first = {"pos_err": [], "rot_err_deg": []}      # episode 0, step by step
@@ -1353,22 +1373,27 @@ def evaluate_clip(cfg: Config, clip: Clip, agent=None, norm=None, episodes: int 
         u_ff, _, _ = env.reference(env.step_count + 1)
         obs, _, term, trunc, info = env.step(u_nn)
         q = info["final_obs"][:, OBS_JOINT_POS]
-        pos_err.append(info["pos_err"][alive])
-        rot_err.append(info["angle_deg"][alive])
-        joint_dev.append(np.degrees(np.abs(q - u_ff).mean(axis=1))[alive])
+        # a step that ended in a numerical fault has no errors to average (env.step sets
+        # them to 0): it ends its episode, counted in "faults"
+        ok = alive & ~info["fault"]
+        faulted |= alive & info["fault"]
+        pos_err.append(info["pos_err"][ok])
+        rot_err.append(info["angle_deg"][ok])
+        joint_dev.append(np.degrees(np.abs(q - u_ff).mean(axis=1))[ok])
         if alive[0]:
-            first["pos_err"].append(info["pos_err"][0])
-            first["rot_err_deg"].append(info["angle_deg"][0])
+            first["pos_err"].append(info["pos_err"][0] if ok[0] else np.nan)
+            first["rot_err_deg"].append(info["angle_deg"][0] if ok[0] else np.nan)
         length[alive] += 1
         completed |= alive & trunc
         alive &= ~(term | trunc)
     pos_err, rot_err, joint_dev = (np.concatenate(x) for x in (pos_err, rot_err, joint_dev))
+    of = lambda f, x: float(f(x)) if len(x) else float("nan")  # noqa: E731 (no finite step)
     result = {"episodes": episodes, "completed": int(completed.sum()),
-            "terminated": int(episodes - completed.sum()),
+            "terminated": int(episodes - completed.sum()), "faults": int(faulted.sum()),
             "clip_steps": int(len(env.refs[0]) - 1), "mean_length": float(length.mean()),
-            "pos_err_mean": float(pos_err.mean()), "pos_err_max": float(pos_err.max()),
-            "rot_err_mean_deg": float(rot_err.mean()), "rot_err_max_deg": float(rot_err.max()),
-            "joint_dev_mean_deg": float(joint_dev.mean())}
+            "pos_err_mean": of(np.mean, pos_err), "pos_err_max": of(np.max, pos_err),
+            "rot_err_mean_deg": of(np.mean, rot_err), "rot_err_max_deg": of(np.max, rot_err),
+            "joint_dev_mean_deg": of(np.mean, joint_dev)}
     if trace:
         result["trace"] = {k: np.array(v) for k, v in first.items()}
         result["trace"]["time"] = np.arange(1, length[0] + 1) * cfg.control_dt
@@ -1406,7 +1431,8 @@ def evaluate(checkpoint: str | None, motions: str | list[str], clips_dir: str, e
         results[name] = r
         log(f"{name:30s} {r['completed']:>3d}/{r['episodes']:<3d} {r['pos_err_mean']:10.3f} / "
             f"{r['pos_err_max']:.3f} {r['rot_err_mean_deg']:11.2f} / {r['rot_err_max_deg']:6.2f} "
-            f"{r['joint_dev_mean_deg']:15.2f}")
+            f"{r['joint_dev_mean_deg']:15.2f}" + (f"  ({r['faults']} ended in a non-finite "
+                                                  f"state)" if r["faults"] else ""))
     report = {"checkpoint": checkpoint, "k_b": cfg.k_b, "prepare_clips": cfg.prepare_clips,
               "motions": results}
     if json_path:
@@ -1437,6 +1463,7 @@ def _convert_command(args: argparse.Namespace, parser: argparse.ArgumentParser) 
         parser.error(f"the output must end in .clip.npz, got {args.output}")
     check_output(args.output, "output", inputs=[args.input])
     clip, rep = load_motion(args.input, load_model())
+    check_clip_length(clip, Config.control_dt, args.input)
     save_clip(clip, args.output, source=str(args.input))
     print(f"wrote {args.output}: {len(clip.time)} frames, {clip.duration:.2f} s")
     if rep is not None:
@@ -1742,9 +1769,14 @@ def read_npz(path: Path) -> dict[str, np.ndarray]:
                               f"arrays; this file starts with {magic!r})")
     try:
         with np.load(path, allow_pickle=False) as npz:
-            return {key: npz[key] for key in npz.files}
+            data = {key: npz[key] for key in npz.files}
     except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as error:
         raise MotionFileError(f"{path}: not a readable .npz file ({error})") from None
+    for key, value in data.items():     # (np.load gives a member that is not .npy as bytes)
+        if not isinstance(value, np.ndarray):
+            raise MotionFileError(f"{path}: member {key!r} is not an array (raw bytes, not "
+                                  f"a .npy file)")
+    return data
 
 
 @dataclass
@@ -1781,8 +1813,8 @@ def load_amass(path: str | os.PathLike) -> HumanMotion:
                    f"frames per second, got {fps!r}")
     poses, trans = data["poses"], data["trans"]
     for key, value in (("poses", poses), ("trans", trans)):
-        if not np.issubdtype(value.dtype, np.number):
-            raise fail(f"'{key}' must be numeric, got dtype {value.dtype}")
+        if not np.issubdtype(value.dtype, np.number) or np.iscomplexobj(value):
+            raise fail(f"'{key}' must be real numbers, got dtype {value.dtype}")
     if poses.ndim != 2 or poses.shape[1] < 66 or poses.shape[1] % 3:
         raise fail(f"'poses' has shape {poses.shape}, expected (T, 156) for SMPL+H or "
                    f"(T, 165) for SMPL-X")
@@ -2326,6 +2358,15 @@ def clip_to_unity(clip: Clip, quaternion_map: str = "consistent") -> dict[str, n
 # A folder with dof.csv (19 angles per row, rad), root_rot.csv (x y z w),
 # root_trans_offset.csv (m, Z-up), each with a header row, and fps.txt (default 30).
 
+def _numbers_only(line: str) -> bool:
+    """Whether a CSV line is all numbers (data), not column names (a header)."""
+    try:
+        [float(x) for x in line.split(",")]
+    except ValueError:
+        return False
+    return True
+
+
 def load_h2o_folder(path: str | os.PathLike, default_fps: float = 30.0) -> Clip:
     path = Path(path)
     if not path.is_dir():
@@ -2338,10 +2379,13 @@ def load_h2o_folder(path: str | os.PathLike, default_fps: float = 30.0) -> Clip:
         if not file.is_file():
             raise MotionFileError(f"{file}: missing (an H2O clip folder needs dof.csv, "
                                   f"root_rot.csv and root_trans_offset.csv)")
+        with open(file) as f:                 # a header line of names, or data at once?
+            first = f.readline()
+        header = int(not _numbers_only(first))
         try:
             with warnings.catch_warnings():   # an empty file is reported below, not warned
                 warnings.simplefilter("ignore", UserWarning)
-                values = np.loadtxt(file, delimiter=",", skiprows=1, ndmin=2)  # skip header
+                values = np.loadtxt(file, delimiter=",", skiprows=header, ndmin=2)
         except ValueError as error:
             raise MotionFileError(f"{file}: not a table of numbers ({error})") from None
         if values.size == 0:
@@ -2352,11 +2396,18 @@ def load_h2o_folder(path: str | os.PathLike, default_fps: float = 30.0) -> Clip:
         if not np.isfinite(values).all():
             row, column = np.argwhere(~np.isfinite(values))[0]
             raise MotionFileError(f"{file}: NaN or infinite value in data row {row + 1} "
-                                  f"(line {row + 2}), column {column + 1}")
+                                  f"(line {row + 1 + header}), column {column + 1}")
+        limit = CLIP_LIMITS[{"dof.csv": "joints", "root_rot.csv": "pelvis_quat",
+                             "root_trans_offset.csv": "pelvis_pos"}[name]]
+        if (np.abs(values) > limit).any():
+            row, column = np.argwhere(np.abs(values) > limit)[0]
+            raise MotionFileError(f"{file}: data row {row + 1} (line {row + 1 + header}), "
+                                  f"column {column + 1} holds {values[row, column]:g}; "
+                                  f"expected values within +-{limit:g}")
         if name == "root_rot.csv" and (np.linalg.norm(values, axis=1) < 1e-6).any():
             row = int(np.argmax(np.linalg.norm(values, axis=1) < 1e-6))
-            raise MotionFileError(f"{file}: data row {row + 1} (line {row + 2}) is a zero "
-                                  f"quaternion; each row must be a rotation x y z w of "
+            raise MotionFileError(f"{file}: data row {row + 1} (line {row + 1 + header}) is "
+                                  f"a zero quaternion; each row must be a rotation x y z w of "
                                   f"length > 0")
         arrays[name] = values
     lengths = {name: len(v) for name, v in arrays.items()}
@@ -2446,6 +2497,13 @@ def _read_motion(path: Path, model, dt, prepare, planted_tol, anchor_feet, hold_
         raise MotionFileError(f"{path}: unknown motion format; expected an AMASS .npz, an H2O "
                               f"clip folder or a .clip.npz")
     return (resample_clip(clip, dt) if dt else clip), report
+
+
+def check_clip_length(clip: Clip, control_dt: float, path) -> None:
+    """A clip to play must last at least one control step (two samples at that step)."""
+    if clip.duration < control_dt:
+        raise MotionFileError(f"{path}: lasts {clip.duration:g} s, less than one control "
+                              f"step ({control_dt:g} s); a motion needs at least that")
 
 
 # --- the paper's seven motions, found by name in a folder of clips
@@ -2555,6 +2613,7 @@ def load_motions(cfg: Config, spec: str | None = None, model: mujoco.MjModel | N
         clip, _ = load_motion(path, model, prepare=cfg.prepare_clips,
                               planted_tol=cfg.planted_tol, anchor_feet=cfg.anchor_feet,
                               hold_feet=cfg.hold_feet)
+        check_clip_length(clip, cfg.control_dt, path)
         clip.name = name
         clips[name] = clip
     return clips

@@ -1838,9 +1838,9 @@ def test_curriculum_pattern_generalises_the_papers_thirteen_slots():
 
 def test_curriculum_plan_judges_the_motions_by_unperturbed_replay():
     """Which motions count as hard comes from plain replay, whatever the run trains with:
-    a stand is easy even for a run that pushes every 0.2 s with 2000 N s."""
+    a stand is easy even for a run that pushes every 0.2 s with 1000 N s."""
     clips = {"stand": _prepared_stand(seconds=1.0)}
-    cfg = il.Config(push_impulse=2000.0, push_interval=0.2, ff_posture_deg=15.0, threads=1)
+    cfg = il.Config(push_impulse=1000.0, push_interval=0.2, ff_posture_deg=15.0, threads=1)
     lines = []
     assert il.plan_curriculum(cfg, clips, log=lines.append) == ("stand",)
     assert "cannot play none" in lines[0]
