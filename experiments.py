@@ -33,6 +33,7 @@ from instruction_learning import (  # noqa: F401  (the method's public functions
     CLIPS_DIR, CheckpointError, Clip, Config, InstructionEnv, JOINT_NAMES, MOTIONS,
     MotionFileError, NUM_JOINTS, OBS_JOINT_POS, OBS_SIZE, OutputError, PAPER_FAMILY,
     POLICY_KEYS, SCENE_XML, TRAINING_PERTURBATIONS, add_config_flags, anchor_planted_feet,
+    EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_TRAINING_FAILED, TrainingError, in_interval,
     append_jsonl, atomic_path, check_output, collect_rollout, config_from_args, evaluate,
     evaluate_clip, find_motion, given_settings, h1_kinematics, load_checkpoint, load_model,
     load_motion, load_motions, load_policy, mean_action, motion_paths, pose_h1, ppo_update,
@@ -364,16 +365,17 @@ def paper_figures(run_dir: str | os.PathLike, checkpoint: str | os.PathLike | No
     cfg = dataclasses.replace(cfg, clips=clips_dir or cfg.clips)
     clips = load_motions(cfg, motions)
     names = list(clips)
-    rows = [r for r in read_metrics(run_dir) if r.get("episode_reward") is not None]
+    rows = [r for r in read_metrics(run_dir)
+            if isinstance(r.get("episode_reward"), (int, float))]
     fig, ax = plt.subplots(figsize=(10, 4))
     steps = np.array([r["step"] for r in rows])
     ax.plot(steps / 1e6, [r["episode_reward"] for r in rows], lw=1)
     palette = plt.cm.tab10.colors if len(names) <= 10 else plt.cm.tab20.colors
     colours = {name: palette[i % len(palette)] for i, name in enumerate(names)}
-    mixed = all(r["motion"] not in colours for r in rows)   # --mix-motions: no switches
+    mixed = all(r.get("motion") not in colours for r in rows)   # --mix-motions: no switches
     for i, r in enumerate(rows):               # a line at each slot, in its motion's colour
-        if r["motion"] in colours and (i == 0 or r["motion"] != rows[i - 1]["motion"]
-                                       or r["slot"] != rows[i - 1]["slot"]):
+        if r.get("motion") in colours and (i == 0 or r["motion"] != rows[i - 1].get("motion")
+                                           or r.get("slot") != rows[i - 1].get("slot")):
             ax.axvline(r["step"] / 1e6, color=colours[r["motion"]], lw=0.8, alpha=0.8)
     ax.set_xlabel("environment steps (millions)")
     ax.set_ylabel("mean episode reward")
@@ -784,7 +786,15 @@ def leave_out(base: Config, folds: list[list[str]], run_dir: str | os.PathLike,
         log(f"leave-out fold {k}/{len(folds)}: held out {', '.join(fold)}; "
             f"training on {len(paths) - len(fold)} motions ({cfg.steps:,} steps)")
         resume = (folder / "checkpoint.pt").is_file()
-        done = resume and load_checkpoint(folder)["step"] >= cfg.steps
+        if resume:      # a fold run trained with other settings is not this fold's (ablation too)
+            state = load_checkpoint(folder)
+            ignore = ("threads", "torch_threads", "checkpoint_every", "curriculum")
+            differ = {k: (v, getattr(cfg, k)) for k, v in state["config"].items()
+                      if k not in ignore and hasattr(cfg, k) and v != getattr(cfg, k)}
+            if differ:
+                raise CheckpointError(f"{folder}: holds a run with other settings (checkpoint "
+                                      f"vs now: {differ}); delete it or give another --run-dir")
+        done = resume and state["step"] >= cfg.steps
         if not done:
             last = train(cfg, folder, resume=resume, log=lambda m: log(f"  [fold{k}] {m}"))
             if last.get("step", 0) < cfg.steps:
@@ -1165,6 +1175,11 @@ def tracking_camera(azimuth: float = 150.0) -> mujoco.MjvCamera:
 
 def make_renderer(model: mujoco.MjModel, height: int, width: int) -> mujoco.Renderer:
     """An offscreen renderer, or one clear error where OpenGL is missing."""
+    most = (model.vis.global_.offwidth, model.vis.global_.offheight)
+    if width > most[0] or height > most[1]:     # (mujoco would blame the framebuffer)
+        raise OutputError(f"cannot render {width} x {height} pixels: the model's offscreen "
+                          f"framebuffer is {most[0]} x {most[1]} (--width, --height at most "
+                          f"that)")
     try:
         return mujoco.Renderer(model, height, width)
     except Exception as error:   # mujoco.FatalError, or an ImportError from the GL backend
@@ -1252,8 +1267,27 @@ def plot_joints(clip: Clip, path: str | os.PathLike) -> None:
 # Command line: python experiments.py COMMAND (instruction_learning.py COMMAND forwards here)
 # =============================================================================================
 
+def _check_number(parser: argparse.ArgumentParser, flag: str, value, interval: str) -> None:
+    """A numeric option: finite and in its interval ("(0, 1000]"), or one line and exit 2."""
+    if value is not None and not (np.isfinite(value) and in_interval(value, interval)):
+        parser.error(f"{flag} must be a finite number in {interval}, got {value}")
+
+
 def _run(args: argparse.Namespace, argv: list[str], parser: argparse.ArgumentParser) -> int:
+    for flag, interval in (("fps", "(0, 1000]"), ("width", "[16, inf)"),
+                           ("height", "[16, inf)"), ("seconds", "(0, inf)"),
+                           ("azimuth", "[-360, 360]"), ("frequency", "(0, 25]"),
+                           ("amplitude", "(0, 3.2]"), ("episodes", "[1, inf)"),
+                           ("push_interval", "(0, 3600]"), ("every", "[1, inf)"),
+                           ("control_steps", "[10, inf)"), ("train_updates", "[0, inf)"),
+                           ("eval_every", "[1, inf)"), ("min_completed", "(0, 1]")):
+        _check_number(parser, "--" + flag.replace("_", "-"), getattr(args, flag, None),
+                      interval)
     if args.command == "clips":
+        try:
+            Config(planted_tol=args.planted_tol)
+        except ValueError as error:
+            parser.error(str(error))
         if args.json:
             check_output(args.json, "--json")
         clips_report(args.motions, args.clips, args.planted_tol, args.json)
@@ -1262,6 +1296,9 @@ def _run(args: argparse.Namespace, argv: list[str], parser: argparse.ArgumentPar
         if not (args.video or args.frames or args.plot):
             parser.error("nothing to do: give --video PATH.gif, --frames PATH.png or "
                          "--plot PATH.png")
+        framebuffer = load_model().vis.global_        # the largest picture it can render
+        _check_number(parser, "--width", args.width, f"[16, {framebuffer.offwidth}]")
+        _check_number(parser, "--height", args.height, f"[16, {framebuffer.offheight}]")
         for option in ("video", "frames", "plot"):
             target = getattr(args, option)
             wanted = ".gif" if option == "video" else ".png"
@@ -1298,7 +1335,7 @@ def _run(args: argparse.Namespace, argv: list[str], parser: argparse.ArgumentPar
         print_progress(progress)
         return 0
     if args.command == "export":
-        check_output(args.output, "output")
+        check_output(args.output, "output", inputs=[args.checkpoint])
         export_policy(args.checkpoint, args.output)
         print(f"wrote {args.output}")
         return 0
@@ -1310,8 +1347,12 @@ def _run(args: argparse.Namespace, argv: list[str], parser: argparse.ArgumentPar
             parser.error("--pushes, --masses, --frictions: expected comma-separated numbers")
         if args.episodes < 1 or not 0 < args.min_completed <= 1:
             parser.error("--episodes must be >= 1 and --min-completed in (0, 1]")
-        if min(values["pushes"]) < 0 or min(values["masses"] + values["frictions"]) <= 0:
-            parser.error("pushes must be >= 0, mass and friction scales > 0")
+        if not all(np.isfinite(v) for vs in values.values() for v in vs) or \
+                min(values["pushes"]) < 0 or max(values["pushes"]) > 1000 or \
+                not 0 < min(values["masses"] + values["frictions"]) <= \
+                max(values["masses"] + values["frictions"]) <= 10:
+            parser.error("--pushes must be finite numbers in [0, 1000] N s, --masses and "
+                         "--frictions finite scales in (0, 10]")
         if args.json:
             check_output(args.json, "--json")
         motion_paths(args.motions, args.clips)
@@ -1325,7 +1366,8 @@ def _run(args: argparse.Namespace, argv: list[str], parser: argparse.ArgumentPar
             parser.error(f"{args.run}: not a training run folder (no metrics.jsonl)")
         if Path(args.out).exists() and not Path(args.out).is_dir():
             parser.error(f"--out {args.out}: is a file; expected a folder for the figures")
-        check_output(Path(args.out) / "fig3_cumulative_reward.png", "--out")
+        for name in ("fig3_cumulative_reward", "fig5_tracking_error", "fig6_error_over_time"):
+            check_output(Path(args.out) / (name + ".png"), "--out")
         paper_figures(args.run, args.checkpoint, args.out, args.episodes,
                       motions=args.motions, clips_dir=args.clips)
         return 0
@@ -1555,7 +1597,13 @@ def main(argv: list[str] | None = None) -> int:
         return _run(args, argv, parser)
     except (MotionFileError, CheckpointError, OutputError) as error:
         print(f"error: {error}", file=sys.stderr)
-        return 2
+        return EXIT_BAD_INPUT
+    except TrainingError as error:        # (the ablation's and leave-out's trainings)
+        print(f"error: {error}", file=sys.stderr)
+        return EXIT_TRAINING_FAILED
+    except KeyboardInterrupt:             # Ctrl-C outside a training (which saves and stops)
+        print("interrupted (Ctrl-C)", file=sys.stderr)
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":

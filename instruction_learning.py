@@ -2810,9 +2810,15 @@ def read_jsonl(path: str | os.PathLike) -> list[dict]:
     return rows
 
 
+def is_row(row) -> bool:
+    """A row of a metrics (or evaluations) log: a table with a whole-number step."""
+    return isinstance(row, dict) and isinstance(row.get("step"), int) and \
+        not isinstance(row["step"], bool)
+
+
 def read_metrics(run_dir: str | os.PathLike, name: str = "metrics.jsonl") -> list[dict]:
-    """The metrics rows of a run, one per PPO update."""
-    return read_jsonl(Path(run_dir) / name)
+    """The metrics rows of a run, one per PPO update (a line damaged by hand is skipped)."""
+    return [row for row in read_jsonl(Path(run_dir) / name) if is_row(row)]
 
 
 def repair_jsonl(path: Path, step: int, log=print) -> None:
@@ -2826,14 +2832,16 @@ def repair_jsonl(path: Path, step: int, log=print) -> None:
         try:
             row = json.loads(line)
         except json.JSONDecodeError:
+            row = None
+        if not is_row(row):
             torn += 1
-            continue
-        if isinstance(row, dict) and row.get("step", 0) <= step:
+        elif row["step"] <= step:
             kept.append(line + "\n")
     if "".join(kept) == text:
         return
     if torn:
-        log(f"note: {path}: dropped {torn} line(s) that do not parse (cut short by a crash)")
+        log(f"note: {path}: dropped {torn} line(s) that do not parse as rows (cut short by "
+            f"a crash, or edited)")
     with atomic_path(path) as tmp, open(tmp, "w") as f:
         f.writelines(kept)
 
