@@ -2358,13 +2358,17 @@ def clip_to_unity(clip: Clip, quaternion_map: str = "consistent") -> dict[str, n
 # A folder with dof.csv (19 angles per row, rad), root_rot.csv (x y z w),
 # root_trans_offset.csv (m, Z-up), each with a header row, and fps.txt (default 30).
 
-def _numbers_only(line: str) -> bool:
-    """Whether a CSV line is all numbers (data), not column names (a header)."""
+def _is_header(line: str) -> bool:
+    """Whether the first line of an H2O CSV names its columns (the reference's files number
+    them: 0,1,2,...) or is already a row of data (a file written without a header)."""
+    fields = [x.strip() for x in line.split(",")]
+    if fields == [str(i) for i in range(len(fields))]:
+        return True
     try:
-        [float(x) for x in line.split(",")]
+        [float(x) for x in fields]
     except ValueError:
-        return False
-    return True
+        return True
+    return False
 
 
 def load_h2o_folder(path: str | os.PathLike, default_fps: float = 30.0) -> Clip:
@@ -2381,7 +2385,7 @@ def load_h2o_folder(path: str | os.PathLike, default_fps: float = 30.0) -> Clip:
                                   f"root_rot.csv and root_trans_offset.csv)")
         with open(file) as f:                 # a header line of names, or data at once?
             first = f.readline()
-        header = int(not _numbers_only(first))
+        header = int(_is_header(first))
         try:
             with warnings.catch_warnings():   # an empty file is reported below, not warned
                 warnings.simplefilter("ignore", UserWarning)
