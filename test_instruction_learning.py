@@ -1597,7 +1597,7 @@ def test_interrupt_saves_a_checkpoint_and_resume_continues(tmp_path):
             break
     proc.send_signal(signal.SIGINT)
     out, _ = proc.communicate(timeout=120)
-    assert proc.returncode == 0, "".join(lines) + out
+    assert proc.returncode == 130, "".join(lines) + out      # 128 + SIGINT: not finished
     assert "checkpoint saved (interrupted by SIGINT)" in out
     state = il.load_checkpoint(run / "checkpoint.pt")
     stopped_at = state["step"]
@@ -2439,11 +2439,12 @@ def test_a_fresh_run_refuses_a_folder_that_holds_a_run(capsys, tmp_path, tiny_ru
 @pytest.mark.slow
 def test_a_run_folder_is_locked_while_its_run_lives(capsys, tmp_path, tiny_run):
     run = copy_run(tiny_run, tmp_path)
-    (run / il.RUN_LOCK).write_text(f"{os.getpid()}\n")     # this test process: alive
+    held, _ = il.claim_run_dir(run, resume=True, log=lambda m: None)   # a live training
     before = snapshot(run)
     rc, _, err = run_main(capsys, "--resume", run)
     assert rc == 2 and f"in use by another training (pid {os.getpid()}" in err
     assert snapshot(run) == before
+    il.release_run_dir(held, False)
     gone = subprocess.Popen([sys.executable, "-c", "pass"])
     gone.wait()                                  # a pid whose process has ended: a stale lock
     (run / il.RUN_LOCK).write_text(f"{gone.pid}\n")
@@ -2603,7 +2604,7 @@ def test_a_damaged_checkpoint_gets_one_line_naming_the_file_and_the_problem(caps
                                                                             tiny_run):
     state = torch.load(tiny_run / "checkpoint.pt", weights_only=True)
     (tmp_path / "empty.pt").write_bytes(b"")
-    cases = {"empty": re.escape("not a readable checkpoint (EOFError: empty or cut short)")}
+    cases = {"empty": re.escape("not a readable checkpoint (the file is empty)")}
     for kind, message in DAMAGE.items():
         torch.save(damage(state, kind), tmp_path / f"{kind}.pt")
         cases[kind] = message
@@ -2684,3 +2685,420 @@ def test_a_full_disk_while_saving_keeps_the_last_checkpoint(tmp_path, monkeypatc
     assert not any("ETA -" in line for line in lines)
     assert any("it ends at step 5,760" in line for line in lines)
     assert all("/5,760" in line for line in lines if line.startswith("step "))  # the real end
+
+
+# ------------------------------------------------------------------------------ issue 25: data loss
+# A failed update, an output path that is not a file, an overflowing clip, the lock race.
+
+def _failing_ppo_loss(monkeypatch, how):
+    """ppo_loss that fails in the second update (an update has 6 minibatch steps here:
+    3 epochs x 960 / 480): by raising in its first step, or by a NaN gradient in its last."""
+    real, calls = il.ppo_loss, []
+
+    def ppo_loss(*args, **kwargs):
+        calls.append(1)
+        loss, info = real(*args, **kwargs)
+        if how == "raise" and len(calls) > 6:
+            raise ValueError("Expected parameter loc to satisfy the constraint Real()")
+        if how == "nan" and len(calls) == 12:
+            loss = loss * float("nan")
+        return loss, info
+    monkeypatch.setattr(il, "ppo_loss", ppo_loss)
+
+
+def test_1_an_update_with_a_non_finite_loss_or_weight_is_stopped_naming_both():
+    from types import SimpleNamespace
+    cfg = il.Config()
+    run = SimpleNamespace(iteration=4, step=9600, agent=il.make_agent(cfg))
+    il.check_update(run, [{"policy_loss": 0.1, "value_loss": 2.0}])       # all finite: fine
+    with pytest.raises(il.TrainingError, match=r"update 5 \(step 9,600\): the value loss is "
+                       r"nan"):
+        il.check_update(run, [{"policy_loss": 0.1, "value_loss": float("nan")}])
+    with torch.no_grad():
+        run.agent.log_std.fill_(float("nan"))
+    with pytest.raises(il.TrainingError, match=r"update 5 \(step 9,600\): network weight "
+                       r"'log_std' holds NaN"):
+        il.check_update(run, [{"policy_loss": 0.1}])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("how, message", [
+    ("raise", r"update 2 \(step 1,920\) failed \(ValueError: Expected parameter loc"),
+    ("nan", r"update 2 \(step 1,920\): network weight '[\w.]+' holds NaN or infinite"),
+])
+def test_1_a_failed_update_keeps_the_last_good_checkpoint(capsys, tmp_path, monkeypatch, how,
+                                                          message):
+    _failing_ppo_loss(monkeypatch, how)
+    run = tmp_path / "run"
+    rc, out, err = run_main(capsys, "--motions", "wave_left", "--steps", 4000,
+                            "--checkpoint-every", 960, "--run-dir", run, "--threads", 1,
+                            "--torch-threads", 1, *SMALL)
+    assert rc == 3 and len(err.strip().splitlines()) == 1, err
+    assert re.search(message, err) and "Traceback" not in err, err
+    assert f"{run / 'checkpoint.pt'} keeps the last good checkpoint (step 960)" in err
+    assert "checkpoint saved" not in out
+    state = il.load_checkpoint(run, for_training=True)     # loadable, finite, the good one
+    assert state["step"] == 960 and torch.isfinite(state["agent"]["log_std"]).all()
+    assert not (run / il.RUN_LOCK).exists()
+    # a learning rate that makes finite garbage (weights ~5e29) is refused before any work
+    rc, _, err = run_main(capsys, "--learning-rate", "1e30", "--run-dir", tmp_path / "r2")
+    assert rc == 2 and "learning_rate (--learning-rate) must be in (0, 1]" in err
+    assert not (tmp_path / "r2").exists()
+
+
+def test_2_outputs_that_are_not_regular_files_are_refused_before_any_work(capsys, tmp_path):
+    target = tmp_path / "target.json"
+    target.write_text("keep me")
+    link = tmp_path / "link.json"
+    link.symlink_to(target)
+    gif = tmp_path / "link.gif"
+    gif.symlink_to(target)
+    pt = tmp_path / "link.pt"
+    pt.symlink_to(target)
+    npz = tmp_path / "link.clip.npz"
+    npz.symlink_to(target)
+    (tmp_path / "figs").mkdir()
+    (tmp_path / "figs" / "fig5_tracking_error.png").symlink_to(target)
+    clip = tmp_path / "clip"
+    write_h2o(clip)
+    for args, message in (
+            (["--eval", "none", "--motions", "wave_left", "--json", "/dev/full"],
+             "--json /dev/full: is not a regular file"),
+            (["--eval", "none", "--motions", "wave_left", "--json", link],
+             "--json .*link.json: is a symbolic link"),
+            (["--play", "shipped/policy.pt", "--motion", "wave_left", "--video", gif],
+             "--video .*link.gif: is a symbolic link"),
+            (["export", "shipped/policy.pt", pt], "output .*link.pt: is a symbolic link"),
+            (["convert", clip, npz], "output .*link.clip.npz: is a symbolic link"),
+            (["figures", "shipped", "--out", tmp_path / "figs"],
+             "fig5_tracking_error.png: is a symbolic link"),
+            (["clips", "--motions", "wave_left", "--json", "/dev/full"], "not a regular file")):
+        rc, out, err = run_main(capsys, *args)
+        assert rc == 2 and re.search(message, err) and "Traceback" not in err, (args, err)
+        assert "wave_left" not in out and "wrote" not in out       # before any work
+    assert target.read_text() == "keep me" and link.is_symlink() and npz.is_symlink()
+    assert os.path.exists("/dev/full") and not os.path.isfile("/dev/full")
+    with pytest.raises(il.OutputError, match="is a symbolic link"):
+        il.write_json_atomic(link, {})                 # and below the command line too
+    assert link.is_symlink() and target.read_text() == "keep me"
+
+
+def test_3_convert_refuses_an_overflowing_quaternion_row(capsys, tmp_path):
+    folder = tmp_path / "clip"
+    write_h2o_with(folder, 3, "1e200,0,0,1e200")
+    before = snapshot(tmp_path)
+    for args in (["convert", folder, tmp_path / "out.clip.npz"],
+                 ["--eval", "none", "--motions", folder, "--episodes", "1"]):
+        rc, _, err = run_main(capsys, *args)
+        assert rc == 2 and "Traceback" not in err, err
+        assert re.search(r"root_rot.csv: data row 3 \(line 4\), column 1 holds 1e\+200; "
+                         r"expected values within \+-1e\+06", err), err
+    assert snapshot(tmp_path) == before
+    with pytest.raises(ValueError, match=r"pelvis_quat row 1 holds 1e\+200"):
+        il.Clip("c", np.array([0.0, 1.0]), np.zeros((2, 19)), np.zeros((2, 3)),
+                np.array([[1.0, 0, 0, 0], [1e200, 0, 0, 1e200]]))
+
+
+def _claim_at_once(run_dir, start, results):
+    """A child process: wait for the start signal, claim, report, hold the lock a moment."""
+    start.wait()
+    try:
+        il.claim_run_dir(run_dir, resume=False, log=lambda m: None)
+        results.put("claimed")
+    except il.OutputError:
+        results.put("refused")
+    _time.sleep(0.2)          # still holding it while the others try
+
+
+def test_4_concurrent_claims_of_one_run_folder_give_one_lock(tmp_path):
+    import multiprocessing
+    ctx = multiprocessing.get_context("fork")
+    for trial in range(10):
+        run_dir = tmp_path / f"run{trial}"
+        if trial % 2:         # half the trials: a stale lock file (a gone process) is there
+            run_dir.mkdir()
+            (run_dir / il.RUN_LOCK).write_text("999999999\n")
+        start, results = ctx.Event(), ctx.Queue()
+        children = [ctx.Process(target=_claim_at_once, args=(run_dir, start, results))
+                    for _ in range(4)]
+        for child in children:
+            child.start()
+        start.set()
+        outcomes = sorted(results.get(timeout=30) for _ in children)
+        for child in children:
+            child.join(timeout=30)
+        assert outcomes == ["claimed", "refused", "refused", "refused"], (trial, outcomes)
+
+
+def test_17_a_stale_lock_whose_pid_is_now_another_process_is_taken_over(tmp_path):
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / il.RUN_LOCK).write_text("1\n")            # pid 1: alive, but not a training
+    lines = []
+    lock, created = il.claim_run_dir(run_dir, resume=False, log=lines.append)
+    assert lines == [f"note: {lock}: taking over the lock of process 1, which is gone"]
+    assert lock.read_text().split() == [str(os.getpid())]
+    with pytest.raises(il.OutputError, match=f"in use by another training \\(pid "
+                       f"{os.getpid()}"):
+        il.claim_run_dir(run_dir, resume=False, log=lines.append)
+    il.release_run_dir(lock, created)
+    assert not lock.exists()
+
+
+# ------------------------------------------------------------------------------ issue 25: rough edges
+
+def test_5_ctrl_c_outside_training_is_one_line_and_interrupted_training_is_not_exit_0(
+        capsys, tmp_path, monkeypatch):
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(il, "load_motions", interrupted)
+    for args in (["--eval", "none", "--motions", "wave_left"],
+                 ["clips", "--motions", "wave_left"]):
+        monkeypatch.setattr(ex, "load_motion", interrupted)
+        rc, _, err = run_main(capsys, *args)
+        assert rc == 130 and err.strip().splitlines()[-1].startswith("interrupted"), err
+        assert "Traceback" not in err and len(err.strip().splitlines()) == 1
+    monkeypatch.undo()
+    # a training stopped by a signal says so in its last row: the command exits 128 + signal
+    import signal as signal_
+
+    def log(line):                          # Ctrl-C as soon as the first update is logged
+        if line.startswith("step"):
+            os.kill(os.getpid(), signal_.SIGINT)
+    row = il.train(tiny_config(steps=4000), tmp_path / "run", log=log)
+    assert row["interrupted"] == "SIGINT" and row["step"] == 960
+    assert il._exit_code(row) == 130 and il._exit_code({"step": 4000}) == 0
+    assert il._exit_code({"interrupted": "SIGTERM"}) == 143
+
+
+def test_6_unreadable_checkpoints_get_our_message_never_torchs_advice(tmp_path):
+    import zipfile as zipfile_
+    (tmp_path / "random.pt").write_bytes(np.random.default_rng(0).bytes(1000))
+    (tmp_path / "json.pt").write_text(json.dumps({"step": 1}))
+    with zipfile_.ZipFile(tmp_path / "zip.pt", "w") as z:
+        z.writestr("x/data.pkl", b"garbage")
+
+    class Evil:                         # unpickling it would call os.getcwd (harmless here)
+        def __reduce__(self):
+            return os.getcwd, ()
+    torch.save({"format": "instruction-learning-1", "config": Evil()}, tmp_path / "evil.pt")
+    for name, message in (("random", "not a file written by torch.save"),
+                          ("json", "not a file written by torch.save"),
+                          ("zip", "not a readable checkpoint"),
+                          ("evil", "holds Python objects other than tensors and plain data")):
+        with pytest.raises(il.CheckpointError) as error:
+            il.load_checkpoint(tmp_path / f"{name}.pt")
+        text = str(error.value)
+        assert message in text and str(tmp_path / f"{name}.pt") in text, text
+        assert "weights_only" not in text and "Re-running" not in text, text
+
+
+def test_7_non_finite_states_end_episodes_and_are_reported_as_such(tmp_path):
+    cfg = il.Config(threads=1)
+    clip = il.standing_clip(duration=1.0)
+    agent, norm = il.make_agent(cfg), il.RunningNorm(cfg.obs_size)
+    with torch.no_grad():              # huge finite weights: NaN actions
+        for p in agent["actor"].parameters():
+            p.mul_(1e30)
+    r = il.evaluate_clip(cfg, clip, agent, norm, episodes=2)
+    assert r["faults"] == 2 and r["completed"] == 0 and r["mean_length"] == 1
+    assert np.isnan(r["pos_err_mean"]) and np.isnan(r["rot_err_max_deg"])   # not 0.000
+    healthy = il.evaluate_clip(cfg, clip, None, None, episodes=1)
+    assert healthy["faults"] == 0 and np.isfinite(healthy["pos_err_mean"])
+    # the table says so too
+    checkpoint = il.load_checkpoint("shipped/policy.pt")
+    lines = []
+    huge = dict(checkpoint, agent={k: v * 1e30 if k.startswith("actor") else v
+                                   for k, v in checkpoint["agent"].items()})
+    torch.save(huge, tmp_path / "huge.pt")        # finite: it passes load_checkpoint
+    report = il.evaluate(str(tmp_path / "huge.pt"), "wave_left", "clips", 1, {},
+                         tmp_path / "eval.json", log=lines.append)
+    assert report["motions"]["wave_left"]["faults"] == 1
+    assert json.loads((tmp_path / "eval.json").read_text())["motions"]["wave_left"][
+        "faults"] == 1
+    assert "nan" in lines[1] and "(1 ended in a non-finite state)" in lines[1]
+
+
+def _short_h2o(folder, T=2, fps="100"):
+    write_h2o(folder, T=T, fps=fps)
+    return folder
+
+
+@pytest.mark.parametrize("make, message", [
+    (lambda d: _short_h2o(d / "short"), r"lasts 0.01 s, less than one control step \(0.02 s\)"),
+    (lambda d: _clip_file(d, time=np.array(0.0)), r"time has shape \(\), expected \(T,\)"),
+    (lambda d: _clip_file(d, time=np.arange(3) * 1e4), r"lasts 20000 s; expected at most 3600"),
+    (lambda d: _clip_file(d, joints=np.full((3, 19), 1e6)), r"joints row 0 holds 1e\+06; "
+     r"expected values within \+-6.28319"),
+    (lambda d: _clip_file(d, joints=np.zeros((3, 19)) + 1j), "joints must hold real numbers, "
+     "got dtype complex128"),
+    (lambda d: _raw_bytes_member(d), "member 'time' is not an array"),
+    (lambda d: write_amass(d / "c_poses.npz", poses=np.zeros((5, 156)) + 0.1j),
+     "'poses' must be real numbers, got dtype complex128"),
+])
+def test_8_clips_that_cannot_be_played_are_refused_when_read(capsys, tmp_path, make, message):
+    path = make(tmp_path)
+    before = snapshot(tmp_path)
+    for args in (["--eval", "none", "--motions", path, "--episodes", "1"],
+                 ["clips", "--motions", path]):
+        if args[0] == "clips" and "control step" in message:
+            continue          # (the clips report plays nothing: a short clip is no problem)
+        rc, _, err = run_main(capsys, *args)
+        assert rc == 2 and re.search(message, err) and "Traceback" not in err, (args, err)
+        assert str(path) in err
+    if path.is_dir():
+        rc, _, err = run_main(capsys, "convert", path, tmp_path / "out.clip.npz")
+        assert rc == 2 and re.search(message, err), err
+    assert snapshot(tmp_path) == before
+
+
+def _clip_file(folder, **change):
+    T = 3
+    fields = dict(time=np.arange(T) / 30, joints=np.zeros((T, 19)),
+                  pelvis_pos=np.tile([0, 0, 1.0], (T, 1)),
+                  pelvis_quat=np.tile([1.0, 0, 0, 0], (T, 1)), **{})
+    fields.update(change)
+    np.savez(folder / "bad.clip.npz", **fields)
+    return folder / "bad.clip.npz"
+
+
+def _raw_bytes_member(folder):
+    import zipfile as zipfile_
+    path = _clip_file(folder)
+    with zipfile_.ZipFile(path) as z:
+        members = {n: z.read(n) for n in z.namelist()}
+    members["time.npy"] = b"raw bytes, not an array"      # np.load gives these as bytes
+    with zipfile_.ZipFile(path, "w") as z:
+        for n, data in members.items():
+            z.writestr(n, data)
+    return path
+
+
+def test_8_a_header_less_h2o_csv_keeps_its_first_row(tmp_path):
+    dof = write_h2o(tmp_path / "clip", T=6)
+    for name in ("dof.csv", "root_rot.csv", "root_trans_offset.csv"):
+        lines = (tmp_path / "clip" / name).read_text().splitlines()
+        (tmp_path / "clip" / name).write_text("\n".join(lines[1:]) + "\n")    # no header
+    clip = il.load_h2o_folder(tmp_path / "clip")
+    assert len(clip.time) == 6
+    np.testing.assert_allclose(clip.joints, dof)
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--k-p", "1e30"], r"k_p \(--k-p\) must be in \[0, 1000\]"),
+    (["--mass-scale-max", "1e30"], r"mass_scale_max \(--mass-scale-max\) must be in \(0, 10\]"),
+    (["--push-impulse", "1e30"], r"push_impulse \(--push-impulse\) must be in \[0, 1000\]"),
+    (["--entropy-beta", "1e30"], r"entropy_beta \(--entropy-beta\) must be in \[0, 1\]"),
+    (["--learning-rate", "1e30"], r"learning_rate \(--learning-rate\) must be in \(0, 1\]"),
+    (["--eval", "none", "--push-impulse", "1e30"], "push_impulse"),
+    (["clips", "--planted-tol", "nan"], r"planted_tol \(--planted-tol\) must be a finite"),
+    (["clips", "--planted-tol", "-1"], r"planted_tol \(--planted-tol\) must be in \(0, 1\]"),
+    (["drives", "--frequency", "nan"], r"--frequency must be a finite number in \(0, 25\]"),
+])
+def test_9_settings_have_upper_bounds(capsys, tmp_path, args, message):
+    rc, out, err = run_main(capsys, *args, *(["--run-dir", tmp_path / "run"]
+                                             if args[0].startswith("--k") else []))
+    assert rc == 2 and re.search(message, err) and "Traceback" not in err, err
+    assert not list(tmp_path.iterdir())
+
+
+def test_10_a_full_disk_for_json_is_one_line_and_keeps_the_old_file(capsys, tmp_path,
+                                                                    monkeypatch):
+    import errno as errno_
+    path = tmp_path / "eval.json"
+    path.write_text("old")
+
+    def full(*args, **kwargs):
+        raise OSError(errno_.ENOSPC, "No space left on device")
+    monkeypatch.setattr(json, "dump", full)
+    with pytest.raises(il.OutputError, match=r"eval.json: could not write \(No space left"):
+        il.write_json_atomic(path, {"a": 1})
+    with pytest.raises(il.OutputError, match=r"config.json: could not write"):
+        il.train(tiny_config(), tmp_path / "run", log=lambda m: None)
+    assert path.read_text() == "old" and sorted(p.name for p in tmp_path.iterdir()) == \
+        ["eval.json"]           # no temp file left, the new run folder removed with its lock
+
+
+def test_11_options_of_another_mode_are_refused_not_ignored(capsys, tmp_path):
+    for args, message in (
+            (["--resume", "shipped", "--json", tmp_path / "x.json"],
+             "--json is an option of --eval only; --resume does not use it"),
+            (["--resume", "shipped", "--episodes", "3"], "--episodes is an option of --eval"),
+            (["--resume", "shipped", "--video", tmp_path / "x.gif"],
+             "--video is an option of --play only; --resume"),
+            (["--motions", "wave_left", "--json", tmp_path / "x.json"],
+             "--json is an option of --eval only; training does not use it"),
+            (["--eval", "none", "--video", tmp_path / "x.gif"], "--video is an option of "
+             "--play only; --eval")):
+        rc, _, err = run_main(capsys, *args)
+        assert rc == 2 and message in err, (args, err)
+    assert not list(tmp_path.iterdir())
+
+
+def test_12_an_unknown_flag_is_named(capsys):
+    rc, _, err = run_main(capsys, "--frobnicate", "3")
+    assert rc == 2 and "unknown option --frobnicate" in err and "invalid choice" not in err
+    rc, _, err = run_main(capsys, "--eval", "none", "--frobnicate=3")
+    assert rc == 2 and "unknown option --frobnicate" in err
+
+
+def test_13_hand_damaged_metrics_rows_are_dropped_not_a_crash(tmp_path):
+    path = tmp_path / "metrics.jsonl"
+    good = [{"step": 960, "motion": "a"}, {"step": 1920}]
+    path.write_text("\n".join([json.dumps(good[0]), '{"step": "abc"}', "[1, 2]",
+                               '{"motion": "a"}', json.dumps(good[1]), '{"step": 2880}']) + "\n")
+    assert il.read_metrics(tmp_path) == good + [{"step": 2880}]
+    notes = []
+    il.repair_jsonl(path, 1920, log=notes.append)
+    assert [json.loads(x) for x in path.read_text().splitlines()] == good
+    assert "dropped 3 line(s) that do not parse as rows" in notes[0]
+
+
+@pytest.mark.parametrize("args, message", [
+    (["show", "wave_left", "--plot", "P", "--fps", "0"], r"--fps must be a finite number"),
+    (["show", "wave_left", "--plot", "P", "--fps", "nan"], r"--fps must be a finite number"),
+    (["show", "wave_left", "--plot", "P", "--width", "0"], r"--width must be"),
+    (["show", "wave_left", "--video", "V", "--width", "100000"],
+     r"--width must be a finite number in \[16, 640\], got 100000"),
+    (["show", "wave_left", "--plot", "P", "--seconds", "-1"], r"--seconds must be"),
+    (["show", "wave_left", "--plot", "P", "--seconds", "nan"], r"--seconds must be"),
+    (["play", "shipped/policy.pt", "--motion", "wave_left", "--video", "V", "--fps", "0"],
+     r"--fps must be"),
+    (["figures", "shipped", "--out", "F", "--episodes", "0"], r"--episodes must be"),
+    (["robustness", "none", "--pushes", "nan"], r"--pushes must be finite numbers"),
+    (["robustness", "none", "--masses", "inf"], r"--masses and --frictions finite"),
+    (["robustness", "none", "--push-interval", "0"], r"--push-interval must be"),
+    (["robustness", "none", "--push-interval", "nan"], r"--push-interval must be"),
+])
+def test_14_experiment_options_are_checked_before_any_work(capsys, tmp_path, args, message):
+    places = {"P": tmp_path / "p.png", "V": tmp_path / "v.gif", "F": tmp_path / "figs"}
+    rc, out, err = run_main(capsys, *[places.get(a, a) for a in args])
+    assert rc == 2 and re.search(message, err) and "Traceback" not in err, err
+    assert not list(tmp_path.iterdir()) and "wrote" not in out
+
+
+def test_15_leaveout_refuses_a_fold_run_trained_with_other_settings(capsys, tmp_path):
+    import shutil
+    fold = tmp_path / "lo" / "fold1"
+    fold.mkdir(parents=True)
+    shutil.copy("shipped/policy.pt", fold / "checkpoint.pt")    # motions 'all', 12 M steps
+    before = snapshot(tmp_path)
+    rc, _, err = run_main(capsys, "leaveout", "--motions", "wave_left,guitar", "--folds",
+                          "guitar", "--steps", "1000", "--run-dir", tmp_path / "lo")
+    assert rc == 2 and "fold1: holds a run with other settings" in err, err
+    assert "'motions': ('all', 'wave_left')" in err and snapshot(tmp_path) == before
+
+
+def test_16_a_command_never_writes_over_its_own_input(capsys, tmp_path):
+    import shutil
+    policy = Path(shutil.copy("shipped/policy.pt", tmp_path / "p.pt"))
+    clip = tmp_path / "w.clip.npz"
+    il.save_clip(_waving_clip(), clip)
+    before = snapshot(tmp_path)
+    for args, message in (
+            (["--eval", policy, "--json", policy], "--json .*p.pt: is this command's input"),
+            (["export", policy, policy], "output .*p.pt: is this command's input"),
+            (["convert", clip, clip], "output .*w.clip.npz: is this command's input")):
+        rc, _, err = run_main(capsys, *args)
+        assert rc == 2 and re.search(message, err), (args, err)
+    assert snapshot(tmp_path) == before
