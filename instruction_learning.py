@@ -127,9 +127,9 @@ class Config:
     # --- the method: Eqs. (3)-(6) and the switching window of Sec. 2.3
     k_b: float = setting(30.0, "[0, 360]", "Eq. (4): feedback gain, DEGREES (u_fb in [-1, 1])")
     k_k: float = setting(0.9, "[0, 1)", "Eq. (3): low-pass coefficient of u_fb (0: no filter)")
-    k_r: float = setting(0.01, "[0, inf)", "Eq. (5): weight per degree of orientation error")
-    k_p: float = setting(1.0, "[0, inf)", "Eq. (5): weight per metre of position error")
-    k_f: float = setting(0.0, "[0, inf)", "ours, not the paper's: weight per metre of the "
+    k_r: float = setting(0.01, "[0, 10]", "Eq. (5): weight per degree of orientation error")
+    k_p: float = setting(1.0, "[0, 1000]", "Eq. (5): weight per metre of position error")
+    k_f: float = setting(0.0, "[0, 1000]", "ours, not the paper's: weight per metre of the "
                          "feet's horizontal distance from the clip's (0: Eq. (5) as published)")
     observe_ff: bool = setting(False, "", "ours, not the paper's: append u_ff - Theta to "
                                "Eq. (2), each joint's distance from the feedforward target it "
@@ -139,7 +139,7 @@ class Config:
     hold_pelvis: bool = setting(True, "", "weld the pelvis to its reference in the switching "
                                 "window (as the reference system)")
     max_angle_deg: float = setting(30.0, "(0, 180]", "Eq. (6): the largest orientation error")
-    max_pos_err: float = setting(0.3, "(0, inf)", "Eq. (6): the largest position error, m")
+    max_pos_err: float = setting(0.3, "(0, 100]", "Eq. (6): the largest position error, m")
     max_episode_steps: int = setting(1000, "[1, inf)", "truncate an episode after this many "
                                      "control steps (the reference's MaxStep)")
     control_dt: float = setting(0.02, "(0, 1]", "control step, s (paper: 0.02)")
@@ -150,7 +150,7 @@ class Config:
     clips: str = setting("clips", "", "folder where motion names are looked up (name prefix)")
     prepare_clips: bool = setting(True, "", "imported H1 clips: soles flat, centre of mass over "
                                   "the feet (prepare_clip); false: as they are")
-    planted_tol: float = setting(0.05, "(0, inf)", "prepare_clip: a foot stands within this "
+    planted_tol: float = setting(0.05, "(0, 1]", "prepare_clip: a foot stands within this "
                                  "many m of the other foot's sole")
     anchor_feet: bool = setting(True, "", "prepare_clip: standing feet do not turn or slide "
                                 "(the turn goes into the waist)")
@@ -172,20 +172,20 @@ class Config:
     buffer_size: int = setting(20480, "[1, inf)", "samples collected per PPO update")
     minibatch_size: int = setting(2048, "[1, inf)", "PPO minibatch ('batch size')")
     epochs: int = setting(3, "[1, inf)", "passes over the buffer per update")
-    learning_rate: float = setting(3e-4, "(0, inf)", "Adam step size, decays linearly to 0")
+    learning_rate: float = setting(3e-4, "(0, 1]", "Adam step size, decays linearly to 0")
     clip_epsilon: float = setting(0.2, "(0, 1]", "PPO clip range, decays linearly to 0.1")
-    entropy_beta: float = setting(0.005, "[0, inf)", "entropy bonus, decays linearly to 1e-5")
+    entropy_beta: float = setting(0.005, "[0, 1]", "entropy bonus, decays linearly to 1e-5")
     gamma: float = setting(0.995, "[0, 1]", "discount factor")
     gae_lambda: float = setting(0.95, "[0, 1]", "GAE lambda")
-    value_coef: float = setting(0.5, "[0, inf)", "weight of the value loss")
-    max_grad_norm: float = setting(0.5, "(0, inf)", "gradient norm clip")
+    value_coef: float = setting(0.5, "[0, 100]", "weight of the value loss")
+    max_grad_norm: float = setting(0.5, "(0, 1000]", "gradient norm clip")
     init_log_std: float = setting(0.0, "[-20, 5]", "initial log std of the Gaussian over a")
-    action_clip: float = setting(3.0, "(0, inf)", "u_nn = clip(a, -c, c) / c (the reference: 3)")
+    action_clip: float = setting(3.0, "(0, 100]", "u_nn = clip(a, -c, c) / c (the reference: 3)")
     # --- robustness (not in the paper): what a stabiliser should withstand, to train and test
     start_noise_deg: float = setting(0.0, "[0, 180]", "training: joint angles at each episode "
                                      "start perturbed by up to this, deg (uniform)")
     ff_noise_deg: float = setting(0.0, "[0, 180]", "Gaussian noise on u_ff every step, std deg")
-    ff_shift: float = setting(0.0, "[0, inf)", "each episode's u_ff shifted in time by up to "
+    ff_shift: float = setting(0.0, "[0, 60]", "each episode's u_ff shifted in time by up to "
                               "this, s (the reference of Eqs. 5-6 is not)")
     ff_posture_deg: float = setting(0.0, "[0, 90]", "training: u_ff stood straighter or more "
                                     "bent by d in [-x, x] deg per episode (POSTURE_DIRECTION)")
@@ -196,15 +196,15 @@ class Config:
                                 "right in turn at 0.1-0.3 Hz per episode: single support")
     ff_arms_deg: float = setting(0.0, "[0, 180]", "training: a smooth random motion of up to "
                                  "this, deg, added to u_ff of the torso and arms per episode")
-    push_impulse: float = setting(0.0, "[0, inf)", "horizontal push of the pelvis, N s, in a "
+    push_impulse: float = setting(0.0, "[0, 1000]", "horizontal push of the pelvis, N s, in a "
                                   "random direction over one control step")
-    push_interval: float = setting(2.0, "(0, inf)", "seconds between two pushes of a copy")
-    mass_scale_min: float = setting(1.0, "(0, inf)", "each copy's masses and inertias scaled "
+    push_interval: float = setting(2.0, "(0, 3600]", "seconds between two pushes of a copy")
+    mass_scale_min: float = setting(1.0, "(0, 10]", "each copy's masses and inertias scaled "
                                     "by U[min, max], drawn at every PPO update")
-    mass_scale_max: float = setting(1.0, "(0, inf)", "see mass_scale_min")
-    friction_scale_min: float = setting(1.0, "(0, inf)", "each copy's sliding friction scaled "
+    mass_scale_max: float = setting(1.0, "(0, 10]", "see mass_scale_min")
+    friction_scale_min: float = setting(1.0, "(0, 10]", "each copy's sliding friction scaled "
                                         "by U[min, max], drawn at every PPO update")
-    friction_scale_max: float = setting(1.0, "(0, inf)", "see friction_scale_min")
+    friction_scale_max: float = setting(1.0, "(0, 10]", "see friction_scale_min")
     # --- time to result (ours, not the paper's): evaluation during training, the paper's bar
     eval_every: int = setting(0, "[0, inf)", "evaluate every motion every this many steps of "
                               "training and at its end, as --eval does (0: never); evals.jsonl")
@@ -257,6 +257,13 @@ class Config:
 # A clip is what the robot should do: per frame, the 19 joint angles (this is the feedforward
 # u_ff of Eq. 4) and the pelvis pose (the reference p_ref, q_ref of Eqs. 5-6).
 
+# What a clip may hold: beyond these a value is a unit mistake or a damaged file, not a
+# motion (H1's joints turn less than 4.5 rad from zero; a quaternion is normalised when read,
+# so only its direction counts, but a huge one overflows).
+CLIP_LIMITS = {"joints": 2 * np.pi, "pelvis_pos": 1000.0, "pelvis_quat": 1e6}
+MAX_CLIP_SECONDS = 3600.0
+
+
 @dataclass
 class Clip:
     name: str
@@ -270,21 +277,33 @@ class Clip:
         return float(self.time[-1])
 
     def __post_init__(self):
-        T = len(self.time)
+        T = len(self.time) if np.ndim(self.time) == 1 else -1     # (-1: time is not a list)
         shapes = {"time": (T,), "joints": (T, NUM_JOINTS), "pelvis_pos": (T, 3),
                   "pelvis_quat": (T, 4)}
         for key, shape in shapes.items():
-            value = np.asarray(getattr(self, key), dtype=np.float64)
+            value = np.asarray(getattr(self, key))
+            if np.iscomplexobj(value) or not np.issubdtype(value.dtype, np.number):
+                raise ValueError(f"clip {self.name!r}: {key} must hold real numbers, got "
+                                 f"dtype {value.dtype}")
+            value = value.astype(np.float64)
             if value.shape != shape:
                 raise ValueError(f"clip {self.name!r}: {key} has shape {value.shape}, "
-                                 f"expected {shape}")
+                                 f"expected {shape if T >= 0 else '(T,) seconds'}")
             if not np.all(np.isfinite(value)):
                 raise ValueError(f"clip {self.name!r}: {key} contains NaN or infinite values")
+            if key in CLIP_LIMITS and np.abs(value).max() > CLIP_LIMITS[key]:
+                row = int(np.abs(value).max(axis=1).argmax())
+                raise ValueError(f"clip {self.name!r}: {key} row {row} holds "
+                                 f"{value[row][np.abs(value[row]).argmax()]:g}; expected "
+                                 f"values within +-{CLIP_LIMITS[key]:g}")
             setattr(self, key, value)
         if T < 2:
             raise ValueError(f"clip {self.name!r}: needs at least 2 frames, got {T}")
         if abs(self.time[0]) > 1e-9 or np.any(np.diff(self.time) <= 0):
             raise ValueError(f"clip {self.name!r}: time must start at 0 and increase")
+        if self.time[-1] > MAX_CLIP_SECONDS:   # (resampled to the control step it would
+            raise ValueError(f"clip {self.name!r}: lasts {self.time[-1]:g} s; expected at "
+                             f"most {MAX_CLIP_SECONDS:g} s")      # fill gigabytes)
         norms = np.linalg.norm(self.pelvis_quat, axis=1, keepdims=True)
         if norms.min() < 1e-6:    # not a rotation: normalising would give NaN
             raise ValueError(f"clip {self.name!r}: pelvis_quat row {int(norms.argmin())} is "
@@ -1216,6 +1235,7 @@ def ppo_update(run: Run, buf: dict[str, np.ndarray]) -> dict:
                 torch.nn.utils.clip_grad_norm_(run.agent[part].parameters(), cfg.max_grad_norm)
             run.optimizer.step()
             stats.append(info)
+    check_update(run, stats)      # a NaN stops the run here, before any checkpoint holds it
     run.iteration += 1
     return {"lr": lr, "epsilon": epsilon, "beta": beta,
             **{k: float(np.mean([s[k] for s in stats])) for k in stats[0]}}
@@ -1280,7 +1300,9 @@ def training_run(cfg: Config, run_dir: str | os.PathLike, resume: bool = False, 
     """with training_run(...) as run: the run folder claimed (claim_run_dir), the run
     started (start_run); Ctrl-C and SIGTERM set run.stop instead of killing the process, so
     the loop can finish its update; on the way out a checkpoint is saved (unless the disk
-    just refused one) and the folder released."""
+    just refused one, or an update failed: its networks are not to be trusted, so the last
+    good checkpoint stays, and a TrainingError says what failed) and the folder released.
+    An interrupted run's last row says by what: run.row["interrupted"] = "SIGINT"."""
     import signal
     run_dir = Path(run_dir)
     lock, created = claim_run_dir(run_dir, resume, log)
@@ -1291,15 +1313,25 @@ def training_run(cfg: Config, run_dir: str | os.PathLike, resume: bool = False, 
         def on_signal(signum, frame):
             run.stop = signal.Signals(signum).name
         previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-        write_failed = False
+        failed = False
         try:
             yield run
         except OutputError:          # a checkpoint or metrics row could not be written
-            write_failed = True
+            failed = True
             raise
+        except Exception as error:   # an update crashed or made NaN: keep the last checkpoint
+            failed = True
+            what = str(error) if isinstance(error, TrainingError) else \
+                f"update {run.iteration + 1} (step {run.step:,}) failed " \
+                f"({type(error).__name__}: {first_line(error)})"
+            raise TrainingError(f"{what}; nothing saved: {run_dir / 'checkpoint.pt'} keeps "
+                                f"the last good checkpoint (step {run.last_checkpoint:,})"
+                                ) from None
         finally:
-            if not write_failed:
+            if not failed:
                 save_run(run, f"interrupted by {run.stop}" if run.stop else "end", log)
+                if run.stop:
+                    run.row = {**run.row, "interrupted": run.stop}
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
@@ -1410,6 +1442,7 @@ def evaluate_clip(cfg: Config, clip: Clip, agent=None, norm=None, episodes: int 
     obs = env.observation()
     alive = np.ones(episodes, dtype=bool)
     completed = np.zeros(episodes, dtype=bool)
+    faulted = np.zeros(episodes, dtype=bool)    # ended by a non-finite state (env.step)
     pos_err, rot_err, joint_dev = [], [], []     # per step, of the copies still playing
     length = np.zeros(episodes, dtype=np.int64)
     first = {"pos_err": [], "rot_err_deg": []}      # episode 0, step by step
@@ -1419,22 +1452,27 @@ def evaluate_clip(cfg: Config, clip: Clip, agent=None, norm=None, episodes: int 
         u_ff, _, _ = env.reference(env.step_count + 1)
         obs, _, term, trunc, info = env.step(u_nn)
         q = info["final_obs"][:, OBS_JOINT_POS]
-        pos_err.append(info["pos_err"][alive])
-        rot_err.append(info["angle_deg"][alive])
-        joint_dev.append(np.degrees(np.abs(q - u_ff).mean(axis=1))[alive])
+        # a step that ended in a numerical fault has no errors to average (env.step sets
+        # them to 0): it ends its episode, counted in "faults"
+        ok = alive & ~info["fault"]
+        faulted |= alive & info["fault"]
+        pos_err.append(info["pos_err"][ok])
+        rot_err.append(info["angle_deg"][ok])
+        joint_dev.append(np.degrees(np.abs(q - u_ff).mean(axis=1))[ok])
         if alive[0]:
-            first["pos_err"].append(info["pos_err"][0])
-            first["rot_err_deg"].append(info["angle_deg"][0])
+            first["pos_err"].append(info["pos_err"][0] if ok[0] else np.nan)
+            first["rot_err_deg"].append(info["angle_deg"][0] if ok[0] else np.nan)
         length[alive] += 1
         completed |= alive & trunc
         alive &= ~(term | trunc)
     pos_err, rot_err, joint_dev = (np.concatenate(x) for x in (pos_err, rot_err, joint_dev))
+    of = lambda f, x: float(f(x)) if len(x) else float("nan")  # noqa: E731 (no finite step)
     result = {"episodes": episodes, "completed": int(completed.sum()),
-            "terminated": int(episodes - completed.sum()),
+            "terminated": int(episodes - completed.sum()), "faults": int(faulted.sum()),
             "clip_steps": int(len(env.refs[0]) - 1), "mean_length": float(length.mean()),
-            "pos_err_mean": float(pos_err.mean()), "pos_err_max": float(pos_err.max()),
-            "rot_err_mean_deg": float(rot_err.mean()), "rot_err_max_deg": float(rot_err.max()),
-            "joint_dev_mean_deg": float(joint_dev.mean())}
+            "pos_err_mean": of(np.mean, pos_err), "pos_err_max": of(np.max, pos_err),
+            "rot_err_mean_deg": of(np.mean, rot_err), "rot_err_max_deg": of(np.max, rot_err),
+            "joint_dev_mean_deg": of(np.mean, joint_dev)}
     if trace:
         result["trace"] = {k: np.array(v) for k, v in first.items()}
         result["trace"]["time"] = np.arange(1, length[0] + 1) * cfg.control_dt
@@ -1528,7 +1566,8 @@ def evaluate(checkpoint: str | None, motions: str | list[str], clips_dir: str, e
         results[name] = r
         log(f"{name:30s} {r['completed']:>3d}/{r['episodes']:<3d} {r['pos_err_mean']:10.3f} / "
             f"{r['pos_err_max']:.3f} {r['rot_err_mean_deg']:11.2f} / {r['rot_err_max_deg']:6.2f} "
-            f"{r['joint_dev_mean_deg']:15.2f}")
+            f"{r['joint_dev_mean_deg']:15.2f}" + (f"  ({r['faults']} ended in a non-finite "
+                                                  f"state)" if r["faults"] else ""))
     report = {"checkpoint": checkpoint, "k_b": cfg.k_b, "prepare_clips": cfg.prepare_clips,
               "motions": results}
     if json_path:
@@ -1540,12 +1579,26 @@ def evaluate(checkpoint: str | None, motions: str | list[str], clips_dir: str, e
 # 11. Command line
 # =============================================================================================
 
+# Exit codes: 0 done; 2 bad input, or a place that cannot be written (one line, nothing
+# written); 3 training failed (an update crashed or made NaN; its last good checkpoint is
+# kept); 128 + the signal's number when interrupted: 130 Ctrl-C (SIGINT), 143 SIGTERM
+# (training saves its checkpoint first).
+EXIT_BAD_INPUT, EXIT_TRAINING_FAILED, EXIT_INTERRUPTED = 2, 3, 130
+
+
+def _exit_code(row: dict) -> int:
+    """A training's exit code from its last metrics row: 0, or 128 + the signal's number."""
+    import signal
+    return 128 + signal.Signals[row["interrupted"]] if row.get("interrupted") else 0
+
+
 def _convert_command(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     """An AMASS file or an H2O folder as a .clip.npz."""
     if not args.output.endswith(".clip.npz"):
         parser.error(f"the output must end in .clip.npz, got {args.output}")
-    check_output(args.output, "output")
+    check_output(args.output, "output", inputs=[args.input])
     clip, rep = load_motion(args.input, load_model())
+    check_clip_length(clip, Config.control_dt, args.input)
     save_clip(clip, args.output, source=str(args.input))
     print(f"wrote {args.output}: {len(clip.time)} frames, {clip.duration:.2f} s")
     if rep is not None:
@@ -1566,6 +1619,13 @@ def _learning_command(args: argparse.Namespace, argv: list[str],
         import experiments
         i = next(i for i, a in enumerate(argv) if a.split("=")[0] == "--play")
         return experiments.main(["play", args.play, *argv[:i], *argv[i + 2 - ("=" in argv[i]):]])
+    # the options of one mode only: refused elsewhere rather than silently ignored
+    mode = "--eval" if args.eval else "--resume" if args.resume else "training"
+    flags = {a.split("=")[0] for a in argv if a.startswith("--")}
+    for flag, used_by in (("--json", "--eval"), ("--episodes", "--eval"),
+                          ("--video", "--play"), ("--motion", "--play")):
+        if flag in flags and used_by != mode:
+            parser.error(f"{flag} is an option of {used_by} only; {mode} does not use it")
     given = given_settings(argv)
     overrides = {k: getattr(args, k) for k in given - {"motions", "clips"}}
     try:
@@ -1576,7 +1636,7 @@ def _learning_command(args: argparse.Namespace, argv: list[str],
         if args.episodes < 1:
             parser.error(f"--episodes must be at least 1, got {args.episodes}")
         if args.json:
-            check_output(args.json, "--json")
+            check_output(args.json, "--json", inputs=[args.eval])
         motion_paths(args.motions, args.clips)      # a clear error before loading anything
         checkpoint = None if args.eval.lower() == "none" else args.eval
         evaluate(checkpoint, args.motions, args.clips, args.episodes, overrides, args.json)
@@ -1588,8 +1648,7 @@ def _learning_command(args: argparse.Namespace, argv: list[str],
             flags = lambda names: ", ".join("--" + k.replace("_", "-") for k in names)  # noqa
             parser.error(f"--resume continues the run with its own config; only "
                          f"{flags(RESUME_OVERRIDES)} may be given with it, not {flags(other)}")
-        train(Config(), args.resume, resume=True, resume_overrides=overrides)
-        return 0
+        return _exit_code(train(Config(), args.resume, resume=True, resume_overrides=overrides))
     try:
         cfg = config_from_args(args, Config, argv)
     except ValueError as error:
@@ -1608,8 +1667,7 @@ def _learning_command(args: argparse.Namespace, argv: list[str],
     if cfg.preset != "paper":
         print(f"preset {cfg.preset} (this project's recipe, not the paper's): "
               f"{describe_preset(cfg.preset)}")
-    train(cfg, run_dir)
-    return 0
+    return _exit_code(train(cfg, run_dir))
 
 
 # The tools around the method live in experiments.py; these commands are forwarded there.
@@ -1618,6 +1676,22 @@ EXPERIMENT_COMMANDS = ("clips", "bench", "drives", "show", "play", "figures", "a
 
 
 def main(argv: list[str] | None = None) -> int:
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:    # Ctrl-C outside training (which stops by itself, saved)
+        print("interrupted (Ctrl-C); nothing was written", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+def _unknown_flag(parser: argparse.ArgumentParser, argv: list[str]) -> str | None:
+    """The first --flag the parser does not know (argparse would blame the value after it,
+    taken for a COMMAND)."""
+    known = {option for action in parser._actions for option in action.option_strings}
+    return next((a.split("=")[0] for a in argv
+                 if a.startswith("--") and a.split("=")[0] not in known), None)
+
+
+def _main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv and argv[0] in EXPERIMENT_COMMANDS:
         import experiments
@@ -1655,6 +1729,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("input", help="AMASS *_poses.npz / *_stageii.npz, or an H2O clip folder")
     p.add_argument("output", help="output path, ending in .clip.npz")
 
+    unknown = _unknown_flag(parser, argv if "convert" not in argv else
+                            argv[:argv.index("convert")])
+    if unknown:
+        parser.error(f"unknown option {unknown} (the options: --help)")
     args = parser.parse_args(argv)
     if args.command is None and not argv:
         parser.print_help()
@@ -1666,7 +1744,10 @@ def main(argv: list[str] | None = None) -> int:
             return _learning_command(args, argv, parser)
     except (MotionFileError, CheckpointError, OutputError) as error:
         print(f"error: {error}", file=sys.stderr)
-        return 2
+        return EXIT_BAD_INPUT
+    except TrainingError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return EXIT_TRAINING_FAILED
 
 
 # =============================================================================================
@@ -1826,9 +1907,14 @@ def read_npz(path: Path) -> dict[str, np.ndarray]:
                               f"arrays; this file starts with {magic!r})")
     try:
         with np.load(path, allow_pickle=False) as npz:
-            return {key: npz[key] for key in npz.files}
+            data = {key: npz[key] for key in npz.files}
     except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as error:
         raise MotionFileError(f"{path}: not a readable .npz file ({error})") from None
+    for key, value in data.items():     # (np.load gives a member that is not .npy as bytes)
+        if not isinstance(value, np.ndarray):
+            raise MotionFileError(f"{path}: member {key!r} is not an array (raw bytes, not "
+                                  f"a .npy file)")
+    return data
 
 
 @dataclass
@@ -1865,8 +1951,8 @@ def load_amass(path: str | os.PathLike) -> HumanMotion:
                    f"frames per second, got {fps!r}")
     poses, trans = data["poses"], data["trans"]
     for key, value in (("poses", poses), ("trans", trans)):
-        if not np.issubdtype(value.dtype, np.number):
-            raise fail(f"'{key}' must be numeric, got dtype {value.dtype}")
+        if not np.issubdtype(value.dtype, np.number) or np.iscomplexobj(value):
+            raise fail(f"'{key}' must be real numbers, got dtype {value.dtype}")
     if poses.ndim != 2 or poses.shape[1] < 66 or poses.shape[1] % 3:
         raise fail(f"'poses' has shape {poses.shape}, expected (T, 156) for SMPL+H or "
                    f"(T, 165) for SMPL-X")
@@ -2410,6 +2496,19 @@ def clip_to_unity(clip: Clip, quaternion_map: str = "consistent") -> dict[str, n
 # A folder with dof.csv (19 angles per row, rad), root_rot.csv (x y z w),
 # root_trans_offset.csv (m, Z-up), each with a header row, and fps.txt (default 30).
 
+def _is_header(line: str) -> bool:
+    """Whether the first line of an H2O CSV names its columns (the reference's files number
+    them: 0,1,2,...) or is already a row of data (a file written without a header)."""
+    fields = [x.strip() for x in line.split(",")]
+    if fields == [str(i) for i in range(len(fields))]:
+        return True
+    try:
+        [float(x) for x in fields]
+    except ValueError:
+        return True
+    return False
+
+
 def load_h2o_folder(path: str | os.PathLike, default_fps: float = 30.0) -> Clip:
     path = Path(path)
     if not path.is_dir():
@@ -2422,10 +2521,13 @@ def load_h2o_folder(path: str | os.PathLike, default_fps: float = 30.0) -> Clip:
         if not file.is_file():
             raise MotionFileError(f"{file}: missing (an H2O clip folder needs dof.csv, "
                                   f"root_rot.csv and root_trans_offset.csv)")
+        with open(file) as f:                 # a header line of names, or data at once?
+            first = f.readline()
+        header = int(_is_header(first))
         try:
             with warnings.catch_warnings():   # an empty file is reported below, not warned
                 warnings.simplefilter("ignore", UserWarning)
-                values = np.loadtxt(file, delimiter=",", skiprows=1, ndmin=2)  # skip header
+                values = np.loadtxt(file, delimiter=",", skiprows=header, ndmin=2)
         except ValueError as error:
             raise MotionFileError(f"{file}: not a table of numbers ({error})") from None
         if values.size == 0:
@@ -2436,11 +2538,18 @@ def load_h2o_folder(path: str | os.PathLike, default_fps: float = 30.0) -> Clip:
         if not np.isfinite(values).all():
             row, column = np.argwhere(~np.isfinite(values))[0]
             raise MotionFileError(f"{file}: NaN or infinite value in data row {row + 1} "
-                                  f"(line {row + 2}), column {column + 1}")
+                                  f"(line {row + 1 + header}), column {column + 1}")
+        limit = CLIP_LIMITS[{"dof.csv": "joints", "root_rot.csv": "pelvis_quat",
+                             "root_trans_offset.csv": "pelvis_pos"}[name]]
+        if (np.abs(values) > limit).any():
+            row, column = np.argwhere(np.abs(values) > limit)[0]
+            raise MotionFileError(f"{file}: data row {row + 1} (line {row + 1 + header}), "
+                                  f"column {column + 1} holds {values[row, column]:g}; "
+                                  f"expected values within +-{limit:g}")
         if name == "root_rot.csv" and (np.linalg.norm(values, axis=1) < 1e-6).any():
             row = int(np.argmax(np.linalg.norm(values, axis=1) < 1e-6))
-            raise MotionFileError(f"{file}: data row {row + 1} (line {row + 2}) is a zero "
-                                  f"quaternion; each row must be a rotation x y z w of "
+            raise MotionFileError(f"{file}: data row {row + 1} (line {row + 1 + header}) is "
+                                  f"a zero quaternion; each row must be a rotation x y z w of "
                                   f"length > 0")
         arrays[name] = values
     lengths = {name: len(v) for name, v in arrays.items()}
@@ -2530,6 +2639,13 @@ def _read_motion(path: Path, model, dt, prepare, planted_tol, anchor_feet, hold_
         raise MotionFileError(f"{path}: unknown motion format; expected an AMASS .npz, an H2O "
                               f"clip folder or a .clip.npz")
     return (resample_clip(clip, dt) if dt else clip), report
+
+
+def check_clip_length(clip: Clip, control_dt: float, path) -> None:
+    """A clip to play must last at least one control step (two samples at that step)."""
+    if clip.duration < control_dt:
+        raise MotionFileError(f"{path}: lasts {clip.duration:g} s, less than one control "
+                              f"step ({control_dt:g} s); a motion needs at least that")
 
 
 # --- the paper's seven motions, found by name in a folder of clips
@@ -2639,6 +2755,7 @@ def load_motions(cfg: Config, spec: str | None = None, model: mujoco.MjModel | N
         clip, _ = load_motion(path, model, prepare=cfg.prepare_clips,
                               planted_tol=cfg.planted_tol, anchor_feet=cfg.anchor_feet,
                               hold_feet=cfg.hold_feet)
+        check_clip_length(clip, cfg.control_dt, path)
         clip.name = name
         clips[name] = clip
     return clips
@@ -2740,6 +2857,32 @@ def _parse_bool(text: str) -> bool:
     raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
 
 
+# --- training that cannot go on
+class TrainingError(RuntimeError):
+    """An update crashed or made a loss or a weight NaN or infinite; the message names the
+    update and the number. The run's last good checkpoint is kept."""
+
+
+def first_line(error: BaseException, width: int = 200) -> str:
+    return (str(error).strip().splitlines() or [""])[0][:width]
+
+
+def check_update(run, stats: list[dict]) -> None:
+    """After the minibatch steps of an update: every loss finite, every weight finite."""
+    import torch
+    where = f"update {run.iteration + 1} (step {run.step:,})"
+    for info in stats:
+        for key, value in info.items():
+            if not np.isfinite(value):
+                raise TrainingError(f"{where}: the {key.replace('_', ' ')} is {value} (a "
+                                    f"smaller --learning-rate or a larger --minibatch-size "
+                                    f"may help)")
+    for name, tensor in run.agent.state_dict().items():
+        if not torch.isfinite(tensor).all():
+            raise TrainingError(f"{where}: network weight {name!r} holds NaN or infinite "
+                                f"values")
+
+
 # --- files: written whole or not at all
 # Every file the program writes goes to a temporary file beside it, renamed onto it when
 # complete: an interrupted write (Ctrl-C, a kill, a full disk) leaves the old file as it was.
@@ -2751,11 +2894,25 @@ class OutputError(RuntimeError):
     output path that is a folder, no permission, a full disk. The message names it."""
 
 
+def refuse_special(path: str | os.PathLike, flag: str = "") -> None:
+    """A rename would replace whatever is at path: a device (/dev/full), a pipe, a symlink
+    (which would become a plain file, its target untouched). Only a regular file or nothing
+    may be there."""
+    path, name = Path(path), (flag + " " if flag else "") + str(path)
+    if path.is_symlink():
+        raise OutputError(f"{name}: is a symbolic link; give the path of its target "
+                          f"({os.path.realpath(path)}) or a new file")
+    if path.exists() and not path.is_file():
+        raise OutputError(f"{name}: is not a regular file (a device, a pipe or a socket); "
+                          f"expected a file path")
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike, suffix: str = ".tmp"):
     """with atomic_path(p) as tmp: write tmp (a path beside p ending in suffix, for writers
     that pick a format by it); it replaces p if the block succeeds and is removed if not."""
     path = Path(path)
+    refuse_special(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=suffix)
     os.close(fd)
@@ -2769,8 +2926,12 @@ def atomic_path(path: str | os.PathLike, suffix: str = ".tmp"):
 
 
 def write_json_atomic(path: str | os.PathLike, obj) -> None:
-    with atomic_path(path) as tmp, open(tmp, "w") as f:
-        json.dump(obj, f, indent=2)
+    try:
+        with atomic_path(path) as tmp, open(tmp, "w") as f:
+            json.dump(obj, f, indent=2)
+    except OSError as error:      # a full disk: the file there before, if any, is unchanged
+        raise OutputError(f"{path}: could not write ({error.strerror or error}); the file "
+                          f"there before, if any, is unchanged") from None
 
 
 def append_jsonl(path: str | os.PathLike, row: dict) -> None:
@@ -2798,9 +2959,15 @@ def read_jsonl(path: str | os.PathLike) -> list[dict]:
     return rows
 
 
+def is_row(row) -> bool:
+    """A row of a metrics (or evaluations) log: a table with a whole-number step."""
+    return isinstance(row, dict) and isinstance(row.get("step"), int) and \
+        not isinstance(row["step"], bool)
+
+
 def read_metrics(run_dir: str | os.PathLike, name: str = "metrics.jsonl") -> list[dict]:
-    """The metrics rows of a run, one per PPO update."""
-    return read_jsonl(Path(run_dir) / name)
+    """The metrics rows of a run, one per PPO update (a line damaged by hand is skipped)."""
+    return [row for row in read_jsonl(Path(run_dir) / name) if is_row(row)]
 
 
 def repair_jsonl(path: Path, step: int, log=print) -> None:
@@ -2814,24 +2981,34 @@ def repair_jsonl(path: Path, step: int, log=print) -> None:
         try:
             row = json.loads(line)
         except json.JSONDecodeError:
+            row = None
+        if not is_row(row):
             torn += 1
-            continue
-        if isinstance(row, dict) and row.get("step", 0) <= step:
+        elif row["step"] <= step:
             kept.append(line + "\n")
     if "".join(kept) == text:
         return
     if torn:
-        log(f"note: {path}: dropped {torn} line(s) that do not parse (cut short by a crash)")
+        log(f"note: {path}: dropped {torn} line(s) that do not parse as rows (cut short by "
+            f"a crash, or edited)")
     with atomic_path(path) as tmp, open(tmp, "w") as f:
         f.writelines(kept)
 
 
-def check_output(path: str | os.PathLike, flag: str) -> Path:
+def check_output(path: str | os.PathLike, flag: str, inputs=()) -> Path:
     """Before the work: fail at once if an output file cannot be written where asked (a
-    folder is there, or the place is not writable); create its folder."""
+    folder, a device or a symlink is there, the place is not writable, or it is one of the
+    command's own input files); create its folder."""
     path = Path(path)
     if path.is_dir():
         raise OutputError(f"{flag} {path}: is a folder; expected a file path")
+    refuse_special(path, flag)
+    for source in inputs:
+        source = Path(source)
+        source = source / "checkpoint.pt" if source.is_dir() else source
+        if path.exists() and source.exists() and os.path.samefile(path, source):
+            raise OutputError(f"{flag} {path}: is this command's input ({source}); writing "
+                              f"there would destroy it: give another path")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         with tempfile.NamedTemporaryFile(dir=path.parent, prefix=".write-test-"):
@@ -2846,21 +3023,25 @@ def check_output(path: str | os.PathLike, flag: str) -> Path:
 RUN_LOCK = "run.lock"
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:     # someone else's process, alive
-        return True
-    return True
+# The lock is an flock on run.lock, held by the open file for the run's whole life: the
+# kernel gives it to one process only, and takes it back when that process ends however it
+# ends (kill -9 included). So there is no moment where two processes both hold it, and no
+# need to guess from a pid whether its holder is alive (pids are reused). The file also
+# holds the pid, for the messages.
+_HELD_LOCKS: dict[str, int] = {}     # lock path -> the open file descriptor holding it
+
+
+def _lock_text(fd: int) -> str:
+    os.lseek(fd, 0, os.SEEK_SET)
+    return os.read(fd, 100).decode(errors="replace").strip()
 
 
 def claim_run_dir(run_dir: Path, resume: bool, log=print) -> tuple[Path, bool]:
     """Make sure run_dir can take this training and hold it: a fresh run refuses a folder
-    holding a run; a lock file (with our pid) keeps a second training out while this one
-    lives; a lock left by a process that is gone is taken over. Returns the lock and whether
-    the folder was created here."""
+    holding a run; a lock (an flock on run.lock, which also names our pid) keeps a second
+    training out while this one lives; a lock file left by a process that is gone is taken
+    over. Returns the lock and whether the folder was created here."""
+    import fcntl
     if run_dir.exists() and not run_dir.is_dir():
         raise OutputError(f"{run_dir}: is a file, not a run folder")
     if resume and not (run_dir / "checkpoint.pt").is_file():
@@ -2875,35 +3056,46 @@ def claim_run_dir(run_dir: Path, resume: bool, log=print) -> tuple[Path, bool]:
     lock = run_dir / RUN_LOCK
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
-        for _ in range(2):
+        refuse_special(lock)
+        while True:
+            fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
             try:
-                fd = os.open(lock, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
-            except FileExistsError:
-                text = lock.read_text().split()
-                pid = int(text[0]) if text and text[0].isdigit() else None
-                if pid is not None and _pid_alive(pid):
-                    raise OutputError(f"{run_dir}: in use by another training (pid {pid}, see "
-                                      f"{lock}); wait for it to end or stop it first") from None
-                log(f"note: {lock}: taking over the lock of process {pid}, which is gone")
-                lock.unlink(missing_ok=True)
-                continue
-            with os.fdopen(fd, "w") as f:
-                f.write(f"{os.getpid()}\n")
-            return lock, created
-        raise OutputError(f"{lock}: could not take the lock")
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                pid = _lock_text(fd) or "?"
+                os.close(fd)
+                raise OutputError(f"{run_dir}: in use by another training (pid {pid}, see "
+                                  f"{lock}); wait for it to end or stop it first") from None
+            try:        # still the file at that path, not one a finishing run just removed?
+                if os.path.samestat(os.fstat(fd), os.stat(lock)):
+                    break
+            except FileNotFoundError:
+                pass
+            os.close(fd)
+        old = _lock_text(fd)
+        if old:
+            log(f"note: {lock}: taking over the lock of process {old}, which is gone")
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        _HELD_LOCKS[str(lock)] = fd
+        return lock, created
     except OSError as error:
         raise OutputError(f"{run_dir}: cannot write there ({error.strerror or error})") from None
 
 
 def release_run_dir(lock: Path, created: bool) -> None:
     """Remove our lock; remove the folder too if we made it and nothing was written."""
+    fd = _HELD_LOCKS.pop(str(lock), None)
+    if fd is None:
+        return
     try:
-        if lock.read_text().split()[:1] == [str(os.getpid())]:
-            lock.unlink()
+        lock.unlink()           # while still holding it: a waiting claim then sees a new file
         if created and not any(lock.parent.iterdir()):
             lock.parent.rmdir()
     except OSError:
         pass
+    finally:
+        os.close(fd)
 
 
 class CheckpointError(ValueError):
@@ -2922,6 +3114,8 @@ def save_checkpoint(path: Path, state: dict) -> None:
     try:
         with atomic_path(path) as tmp:
             torch.save(state, tmp)
+    except OutputError:                        # (not a regular file there)
+        raise
     except (OSError, RuntimeError) as error:   # torch reports a full disk as RuntimeError
         detail = getattr(error, "strerror", None) or "is the disk full? torch: " + \
             str(error).strip().splitlines()[-1][:100]
@@ -2943,11 +3137,22 @@ def load_checkpoint(path: str | os.PathLike, for_training: bool = False,
     if not path.is_file():
         raise CheckpointError(f"{path}: no such checkpoint file")
     fail = lambda problem: CheckpointError(f"{path}: {problem}")  # noqa: E731
+    if not zipfile.is_zipfile(path):    # torch.save writes a zip archive
+        what = "the file is empty" if path.stat().st_size == 0 else \
+            "not a file written by torch.save, which writes a zip archive"
+        raise fail(f"not a readable checkpoint ({what})")
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as error:  # torch raises many kinds for a damaged or foreign file
+        # weights_only refuses any pickled object but tensors and plain data; its message
+        # suggests loading without that protection, which would run the file's code: no
         detail = (str(error).strip().splitlines() or ["empty or cut short"])[0][:200]
-        raise fail(f"not a readable checkpoint ({type(error).__name__}: {detail})") from None
+        if "weights_only" in str(error) or "Weights only" in str(error):
+            detail = "it holds Python objects other than tensors and plain data; refused " \
+                     "unread, as no checkpoint of this project holds any"
+        else:
+            detail = f"{type(error).__name__}: {detail}"
+        raise fail(f"not a readable checkpoint ({detail})") from None
     if not isinstance(state, dict) or state.get("format") != "instruction-learning-1":
         raise fail("not a checkpoint of this project (expected a dict with format "
                    "'instruction-learning-1')")
