@@ -170,7 +170,8 @@ class Config:
     steps: int = setting(12_000_000, "[1, inf)", "environment steps, summed over the copies")
     num_envs: int = setting(24, "[1, inf)", "copies of the robot stepped together (paper: 24)")
     buffer_size: int = setting(20480, "[1, inf)", "samples collected per PPO update")
-    minibatch_size: int = setting(2048, "[1, inf)", "PPO minibatch ('batch size')")
+    minibatch_size: int = setting(2048, "[2, inf)", "PPO minibatch ('batch size'; its "
+                                 "advantages are normalised, so at least 2)")
     epochs: int = setting(3, "[1, inf)", "passes over the buffer per update")
     learning_rate: float = setting(3e-4, "(0, 1]", "Adam step size, decays linearly to 0")
     clip_epsilon: float = setting(0.2, "(0, 1]", "PPO clip range, decays linearly to 0.1")
