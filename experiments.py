@@ -1104,6 +1104,10 @@ def bench(cfg: Config, steps: int = 1000, json_path: str | None = None,
             "projected_12M_hours": 12e6 / (samples / wall) / 3600,
             "train_to_physics_ratio": samples / wall / results["physics_steps_per_s"]})
         results.update(training_bounds(cfg, results["physics_steps_per_s"]))
+        # how close the loop comes to doing nothing but the two costs it cannot avoid
+        results["bounds_to_loop_ratio"] = (results["bound_physics_12M_hours"] +
+                                           results["bound_update_12M_hours"]) / \
+            results["projected_12M_hours"]
 
     print(f"H1 benchmark: {n} copies, {sub} physics substeps of {cfg.physics_dt} s per "
           f"{cfg.control_dt} s control step, {nthread} threads, random actions, "
@@ -1126,7 +1130,8 @@ def bench(cfg: Config, steps: int = 1000, json_path: str | None = None,
               f"on 12 M steps: physics alone {r['bound_physics_12M_hours']:.2f} h, the PPO "
               f"update's arithmetic ({r['update_mflop_per_sample']:.2f} MFLOP per sample and "
               f"epoch, {r['precision']} products at {r['matmul_gflop_per_s']:.0f} GFLOP/s) "
-              f"{r['bound_update_12M_hours']:.2f} h")
+              f"{r['bound_update_12M_hours']:.2f} h; the loop runs at "
+              f"{r['bounds_to_loop_ratio']:.2f} of their sum")
     if json_path:
         write_json_atomic(json_path, results)
         print(f"  written to {json_path}")
@@ -1170,27 +1175,34 @@ class _RecordingBatch:
 
 def training_bounds(cfg: Config, physics_steps_per_s: float) -> dict:
     """Two lower bounds on the wall time of 12 M training steps: physics alone, and the PPO
-    update's arithmetic, cfg.epochs passes of forward + backward through both networks at the
-    rate this machine multiplies a 2048 x 512 by a 512 x 512 matrix (in the actor's precision).
-    Forward: 2 in out FLOP per layer and sample; backward: twice that (weight and input
-    gradients), less the first layer's input gradient, which nothing needs."""
+    update's arithmetic, cfg.epochs passes of forward + backward through both networks over
+    the samples the update uses (whole minibatches: the remainder of a rollout is left out)
+    at the best rate this machine multiplies a 2048 x 512 by a 512 x 512 matrix (in the
+    actor's precision; the best of 5 rounds, as a @ b and as nn.Linear's x @ W^T, so that a
+    slow round does not loosen the bound). Forward: 2 in out FLOP per layer and sample;
+    backward: twice that (weight and input gradients), less the first layer's input
+    gradient, which nothing needs."""
     import torch
     bf16 = use_bf16(cfg)
     flop = 0.0
     for sizes in ([cfg.obs_size, 512, 512, 512, NUM_JOINTS], [cfg.obs_size, 128, 128, 1]):
         forward = sum(2 * a * b for a, b in zip(sizes[:-1], sizes[1:]))
         flop += 3 * forward - 2 * sizes[0] * sizes[1]
+    per_update = cfg.buffer_size // cfg.num_envs * cfg.num_envs
+    used = per_update // cfg.minibatch_size * cfg.minibatch_size / per_update
     torch.set_num_threads(cfg.torch_threads or os.cpu_count())
     dtype = torch.bfloat16 if bf16 else torch.float32
     a, b = torch.randn(cfg.minibatch_size, 512, dtype=dtype), torch.randn(512, 512, dtype=dtype)
-    for _ in range(5):
-        a @ b
-    reps = 100
-    rate = 2 * cfg.minibatch_size * 512 * 512 * reps / _seconds(lambda: [a @ b for _ in range(reps)])
-    return {"precision": "bf16" if bf16 else "fp32", "matmul_gflop_per_s": rate / 1e9,
-            "update_mflop_per_sample": flop / 1e6,
-            "bound_physics_12M_hours": 12e6 / physics_steps_per_s / 3600,
-            "bound_update_12M_hours": 12e6 * cfg.epochs * flop / rate / 3600}
+    reps, seconds = 100, []
+    for product in (lambda: a @ b, lambda: a @ b.t()) * 5:
+        product()
+        seconds.append(_seconds(lambda: [product() for _ in range(reps)]))
+    rate = 2 * cfg.minibatch_size * 512 * 512 * reps / min(seconds)
+    bounds = {"precision": "bf16" if bf16 else "fp32", "matmul_gflop_per_s": rate / 1e9,
+              "update_mflop_per_sample": flop / 1e6, "update_samples_used": used,
+              "bound_physics_12M_hours": 12e6 / physics_steps_per_s / 3600,
+              "bound_update_12M_hours": 12e6 * used * cfg.epochs * flop / rate / 3600}
+    return bounds
 
 
 def _seconds(fn, *args) -> float:

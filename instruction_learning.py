@@ -105,6 +105,10 @@ PRESETS = {
     "paper": {},
     "class": {"mix_motions": True, "random_start": 0.5, "init_log_std": -1.0,
               "k_r": 0.03, "steps": 4_000_000, "eval_every": 500_000, "stop_at_bar": True},
+    # a new motion (--motions my.npz) from the shipped generalist, its own clips rehearsed
+    "finetune": {"init_from": "shipped/generalist/policy.pt", "rehearse": "own",
+                 "rehearse_share": 0.5, "mix_motions": True, "random_start": 0.5,
+                 "steps": 2_000_000, "eval_every": 100_000, "stop_at_bar": True},
 }
 
 
@@ -229,6 +233,12 @@ class Config:
     init_from: str = setting("", "", "fine-tuning: a new run whose networks, observation "
                              "statistics (and optimiser, from a training checkpoint) start "
                              "as this checkpoint's; the schedules start again over --steps")
+    # --- fine-tuning (ours): a new motion on top of a policy, without forgetting its own
+    rehearse: str = setting("", "", "motions trained beside --motions so the policy keeps "
+                            "them ('own': the --init-from checkpoint's motions; needs "
+                            "--mix-motions true); evaluation and the bar are --motions' only")
+    rehearse_share: float = setting(0.5, "[0, 1)", "share of the episodes that play a rehearse "
+                                    "motion (each equally often)")
 
     def __post_init__(self):
         for f in dataclasses.fields(self):     # Config(init_log_std=-1): a float all the same
@@ -812,6 +822,27 @@ def plan_curriculum(cfg: Config, clips: dict[str, Clip], log=print) -> tuple:
     return curriculum_pattern(list(clips), hard)
 
 
+def rehearse_clips(cfg: Config, clips: dict[str, Clip]) -> dict[str, Clip]:
+    """Fine-tuning (ours, cfg.rehearse): the clips trained beside the run's own so that a
+    policy learning a new motion keeps the old ones, as training on a mix does ('own': the
+    motions and clips folder of the --init-from checkpoint). A motion of the run's own is
+    not rehearsed twice; another clip of the same name (the real golf beside our stand-in
+    golf) is rehearsed as 'golf (kept)'. They take cfg.rehearse_share of the episodes
+    (start_run)."""
+    if not cfg.rehearse:
+        return {}
+    spec, folder = cfg.rehearse, cfg.clips
+    if spec == "own":
+        config = load_checkpoint(cfg.init_from)["config"]
+        spec, folder = config.get("motions", "all"), config.get("clips", cfg.clips)
+    kept = {}
+    for name, clip in load_motions(dataclasses.replace(cfg, clips=folder), spec).items():
+        if name in clips and np.array_equal(clip.joints, clips[name].joints):
+            continue                               # the run's own motion
+        kept[name + " (kept)" if name in clips else name] = clip
+    return kept
+
+
 def curriculum_slot(cur: Curriculum, step: int) -> tuple[int, str, int]:
     """(slot index, motion, phase) at a step count. As in the reference,
     slot = floor((t mod 13 T_slot) / T_slot), t the simulated time per copy."""
@@ -1043,7 +1074,8 @@ def start_run(cfg: Config, run_dir: Path, resume: bool = False, log=print,
     if unknown:
         raise MotionFileError(f"curriculum: {sorted(unknown)} are not among the motions "
                               f"{motions}")
-    env = env_class(cfg, list(clips.values()))
+    rehearsed = rehearse_clips(cfg, clips)     # fine-tuning: the motions kept
+    env = env_class(cfg, list(clips.values()) + list(rehearsed.values()))
     cur = make_curriculum(cfg)
     log(f"curriculum ({len(cur.slots)} slot{'s' * (len(cur.slots) != 1)} per cycle): "
         f"{', '.join(cur.slots)}")
@@ -1053,6 +1085,15 @@ def start_run(cfg: Config, run_dir: Path, resume: bool = False, log=print,
         log(f"mix_motions: each copy draws its motion at every episode start, "
             f"{len(cur.slots)} slots -> weights " +
             ", ".join(f"{m} {int(c)}/{len(cur.slots)}" for m, c in zip(motions, counts)))
+        if rehearsed:       # the new motions keep 1 - share of the episodes
+            share = cfg.rehearse_share
+            env.motion_weights = np.concatenate([
+                env.motion_weights * (1.0 - share), np.full(len(rehearsed), share / len(rehearsed))])
+            motions = motions + list(rehearsed)
+            n = len(rehearsed)
+            log(f"rehearse: {n} motion{'s' * (n != 1)} beside them "
+                f"({', '.join(list(rehearsed)[:5])}{', ...' * (n > 5)}), {share:.0%} of the "
+                f"episodes")
     agent = make_agent(cfg)
     optimizer = torch.optim.Adam(agent.parameters(), lr=cfg.learning_rate, eps=1e-5)
     run = Run(cfg, run_dir, env, cur, motions, agent, optimizer, RunningNorm(cfg.obs_size),
@@ -1357,7 +1398,8 @@ def train(cfg: Config, run_dir: str | os.PathLike, resume: bool = False, log=pri
                 f"{run.cfg.bar_pos_err} m and {run.cfg.bar_rot_err_deg} deg; the checkpoint "
                 f"is that policy")
         elif run.cfg.eval_every and not run.stop:
-            log(f"not at the bar after {run.step:,} steps")
+            minutes = (run.wall_before + time.perf_counter() - run.started) / 60
+            log(f"not at the bar after {run.step:,} steps ({minutes:.1f} min)")
     return run.row
 
 
@@ -2810,7 +2852,7 @@ def check_config(cfg) -> None:
         if not lo <= hi:
             raise ValueError(f"{name}_min/max must satisfy 0 < min <= max, got {lo}, {hi}")
     if cfg.minibatch_size > cfg.buffer_size:
-        raise ValueError(f"minibatch_size ({cfg.minibatch_size}) must be between 1 and "
+        raise ValueError(f"minibatch_size ({cfg.minibatch_size}) must be between 2 and "
                          f"buffer_size ({cfg.buffer_size})")
     if cfg.buffer_size < cfg.num_envs:
         raise ValueError(f"buffer_size ({cfg.buffer_size}) must be at least num_envs "
@@ -2820,6 +2862,12 @@ def check_config(cfg) -> None:
                          f"{cfg.preset!r}")
     if cfg.precision not in ("auto", "bf16", "fp32"):
         raise ValueError(f"precision must be auto, bf16 or fp32, got {cfg.precision!r}")
+    if cfg.rehearse and not cfg.mix_motions:
+        raise ValueError("rehearse (--rehearse) mixes motions into each update: it needs "
+                         "--mix-motions true")
+    if cfg.rehearse == "own" and not cfg.init_from:
+        raise ValueError("rehearse own means the --init-from checkpoint's motions: give "
+                         "--init-from CHECKPOINT")
     if not all(item.strip() for item in cfg.motions.split(",")):
         raise ValueError(f"motions: expected a comma-separated list, got {cfg.motions!r}")
 

@@ -643,6 +643,15 @@ def test_bench_writes_its_figures_as_json(tmp_path):
                                   rel=0.02)
     assert figures["projected_12M_hours"] == pytest.approx(
         12e6 / figures["train_steps_per_s"] / 3600)
+    # the update uses whole minibatches: 960 // 480 * 480 of 960 samples
+    assert figures["update_samples_used"] == 1.0
+    assert figures["bound_update_12M_hours"] == pytest.approx(
+        12e6 * 3 * figures["update_mflop_per_sample"] * 1e6 /
+        (figures["matmul_gflop_per_s"] * 1e9) / 3600)
+    assert figures["bounds_to_loop_ratio"] == pytest.approx(
+        (figures["bound_physics_12M_hours"] + figures["bound_update_12M_hours"]) /
+        figures["projected_12M_hours"])
+    assert "of their sum" in result.stdout
     assert 0 < figures["ratio"] < 1.2     # the environment does the physics and more
     assert "ratio env / physics" in result.stdout
     assert not list(tmp_path.glob("*.tmp"))   # written atomically
@@ -2708,7 +2717,8 @@ def test_presets_set_their_settings_and_flags_given_override_them():
     assert cls.stop_at_bar and cls.eval_every > 0 and cls.k_b == il.Config().k_b
     mine = il.preset_config("class", steps=1234, k_b=10.0)
     assert (mine.steps, mine.k_b, mine.mix_motions) == (1234, 10.0, True)
-    with pytest.raises(ValueError, match=r"--preset\) must be one of paper, class, got 'fast'"):
+    with pytest.raises(ValueError,
+                       match=r"--preset\) must be one of paper, class, finetune, got 'fast'"):
         il.preset_config("fast")
     with pytest.raises(ValueError, match=r"--preset\) must be one of"):
         il.Config(preset="fast")
@@ -2722,7 +2732,7 @@ def test_help_lists_what_each_preset_sets_and_a_wrong_preset_is_one_line():
     text = " ".join(result.stdout.split())
     assert "class: --mix-motions true" in text.replace("- ", "-")
     result = run_cli("--preset", "fast", "--steps", "10")
-    assert result.returncode == 2 and "must be one of paper, class, got 'fast'" in result.stderr
+    assert result.returncode == 2 and "must be one of paper, class, finetune, got 'fast'" in result.stderr
     assert "Traceback" not in result.stderr
 
 
@@ -3220,3 +3230,44 @@ def test_16_a_command_never_writes_over_its_own_input(capsys, tmp_path):
         rc, _, err = run_main(capsys, *args)
         assert rc == 2 and re.search(message, err), (args, err)
     assert snapshot(tmp_path) == before
+
+
+# ------------------------------------------------------------------ fine-tuning (ours, issue 26)
+
+def test_rehearse_needs_mixed_motions_and_own_needs_a_checkpoint():
+    with pytest.raises(ValueError, match="rehearse .* needs --mix-motions true"):
+        il.Config(rehearse="wave_left")
+    with pytest.raises(ValueError, match="give --init-from CHECKPOINT"):
+        il.Config(rehearse="own", mix_motions=True)
+    with pytest.raises(ValueError, match=r"rehearse_share .* must be in \[0, 1\)"):
+        il.Config(rehearse="wave_left", mix_motions=True, rehearse_share=1.0)
+    ft = il.preset_config("finetune", motions="wave_left")
+    assert ft.init_from.endswith("generalist/policy.pt") and ft.rehearse == "own"
+    assert ft.stop_at_bar and ft.eval_every > 0
+
+
+@pytest.mark.slow
+def test_finetune_rehearses_the_checkpoints_motions_and_judges_only_the_new_ones(tmp_path,
+                                                                                 tiny_run):
+    """--rehearse own: the checkpoint's motion (wave_left) trained beside the new one
+    (wave_right) with rehearse_share of the episodes; evaluations and the bar only the new."""
+    cfg = tiny_config(motions="wave_right", init_from=str(tiny_run / "checkpoint.pt"),
+                      rehearse="own", rehearse_share=0.25, mix_motions=True, steps=1900,
+                      eval_every=960, eval_episodes=1)
+    lines = []
+    with il.training_run(cfg, tmp_path / "ft", log=lines.append) as run:
+        assert run.motions == ["wave_right", "wave_left"]
+        assert list(run.clips) == ["wave_right"]
+        np.testing.assert_allclose(run.env.motion_weights, [0.75, 0.25])
+        il.train_one_update(run, log=lines.append)
+        row = il.evaluate_run(run, log=lines.append)
+    assert list(row["motions"]) == ["wave_right"]
+    assert "rehearse: 1 motion beside them (wave_left), 25% of the episodes" in lines
+    assert any(line.startswith("init: networks") for line in lines)
+    # a clip of the same name that is another motion is kept under its own name
+    own = il.load_motions(tiny_config(motions="wave_left"))
+    other = {"wave_left": dataclasses.replace(own["wave_left"],
+                                              joints=own["wave_left"].joints + 0.01)}
+    kept = il.rehearse_clips(cfg, other)
+    assert list(kept) == ["wave_left (kept)"]
+    assert il.rehearse_clips(cfg, own) == {}          # the run's own motion: not twice
