@@ -326,11 +326,12 @@ def print_progress(progress: dict, log=print) -> None:
     log("(share of the training episodes that completed, in the stretch of steps ending there)")
 
 
-def time_to_bar(run_dirs: list[str], log=print) -> list[dict]:
+def time_to_bar(run_dirs: list[str], log=print, last: bool = False) -> list[dict]:
     """Per run folder evaluated during training (--eval-every): when it first met the bar
     (step, wall time) and that evaluation per motion (completed, mean errors), or the last
-    evaluation where it never did; printed as a Markdown table, one row per run (e.g. per
-    seed) and a column per motion. Returns the rows."""
+    evaluation where it never did (last=True: the last evaluation of every run, where it
+    ended); printed as a Markdown table, one row per run (e.g. per seed) and a column per
+    motion. Returns the rows."""
     rows = []
     for run_dir in run_dirs:
         path = Path(run_dir) / "evals.jsonl"
@@ -342,22 +343,28 @@ def time_to_bar(run_dirs: list[str], log=print) -> list[dict]:
             raise FileNotFoundError(f"{path}: holds no evaluation yet")
         config = json.loads((Path(run_dir) / "config.json").read_text())
         at_bar = next((e for e in evals if e["at_bar"]), None)
-        shown = at_bar or evals[-1]
+        shown = evals[-1] if last else at_bar or evals[-1]
         rows.append({"run": str(run_dir), "seed": config.get("seed"),
                      "preset": config.get("preset", "paper"), "at_bar": at_bar is not None,
+                     "first_at_bar_step": at_bar["step"] if at_bar else None,
                      "step": shown["step"], "wall_seconds": shown["wall_seconds"],
                      "episodes": shown["episodes"], "motions": shown["motions"]})
     names = list(rows[0]["motions"])
-    log("| run | seed | at the bar | steps | wall time (min) | " + " | ".join(names) + " |")
+    log(f"| run | seed | {'ever ' * last}at the bar | steps | wall time (min) | " +
+        " | ".join(names) + " |")
     log("|---|---|---|---|---|" + "---|" * len(names))
     for row in rows:
         cells = [f"{m['completed']}/{row['episodes']}, {m['pos_err_mean']:.3f} m, "
                  f"{m['rot_err_mean_deg']:.1f} deg" if m else "-"
                  for m in (row["motions"].get(n) for n in names)]
-        log(f"| {row['run']} | {row['seed']} | {'yes' if row['at_bar'] else 'not yet'} | "
+        ever = f"yes, {row['first_at_bar_step']:,}" if last and row["at_bar"] else \
+            "yes" if row["at_bar"] else "no" if last else "not yet"
+        log(f"| {row['run']} | {row['seed']} | {ever} | "
             f"{row['step']:,} | {row['wall_seconds'] / 60:.1f} | " + " | ".join(cells) + " |")
-    log("(per motion: completed, mean position and orientation error, at the first "
-        "evaluation at the bar, else at the last one)")
+    log("(per motion: completed, mean position and orientation error, " +
+        ("at the last evaluation; 'ever at the bar': at the step of the first evaluation "
+         "where every motion met it)" if last else
+         "at the first evaluation at the bar, else at the last one)"))
     return rows
 
 
@@ -1388,7 +1395,7 @@ def _run(args: argparse.Namespace, argv: list[str], parser: argparse.ArgumentPar
         if args.json:
             check_output(args.json, "--json")
         try:                              # (bad input, not a place it cannot write)
-            rows = time_to_bar(args.run_dirs)
+            rows = time_to_bar(args.run_dirs, last=args.last)
         except (FileNotFoundError, json.JSONDecodeError, KeyError) as error:
             parser.error(f"{error}")
         if args.json:
@@ -1653,6 +1660,8 @@ def main(argv: list[str] | None = None) -> int:
                        "(--eval-every) first met the paper's bar, with that evaluation per "
                        "motion; a Markdown table, a row per run (e.g. per seed)")
     p.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="run folders")
+    p.add_argument("--last", action="store_true", help="show every run's last evaluation "
+                   "(where it ended) instead of its first at the bar")
     p.add_argument("--json", metavar="PATH", help="also write the rows as JSON")
 
     p = sub.add_parser("export", allow_abbrev=False,

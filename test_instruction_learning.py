@@ -2808,6 +2808,11 @@ def test_bar_command_tabulates_the_first_evaluation_at_the_bar(capsys, tmp_path)
     assert f"| {tmp_path / 's2'} | 2 | not yet | 500 | 5.0 | 3/10, 0.050 m, 4.0 deg |" in out
     rows = json.loads((tmp_path / "bar.json").read_text())
     assert [r["step"] for r in rows] == [1000, 500] and rows[0]["at_bar"]
+    # --last: where each run ended, and when it first met the bar
+    assert ex.main(["bar", str(tmp_path / "s1"), str(tmp_path / "s2"), "--last"]) == 0
+    out = capsys.readouterr().out
+    assert f"| {tmp_path / 's1'} | 1 | yes, 1,000 | 1,500 | 15.0 | 10/10, 0.050 m, 4.0 deg |" in out
+    assert f"| {tmp_path / 's2'} | 2 | no | 500 | 5.0 | 3/10, 0.050 m, 4.0 deg |" in out
     with pytest.raises(SystemExit) as stop:
         ex.main(["bar", str(tmp_path)])
     assert stop.value.code == 2
