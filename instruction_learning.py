@@ -1087,10 +1087,10 @@ def start_run(cfg: Config, run_dir: Path, resume: bool = False, log=print,
             ", ".join(f"{m} {int(c)}/{len(cur.slots)}" for m, c in zip(motions, counts)))
         if rehearsed:       # the new motions keep 1 - share of the episodes
             share = cfg.rehearse_share
-            env.motion_weights = np.concatenate([
-                env.motion_weights * (1.0 - share), np.full(len(rehearsed), share / len(rehearsed))])
-            motions = motions + list(rehearsed)
             n = len(rehearsed)
+            env.motion_weights = np.concatenate([env.motion_weights * (1.0 - share),
+                                                 np.full(n, share / n)])
+            motions = motions + list(rehearsed)
             log(f"rehearse: {n} motion{'s' * (n != 1)} beside them "
                 f"({', '.join(list(rehearsed)[:5])}{', ...' * (n > 5)}), {share:.0%} of the "
                 f"episodes")
