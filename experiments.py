@@ -560,6 +560,14 @@ def ablation_config(base: Config, variant: str, motion: str, clip: Clip, seed: i
     return dataclasses.replace(cfg, k_b=float(variant[2:]))
 
 
+def config_differences(state: dict, cfg) -> dict:
+    """The settings in which a checkpoint's run differs from cfg, {name: (then, now)}, leaving
+    out those a run may change on the way (threads, checkpoints, the planned curriculum)."""
+    ignore = ("threads", "torch_threads", "checkpoint_every", "curriculum")
+    return {k: (v, getattr(cfg, k)) for k, v in state["config"].items()
+            if k not in ignore and hasattr(cfg, k) and v != getattr(cfg, k)}
+
+
 def ablation_run(cfg: Config, clip: Clip, run_dir: Path, eval_every: int, episodes: int = 10,
                  log=print) -> bool:
     """Train one variant (resuming if run_dir holds a checkpoint) and evaluate it every
@@ -570,9 +578,7 @@ def ablation_run(cfg: Config, clip: Clip, run_dir: Path, eval_every: int, episod
     if resume:
         state = load_checkpoint(run_dir, True, AblationConfig)
         # a folder left by another experiment (another budget, say) is not resumed as this one
-        ignore = ("threads", "torch_threads", "checkpoint_every", "curriculum")
-        differ = {k: (v, getattr(cfg, k)) for k, v in state["config"].items()
-                  if k not in ignore and hasattr(cfg, k) and v != getattr(cfg, k)}
+        differ = config_differences(state, cfg)
         if differ:
             raise CheckpointError(f"{run_dir}: holds a run with another config (checkpoint vs "
                                   f"now: {differ}); delete it or use another --run-dir")
@@ -833,9 +839,7 @@ def leave_out(base: Config, folds: list[list[str]], run_dir: str | os.PathLike,
         resume = (folder / "checkpoint.pt").is_file()
         if resume:      # a fold run trained with other settings is not this fold's (ablation too)
             state = load_checkpoint(folder)
-            ignore = ("threads", "torch_threads", "checkpoint_every", "curriculum")
-            differ = {k: (v, getattr(cfg, k)) for k, v in state["config"].items()
-                      if k not in ignore and hasattr(cfg, k) and v != getattr(cfg, k)}
+            differ = config_differences(state, cfg)
             if differ:
                 raise CheckpointError(f"{folder}: holds a run with other settings (checkpoint "
                                       f"vs now: {differ}); delete it or give another --run-dir")
