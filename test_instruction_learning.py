@@ -2283,7 +2283,7 @@ def test_robustness_command_sweeps_and_reports(tmp_path):
     il.save_clip(_prepared_stand(seconds=1.0), path)
     out = tmp_path / "robust.json"
     result = run_cli("robustness", "none", "--motions", str(path), "--episodes", "2",
-                     "--pushes", "0,2,2000", "--push-interval", "0.2", "--masses", "0.9,1.0,1.1",
+                     "--pushes", "0,2,1000", "--push-interval", "0.2", "--masses", "0.9,1.0,1.1",
                      "--frictions", "1.0",
                      "--json", str(out))
     assert result.returncode == 0, result.stderr
@@ -2894,9 +2894,13 @@ def test_2_outputs_that_are_not_regular_files_are_refused_before_any_work(capsys
     (tmp_path / "figs" / "fig5_tracking_error.png").symlink_to(target)
     clip = tmp_path / "clip"
     write_h2o(clip)
+    # not a regular file: a FIFO of the test's own, not the issue's /dev/full, which a
+    # regression (as root) would replace by a JSON file for every later user of the machine
+    pipe = tmp_path / "pipe.json"
+    os.mkfifo(pipe)
     for args, message in (
-            (["--eval", "none", "--motions", "wave_left", "--json", "/dev/full"],
-             "--json /dev/full: is not a regular file"),
+            (["--eval", "none", "--motions", "wave_left", "--json", pipe],
+             "--json .*pipe.json: is not a regular file"),
             (["--eval", "none", "--motions", "wave_left", "--json", link],
              "--json .*link.json: is a symbolic link"),
             (["--play", "shipped/policy.pt", "--motion", "wave_left", "--video", gif],
@@ -2905,12 +2909,12 @@ def test_2_outputs_that_are_not_regular_files_are_refused_before_any_work(capsys
             (["convert", clip, npz], "output .*link.clip.npz: is a symbolic link"),
             (["figures", "shipped", "--out", tmp_path / "figs"],
              "fig5_tracking_error.png: is a symbolic link"),
-            (["clips", "--motions", "wave_left", "--json", "/dev/full"], "not a regular file")):
+            (["clips", "--motions", "wave_left", "--json", pipe], "not a regular file")):
         rc, out, err = run_main(capsys, *args)
         assert rc == 2 and re.search(message, err) and "Traceback" not in err, (args, err)
         assert "wave_left" not in out and "wrote" not in out       # before any work
     assert target.read_text() == "keep me" and link.is_symlink() and npz.is_symlink()
-    assert os.path.exists("/dev/full") and not os.path.isfile("/dev/full")
+    assert pipe.is_fifo()
     with pytest.raises(il.OutputError, match="is a symbolic link"):
         il.write_json_atomic(link, {})                 # and below the command line too
     assert link.is_symlink() and target.read_text() == "keep me"
