@@ -33,7 +33,8 @@ from instruction_learning import (  # noqa: F401  (the method's public functions
     CLIPS_DIR, CheckpointError, Clip, Config, InstructionEnv, JOINT_NAMES, MOTIONS,
     MotionFileError, NUM_JOINTS, OBS_JOINT_POS, OBS_SIZE, OutputError, PAPER_FAMILY,
     POLICY_KEYS, SCENE_XML, TRAINING_PERTURBATIONS, add_config_flags, anchor_planted_feet,
-    EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_TRAINING_FAILED, TrainingError, in_interval,
+    CONFIG_RANGES, EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_TRAINING_FAILED, TrainingError,
+    in_interval,
     append_jsonl, atomic_path, check_output, collect_rollout, config_from_args, evaluate,
     evaluate_clip, find_motion, given_settings, h1_kinematics, load_checkpoint, load_model,
     load_motion, load_motions, load_policy, mean_action, motion_paths, pose_h1, ppo_update,
@@ -1418,12 +1419,14 @@ def _run(args: argparse.Namespace, argv: list[str], parser: argparse.ArgumentPar
             parser.error("--pushes, --masses, --frictions: expected comma-separated numbers")
         if args.episodes < 1 or not 0 < args.min_completed <= 1:
             parser.error("--episodes must be >= 1 and --min-completed in (0, 1]")
-        if not all(np.isfinite(v) for vs in values.values() for v in vs) or \
-                min(values["pushes"]) < 0 or max(values["pushes"]) > 1000 or \
-                not 0 < min(values["masses"] + values["frictions"]) <= \
-                max(values["masses"] + values["frictions"]) <= 10:
-            parser.error("--pushes must be finite numbers in [0, 1000] N s, --masses and "
-                         "--frictions finite scales in (0, 10]")
+        # each value as the Config setting it becomes (push_impulse, mass_scale_*, ...) allows
+        ranges = {k: CONFIG_RANGES[name] for k, name in (
+            ("pushes", "push_impulse"), ("masses", "mass_scale_max"),
+            ("frictions", "friction_scale_max"))}
+        if not all(np.isfinite(v) and in_interval(v, ranges[k])
+                   for k, vs in values.items() for v in vs):
+            parser.error(f"--pushes must be finite numbers in {ranges['pushes']} N s, --masses "
+                         f"and --frictions finite scales in {ranges['masses']}")
         if args.json:
             check_output(args.json, "--json")
         motion_paths(args.motions, args.clips)
