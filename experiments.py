@@ -34,7 +34,7 @@ from instruction_learning import (  # noqa: F401  (the method's public functions
     MotionFileError, NUM_JOINTS, OBS_JOINT_POS, OBS_SIZE, OutputError, PAPER_FAMILY,
     POLICY_KEYS, SCENE_XML, TRAINING_PERTURBATIONS, add_config_flags, anchor_planted_feet,
     CONFIG_RANGES, EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_TRAINING_FAILED, TrainingError,
-    in_interval,
+    in_interval, BackendError, check_device,
     append_jsonl, atomic_path, check_output, collect_rollout, config_from_args, evaluate,
     evaluate_clip, find_motion, given_settings, h1_kinematics, load_checkpoint, load_model,
     load_motion, load_motions, load_policy, mean_action, motion_paths, pose_h1, ppo_update,
@@ -1023,8 +1023,8 @@ def bench(cfg: Config, steps: int = 1000, json_path: str | None = None,
         physics work (random actions make the robots flail and fall: more contacts than
         standing). ratio = env / physics: the share of time that is physics.
     For comparison, the other two ways to step many copies replay the same states: a Python
-    loop of mj_step over one MjData per copy (one thread), and mujoco.rollout's thread pool."""
-    from mujoco import rollout
+    loop of mj_step over one MjData per copy (one thread), and mujoco.rollout's thread pool
+    (backend batch only: with --backend warp, physics is MuJoCo Warp on --device)."""
     n, sub = cfg.num_envs, cfg.substeps
     nthread = cfg.threads or os.cpu_count()
     env = InstructionEnv(cfg)
@@ -1060,32 +1060,11 @@ def bench(cfg: Config, steps: int = 1000, json_path: str | None = None,
                "num_envs": n, "substeps": sub, "physics_dt": cfg.physics_dt,
                "threads": nthread, "control_steps_per_round": k, "rounds": rounds}
     del env, batch
+    if cfg.backend == "warp":
+        results.update(backend="warp", device=cfg.device)
+    else:
+        results.update(_cpu_comparisons(cfg, model, recorded, k))
 
-    # The same recorded states, stepped the two other ways.
-    integration, full = mujoco.mjtState.mjSTATE_INTEGRATION, mujoco.mjtState.mjSTATE_FULLPHYSICS
-    datas = [mujoco.MjData(model) for _ in range(max(n, nthread))]
-
-    def loop():
-        for states in recorded:
-            for d, state in zip(datas, states):
-                mujoco.mj_setState(model, d, state, integration)
-                mujoco.mj_step(model, d, sub)
-    results["mj_step_loop_1thread_steps_per_s"] = n * k / _seconds(loop)
-
-    full_states = np.empty((k, n, mujoco.mj_stateSize(model, full)))
-    controls = np.empty((k, n, 1, model.nu))
-    for i, states in enumerate(recorded):
-        for j, state in enumerate(states):
-            mujoco.mj_setState(model, datas[0], state, integration)
-            mujoco.mj_getState(model, datas[0], full_states[i, j], full)
-            controls[i, j, 0] = datas[0].ctrl
-    out = np.empty((n, sub, full_states.shape[-1]))
-    with rollout.Rollout(nthread=nthread) as pool:
-        def roll():
-            for i in range(k):
-                pool.rollout(model, datas[:nthread], full_states[i],
-                             np.repeat(controls[i], sub, axis=1), nstep=sub, state=out)
-        results["rollout_steps_per_s"] = n * k / _seconds(roll)
 
     # The training loop: a real training run for a few PPO updates (the first one, which
     # pays for warming up, is left out), its time split into physics, the rest of the
@@ -1121,15 +1100,19 @@ def bench(cfg: Config, steps: int = 1000, json_path: str | None = None,
                                            results["bound_update_12M_hours"]) / \
             results["projected_12M_hours"]
 
+    warp = cfg.backend == "warp"
     print(f"H1 benchmark: {n} copies, {sub} physics substeps of {cfg.physics_dt} s per "
-          f"{cfg.control_dt} s control step, {nthread} threads, random actions, "
-          f"median of {rounds} rounds of {k} control steps")
-    print(f"  physics only (Batch.step)       {results['physics_steps_per_s']:8.0f} control steps/s")
-    print(f"  environment (Eqs. 2-6, resets)  {results['env_steps_per_s']:8.0f} control steps/s")
-    print(f"  ratio env / physics             {results['ratio']:8.2f}")
-    print(f"  for comparison, the same physics stepped by a Python loop of mj_step (1 thread): "
-          f"{results['mj_step_loop_1thread_steps_per_s']:.0f}; by mujoco.rollout "
-          f"({nthread} threads): {results['rollout_steps_per_s']:.0f} control steps/s")
+          f"{cfg.control_dt} s control step, " +
+          (f"MuJoCo Warp on {cfg.device}" if warp else f"{nthread} threads") +
+          f", random actions, median of {rounds} rounds of {k} control steps")
+    print(f"  physics only ({'WarpBatch' if warp else 'Batch'}.step)"
+          f"{' ' * (7 - 4 * warp)}{results['physics_steps_per_s']:10.0f} control steps/s")
+    print(f"  environment (Eqs. 2-6, resets)  {results['env_steps_per_s']:10.0f} control steps/s")
+    print(f"  ratio env / physics             {results['ratio']:10.2f}")
+    if not warp:
+        print(f"  for comparison, the same physics stepped by a Python loop of mj_step (1 "
+              f"thread): {results['mj_step_loop_1thread_steps_per_s']:.0f}; by mujoco.rollout "
+              f"({nthread} threads): {results['rollout_steps_per_s']:.0f} control steps/s")
     if train_updates > 0:
         r = results
         print(f"  training loop ({r['train_updates']} PPO updates, {r['train_samples']} samples): "
@@ -1147,6 +1130,39 @@ def bench(cfg: Config, steps: int = 1000, json_path: str | None = None,
     if json_path:
         write_json_atomic(json_path, results)
         print(f"  written to {json_path}")
+    return results
+
+
+def _cpu_comparisons(cfg: Config, model, recorded: list, k: int) -> dict:
+    """The recorded states stepped the two other ways on the CPU: a Python loop of mj_step
+    (one thread) and mujoco.rollout's thread pool."""
+    from mujoco import rollout
+    n, sub, nthread = cfg.num_envs, cfg.substeps, cfg.threads or os.cpu_count()
+    integration, full = mujoco.mjtState.mjSTATE_INTEGRATION, mujoco.mjtState.mjSTATE_FULLPHYSICS
+    datas = [mujoco.MjData(model) for _ in range(max(n, nthread))]
+    results = {}
+
+    def loop():
+        for states in recorded:
+            for d, state in zip(datas, states):
+                mujoco.mj_setState(model, d, state, integration)
+                mujoco.mj_step(model, d, sub)
+    results["mj_step_loop_1thread_steps_per_s"] = n * k / _seconds(loop)
+
+    full_states = np.empty((k, n, mujoco.mj_stateSize(model, full)))
+    controls = np.empty((k, n, 1, model.nu))
+    for i, states in enumerate(recorded):
+        for j, state in enumerate(states):
+            mujoco.mj_setState(model, datas[0], state, integration)
+            mujoco.mj_getState(model, datas[0], full_states[i, j], full)
+            controls[i, j, 0] = datas[0].ctrl
+    out = np.empty((n, sub, full_states.shape[-1]))
+    with rollout.Rollout(nthread=nthread) as pool:
+        def roll():
+            for i in range(k):
+                pool.rollout(model, datas[:nthread], full_states[i],
+                             np.repeat(controls[i], sub, axis=1), nstep=sub, state=out)
+        results["rollout_steps_per_s"] = n * k / _seconds(roll)
     return results
 
 
@@ -1508,6 +1524,11 @@ def _run(args: argparse.Namespace, argv: list[str], parser: argparse.ArgumentPar
     elif args.command == "bench":
         if args.control_steps < 10:
             parser.error(f"--control-steps must be at least 10, got {args.control_steps}")
+        try:
+            check_device(cfg)
+        except BackendError as error:
+            print(f"error: {error}", file=sys.stderr)
+            return 2
         if args.json:
             try:
                 check_output(args.json, "--json")

@@ -44,6 +44,7 @@ import errno
 import json
 import numbers
 import os
+import re
 import sys
 import tempfile
 import time
@@ -224,6 +225,10 @@ class Config:
                           "override them: " + "; ".join(f"{n}: {describe_preset(n)}"
                                                         for n in PRESETS))
     # --- system: how the run uses the machine (may change on --resume), reproducibility
+    backend: str = setting("batch", "", "physics: batch (mujoco.batch, CPU threads) or warp "
+                           "(MuJoCo Warp, pip install -r requirements-warp.txt)")
+    device: str = setting("cpu", "", "where warp steps the copies and the networks run: cpu "
+                          "or cuda (a GPU; cuda:1 the second)")
     threads: int = setting(0, "[0, inf)", "physics threads (0: all cores)")
     torch_threads: int = setting(0, "[0, inf)", "threads for the networks (0: all cores)")
     precision: str = setting("auto", "", "the actor's matrix products: bf16, fp32 or auto "
@@ -443,6 +448,158 @@ def load_model(physics_dt: float | None = None) -> mujoco.MjModel:
     return model
 
 
+# --- the physics backend: what steps the N copies (Config backend)
+# "batch": mujoco.batch.Batch, the copies on a CPU thread pool, float64. "warp": MuJoCo Warp
+# (optional: requirements-warp.txt), the copies as "worlds" on a GPU (device cuda) or on
+# Warp's CPU device, float32. Both read the same model file. The environment only ever
+# touches the host arrays below (one row of mjSTATE_INTEGRATION per copy, as Batch keeps
+# them); WarpBatch sends the rows to the device before each control step's substeps and
+# reads them back after, so Eqs. (2)-(6), resets and perturbations are the same numpy code.
+STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
+
+
+class BackendError(RuntimeError):
+    """--backend or --device asks for what this installation does not have."""
+
+
+def make_physics(model: mujoco.MjModel, cfg: Config):
+    """The N copies' physics: mujoco.batch.Batch or, with backend "warp", a WarpBatch."""
+    if cfg.backend == "batch":
+        return mujoco.batch.Batch(model, cfg.num_envs, nthread=cfg.threads)
+    return WarpBatch(model, cfg.num_envs, cfg.device)
+
+
+def import_warp():
+    """mujoco_warp and warp, or one line saying how to install them."""
+    try:
+        import warp
+        import mujoco_warp
+    except ImportError as error:
+        raise BackendError(f"--backend warp needs MuJoCo Warp ({error.name} is not "
+                           f"installed): pip install -r requirements-warp.txt") from None
+    warp.config.log_level = warp.LOG_WARNING     # not a line per kernel module loaded
+    return mujoco_warp, warp
+
+
+_WARP_NOTED = []      # the first WarpBatch of a process says that its first step compiles
+
+
+def check_device(cfg: Config) -> None:
+    """A clear error, before any work, when --backend/--device ask for what is missing."""
+    if cfg.backend == "warp":
+        _, wp = import_warp()
+        if cfg.device != "cpu" and not wp.is_cuda_available():
+            raise BackendError(f"--device {cfg.device}: Warp finds no CUDA GPU here "
+                               f"(--device cpu runs Warp on the CPU)")
+    if cfg.device != "cpu":
+        import torch
+        if not torch.cuda.is_available():
+            raise BackendError(f"--device {cfg.device}: this torch has no CUDA GPU "
+                               f"(torch {torch.__version__}; the networks need torch's CUDA "
+                               f"build: requirements-warp.txt says how)")
+
+
+class WarpBatch:
+    """The part of mujoco.batch.Batch's interface InstructionEnv uses, over MuJoCo Warp:
+    `state` (N, nstate) host rows and their views (qpos, qvel, ctrl, eq_active, mocap_pos,
+    mocap_quat, bind("xfrc_applied")), step(nstep), reset(ids), xpos, warning,
+    expand(field) + set_const() for per-copy masses and frictions."""
+
+    def __init__(self, model: mujoco.MjModel, nsim: int, device: str = "cpu"):
+        mjw, wp = import_warp()
+        self.mjw, self.wp, self.model, self.nsim = mjw, wp, model, nsim
+        self.device = wp.get_device(device)
+        self.nstate = mujoco.mj_stateSize(model, STATE_SPEC)
+        data = mujoco.MjData(model)
+        self.reset_row = np.empty(self.nstate)           # the model's default state
+        mujoco.mj_getState(model, data, self.reset_row, STATE_SPEC)
+        self.state = np.tile(self.reset_row, (nsim, 1))
+        # mj_getState's order: each component of the spec in the order of its bit
+        offset, self._views = 0, {}
+        for bit in sorted(int(b) for b in mujoco.mjtState.__members__.values()
+                          if int(b) & (int(b) - 1) == 0 and int(b) & int(STATE_SPEC)):
+            size = mujoco.mj_stateSize(model, bit)
+            self._views[mujoco.mjtState(bit).name.removeprefix("mjSTATE_").lower()] = \
+                slice(offset, offset + size)
+            offset += size
+        assert offset == self.nstate
+        rows = lambda name: self.state[:, self._views[name]]       # noqa: E731 (views)
+        self.qpos, self.qvel, self.ctrl = rows("qpos"), rows("qvel"), rows("ctrl")
+        self.eq_active, self.mocap_pos = rows("eq_active"), rows("mocap_pos").reshape(
+            nsim, model.nmocap, 3)
+        self.mocap_quat = rows("mocap_quat").reshape(nsim, model.nmocap, 4)
+        self.xpos = np.zeros((nsim, model.nbody, 3))
+        self.warning = np.zeros((nsim, len(data.warning), 2), dtype=np.int64)  # never raised
+        self._expanded: dict[str, np.ndarray] = {}
+        with wp.ScopedDevice(self.device):
+            self.m = mjw.put_model(model)
+            # contacts: the feet's boxes on the floor (4-8 per foot) and the self-collisions
+            self.d = mjw.put_data(model, data, nworld=nsim, nconmax=64, njmax=256)
+            self.rows = wp.zeros((nsim, self.nstate), dtype=float)
+        self._graph = None      # cuda: the substeps captured once as a graph and replayed
+        self._loaded = False    # (a graph is captured after one plain step has loaded kernels)
+        if not _WARP_NOTED:
+            _WARP_NOTED.append(True)
+            print(f"MuJoCo Warp {mjw.__version__} on {self.device}: the first step compiles "
+                  f"its kernels (a minute or more the first time; cached after that)",
+                  flush=True)
+
+    def bind(self, name: str) -> np.ndarray:
+        if name != "xfrc_applied":
+            raise KeyError(f"WarpBatch binds xfrc_applied only, not {name!r}")
+        return self.state[:, self._views["xfrc_applied"]].reshape(self.nsim, -1, 6)
+
+    def expand(self, name: str) -> np.ndarray:
+        """A per-copy (N, ...) host array of model field `name`; set_const() sends it."""
+        if name not in self._expanded:
+            value = getattr(self.model, name)
+            self._expanded[name] = np.repeat(value[None], self.nsim, axis=0)
+        return self._expanded[name]
+
+    def expanded(self, name: str) -> np.ndarray:
+        return self._expanded[name] if name in self._expanded else \
+            np.repeat(getattr(self.model, name)[None], self.nsim, axis=0)
+
+    # what set_const derives from masses and inertias: one per world as well
+    DERIVED = ("body_subtreemass", "body_invweight0", "dof_invweight0", "actuator_acc0")
+
+    def set_const(self) -> None:
+        wp = self.wp
+        with wp.ScopedDevice(self.device):
+            if any(getattr(self.m, name).shape[0] != self.nsim for name in self._expanded):
+                # first time: a model whose expanded fields (and what derives from them)
+                # hold one value per world; a captured graph holds the old arrays
+                batched = {name: self.nsim for name in (*self._expanded, *self.DERIVED)}
+                self.m, self._graph = self.mjw.put_model(self.model, batch_sizes=batched), None
+            for name, value in self._expanded.items():
+                field = getattr(self.m, name)
+                field.assign(wp.array(value.astype(np.float32), dtype=field.dtype))
+            self.mjw.set_const(self.m, self.d)
+
+    def reset(self, ids, stage=None) -> None:
+        self.state[np.asarray(ids)] = self.reset_row
+
+    def step(self, nstep: int = 1) -> None:
+        wp, mjw = self.wp, self.mjw
+        with wp.ScopedDevice(self.device):
+            self.rows.assign(self.state.astype(np.float32))
+            mjw.set_state(self.m, self.d, self.rows, int(STATE_SPEC))
+            if self.device.is_cuda and self._loaded:   # one graph launch for the substeps
+                if self._graph is None or self._graph[0] != nstep:
+                    with wp.ScopedCapture() as capture:
+                        for _ in range(nstep):
+                            mjw.step(self.m, self.d)
+                    self._graph = (nstep, capture.graph)
+                wp.capture_launch(self._graph[1])
+            else:
+                for _ in range(nstep):
+                    mjw.step(self.m, self.d)
+                self._loaded = True
+            mjw.get_state(self.m, self.d, self.rows, int(STATE_SPEC))
+            self.state[:] = self.rows.numpy()
+            self.xpos[:] = self.d.xpos.numpy()
+
+
 # ff_posture_deg: one degree of "stand more bent" -- knees +1, hip and ankle pitches -1/2 each.
 # H1's hip, knee and ankle pitch about parallel axes, so the foot's pitch (their sum plus the
 # pelvis's) is unchanged and, with thigh and shank of equal length, the ankle stays under the hip.
@@ -498,7 +655,7 @@ class InstructionEnv:
         self.feet = [self.model.body(f"{side}_ankle_link").id for side in ("left", "right")]
         self.ref_feet = [feet_yaw_and_position(c, self.model)[1] for c in self.clips] \
             if cfg.k_f else None
-        self.batch = mujoco.batch.Batch(self.model, self.n, nthread=cfg.threads)
+        self.batch = make_physics(self.model, cfg)        # Batch or WarpBatch (backend)
         # Live (N, ...) views of the batch's state rows: writing them sets the simulation state.
         self.qpos, self.qvel, self.ctrl = self.batch.qpos, self.batch.qvel, self.batch.ctrl
         self.eq_active, self.mocap_pos = self.batch.eq_active, self.batch.mocap_pos
@@ -911,6 +1068,8 @@ HALF_LOG_2PI = 0.5 * float(np.log(2 * np.pi))
 def use_bf16(cfg: Config) -> bool:
     """Whether the actor's matrix products run in bfloat16 (Config.precision)."""
     import torch
+    if cfg.device != "cpu":     # torch.autocast("cpu") below; a GPU runs float32 (TF32)
+        return False
     if cfg.precision == "auto":
         return cpu_has_bf16() and bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
     return cfg.precision == "bf16"
@@ -1004,7 +1163,7 @@ def schedule(start: float, end: float, progress: float) -> float:
 # What may change when a run is resumed: how it uses the machine, and its length (--steps, to
 # extend a run: the schedules of the learning rate, epsilon and beta then stretch to the new end).
 RESUME_OVERRIDES = ("threads", "torch_threads", "checkpoint_every", "steps", "eval_every",
-                    "eval_episodes", "stop_at_bar")
+                    "eval_episodes", "stop_at_bar", "backend", "device")
 
 
 @dataclass
@@ -1064,6 +1223,7 @@ def start_run(cfg: Config, run_dir: Path, resume: bool = False, log=print,
         if changed:
             log("resume: applied " + ", ".join(f"--{k.replace('_', '-')} {old} -> {new}"
                                                for k, (old, new) in changed.items()))
+    check_device(cfg)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     clips = load_motions(cfg)
@@ -1094,7 +1254,7 @@ def start_run(cfg: Config, run_dir: Path, resume: bool = False, log=print,
             log(f"rehearse: {n} motion{'s' * (n != 1)} beside them "
                 f"({', '.join(list(rehearsed)[:5])}{', ...' * (n > 5)}), {share:.0%} of the "
                 f"episodes")
-    agent = make_agent(cfg)
+    agent = make_agent(cfg).to(cfg.device)       # (device cuda: the networks on the GPU)
     optimizer = torch.optim.Adam(agent.parameters(), lr=cfg.learning_rate, eps=1e-5)
     run = Run(cfg, run_dir, env, cur, motions, agent, optimizer, RunningNorm(cfg.obs_size),
               rng, obs=None, ep_return=np.zeros(cfg.num_envs),
@@ -1185,9 +1345,10 @@ def collect_rollout(run: Run) -> dict[str, np.ndarray]:
     act_dtype = torch.bfloat16 if bf16 else torch.float32
     acting = copy.deepcopy(run.agent["actor"]).to(act_dtype) if bf16 else run.agent["actor"]
     critic = run.agent["critic"]
+    device = cfg.device           # the networks' (the arrays below stay numpy, on the host)
     if env.random_dynamics:            # robustness: new masses and frictions
         env.sample_dynamics()
-    log_std = run.agent.log_std.detach().numpy().copy()
+    log_std = run.agent.log_std.detach().cpu().numpy().copy()
     std = np.exp(log_std)
     obs = run.obs
     for t in range(T):
@@ -1196,7 +1357,7 @@ def collect_rollout(run: Run) -> dict[str, np.ndarray]:
         norm.update(obs)
         o = norm(obs).astype(np.float32)
         with torch.inference_mode():
-            mean = acting(torch.from_numpy(o).to(act_dtype)).float().numpy()
+            mean = acting(torch.from_numpy(o).to(device, act_dtype)).float().cpu().numpy()
         # a ~ N(mean, std), and log pi(a) = sum -(a - mean)^2 / 2 std^2 - log std
         # - log(2 pi) / 2: written out in numpy, as torch.distributions costs more than the
         # network itself on 24 rows
@@ -1215,7 +1376,7 @@ def collect_rollout(run: Run) -> dict[str, np.ndarray]:
         if trunc.any():
             with torch.no_grad():
                 fo = torch.from_numpy(norm(info["final_obs"][trunc]).astype(np.float32))
-                buf["next_values"][t][trunc] = critic(fo).squeeze(-1).numpy()
+                buf["next_values"][t][trunc] = critic(fo.to(device)).squeeze(-1).cpu().numpy()
         run.ep_return += reward
         run.ep_length += 1
         for i in np.flatnonzero(done):    # (return, length, reached the end)
@@ -1230,8 +1391,9 @@ def collect_rollout(run: Run) -> dict[str, np.ndarray]:
     # V(s_t) of every step at once: the critic does not change during the rollout, so one
     # pass over the T x N observations gives the values 853 passes of 24 rows would
     with torch.inference_mode():
-        buf["values"][:] = critic(torch.from_numpy(buf["obs"].reshape(T * N, -1))).reshape(T, N)
-        last_value = critic(torch.from_numpy(norm(obs).astype(np.float32))).numpy()
+        all_obs = torch.from_numpy(buf["obs"].reshape(T * N, -1)).to(device)
+        buf["values"][:] = critic(all_obs).reshape(T, N).cpu().numpy()
+        last_value = critic(torch.from_numpy(norm(obs).astype(np.float32)).to(device)).cpu().numpy()
     following = np.concatenate([buf["values"][1:], last_value.T], axis=0)
     buf["next_values"] += (1.0 - buf["dones"]) * following
     return buf
@@ -1257,13 +1419,13 @@ def ppo_update(run: Run, buf: dict[str, np.ndarray]) -> dict:
         group["lr"] = lr
     advantages, returns = gae(buf["rewards"], buf["values"], buf["next_values"], buf["dones"],
                               cfg.gamma, cfg.gae_lambda)
-    flat = {k: torch.from_numpy(v.reshape(T * N, *v.shape[2:])) for k, v in (
+    flat = {k: torch.from_numpy(v.reshape(T * N, *v.shape[2:])).to(cfg.device) for k, v in (
         ("obs", buf["obs"]), ("actions", buf["actions"]), ("logp", buf["logp"]),
         ("advantages", advantages), ("returns", returns))}
     bf16 = use_bf16(cfg)          # once: it reads /proc/cpuinfo
     stats = []
     for _ in range(cfg.epochs):
-        order = torch.from_numpy(run.rng.permutation(T * N))
+        order = torch.from_numpy(run.rng.permutation(T * N)).to(cfg.device)
         for lo in range(0, T * N - cfg.minibatch_size + 1, cfg.minibatch_size):
             idx = order[lo:lo + cfg.minibatch_size]
             loss, info = ppo_loss(run.agent, flat["obs"][idx], flat["actions"][idx],
@@ -1387,6 +1549,8 @@ def train(cfg: Config, run_dir: str | os.PathLike, resume: bool = False, log=pri
     every checkpoint_every steps, at the end, on Ctrl-C / SIGTERM). resume: continue from
     run_dir/checkpoint.pt. Returns the last metrics row."""
     with training_run(cfg, run_dir, resume, log, resume_overrides) as run:
+        if run.cfg.eval_every and run.step == 0:   # the starting policy: a fine-tune's may
+            evaluate_run(run, log)                 # play the motion already (step 0)
         while run.step < run.cfg.steps and not run.stop and not reached_bar(run):
             train_one_update(run, log)
             if evaluation_due(run):     # ours: time to result (Config "time to result")
@@ -1458,8 +1622,10 @@ def load_policy(checkpoint: str | os.PathLike):
 def mean_action(agent, norm: RunningNorm, obs: np.ndarray, action_clip: float) -> np.ndarray:
     """u_nn of the policy's mean action (deterministic play, as evaluation in the paper)."""
     import torch
+    device = agent.log_std.device           # (a run on device cuda evaluates there)
     with torch.no_grad():
-        a = agent["actor"](torch.from_numpy(norm(obs).astype(np.float32))).numpy()
+        a = agent["actor"](torch.from_numpy(norm(obs).astype(np.float32)).to(device))
+    a = a.cpu().numpy()
     return network_to_u_nn(a.astype(np.float64), action_clip)
 
 
@@ -1672,7 +1838,7 @@ def _learning_command(args: argparse.Namespace, argv: list[str],
     given = given_settings(argv)
     overrides = {k: getattr(args, k) for k in given - {"motions", "clips"}}
     try:
-        Config(**overrides)    # validate the flags given before any work
+        check_device(Config(**overrides))    # validate the flags given before any work
     except ValueError as error:
         parser.error(str(error))
     if args.eval:
@@ -1785,7 +1951,7 @@ def _main(argv: list[str] | None = None) -> int:
             return _convert_command(args, parser)
         if args.command is None:
             return _learning_command(args, argv, parser)
-    except (MotionFileError, CheckpointError, OutputError) as error:
+    except (MotionFileError, CheckpointError, OutputError, BackendError) as error:
         print(f"error: {error}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except TrainingError as error:
@@ -2860,6 +3026,10 @@ def check_config(cfg) -> None:
     if cfg.preset not in PRESETS:
         raise ValueError(f"preset (--preset) must be one of {', '.join(PRESETS)}, got "
                          f"{cfg.preset!r}")
+    if cfg.backend not in ("batch", "warp"):
+        raise ValueError(f"backend (--backend) must be batch or warp, got {cfg.backend!r}")
+    if not re.fullmatch(r"cpu|cuda(:\d+)?", cfg.device):
+        raise ValueError(f"device (--device) must be cpu, cuda or cuda:N, got {cfg.device!r}")
     if cfg.precision not in ("auto", "bf16", "fp32"):
         raise ValueError(f"precision must be auto, bf16 or fp32, got {cfg.precision!r}")
     if cfg.rehearse and not cfg.mix_motions:

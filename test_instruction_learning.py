@@ -1695,6 +1695,155 @@ def test_a_short_training_run_makes_episodes_longer(tmp_path):
     assert last > 1.05 * first, (first, last)
 
 
+# ============================================================================== physics backends
+# --backend warp steps the copies with MuJoCo Warp (optional: requirements-warp.txt). These
+# tests step the same clips, states and actions through both backends and compare.
+try:
+    import mujoco_warp  # noqa: F401
+    HAVE_WARP = True
+except ImportError:
+    HAVE_WARP = False
+needs_warp = pytest.mark.skipif(not HAVE_WARP, reason="mujoco-warp is not installed "
+                                "(pip install -r requirements-warp.txt)")
+
+# Tolerances, Warp (float32) against Batch (float64), the same model and solver settings.
+# From one identical state, a control step agrees to float32's resolution (~1e-7 rad in the
+# joint angles, ~1e-5 rad/s in the velocities). The first step after a reset can differ by
+# more: prepare_clip stands the soles exactly on the floor (distance 1e-17 m), where float32
+# rounding decides whether a sole touches in the first substep (Batch: not on wave_left,
+# Warp: yes), a few 1e-4 rad on the ankle, carried along after that. The orientation error
+# itself is only resolved to ~0.03 deg in float32 (the arccos of a quaternion product near
+# 1). Under a feedback policy the two feed back into the actions: a closed loop, looser.
+REPLAY_TOL = {"qpos": 2e-3, "qvel": 5e-2, "pos_err": 1e-3, "angle_deg": 0.1, "reward": 3e-3}
+POLICY_TOL = {"qpos": 0.1, "qvel": 3.0, "pos_err": 0.02, "angle_deg": 5.0, "reward": 0.05}
+
+
+def _both_backends(motion: str, steps: int, act, num_envs: int = 3, **settings):
+    """Step `motion` `steps` control steps on Batch and on Warp (CPU device), actions
+    act(obs) per backend; the largest difference of each quantity, and whether the two ever
+    disagreed on a termination."""
+    cfg = il.Config(num_envs=num_envs, threads=1, motions=motion, **settings)
+    clip = il.load_motions(cfg)[motion]
+    envs = [il.InstructionEnv(dataclasses.replace(cfg, backend=b), clip)
+            for b in ("batch", "warp")]
+    obs = [e.reset() for e in envs]
+    worst = dict.fromkeys(REPLAY_TOL, 0.0)
+    terminated_alike = True
+    for _ in range(steps):
+        out = [e.step(act(o)) for e, o in zip(envs, obs)]
+        obs = [o[0] for o in out]
+        (b, w) = out
+        for name, x, y in (("qpos", envs[0].qpos, envs[1].qpos),
+                           ("qvel", envs[0].qvel, envs[1].qvel),
+                           ("pos_err", b[4]["pos_err"], w[4]["pos_err"]),
+                           ("angle_deg", b[4]["angle_deg"], w[4]["angle_deg"]),
+                           ("reward", b[1], w[1])):
+            worst[name] = max(worst[name], float(np.abs(x - y).max()))
+        terminated_alike &= bool((b[2] == w[2]).all())
+        np.testing.assert_allclose(b[0], w[0], atol=REPLAY_TOL["qvel"] * 100)  # (obs: sane)
+    return worst, terminated_alike, envs
+
+
+@pytest.mark.slow
+@needs_warp
+@pytest.mark.parametrize("motion", ["golf", "wave_left"])
+def test_warp_and_batch_agree_on_a_replayed_clip(motion):
+    """1 s (50 control steps, 200 physics steps) of pure replay: qpos, qvel, the observation,
+    the reward and the termination of every copy agree to REPLAY_TOL."""
+    worst, alike, envs = _both_backends(motion, 50, lambda o: np.zeros((len(o), 19)), k_b=0.0)
+    assert alike
+    for name, tol in REPLAY_TOL.items():
+        assert worst[name] <= tol, (name, worst[name], tol)
+    np.testing.assert_allclose(envs[0].observation(), envs[1].observation(),
+                               atol=REPLAY_TOL["qvel"])
+
+
+@pytest.mark.slow
+@needs_warp
+@pytest.mark.parametrize("motion", ["golf", "wave_left"])
+def test_warp_and_batch_agree_under_the_shipped_policy(motion):
+    """1 s of the shipped policy in closed loop on both backends (each acts on its own
+    observations): the same terminations, errors within POLICY_TOL."""
+    agent, norm, cfg = il.load_policy(Path(il.__file__).parent / "shipped" / "policy.pt")
+    act = lambda o: il.mean_action(agent, norm, o, cfg.action_clip)   # noqa: E731
+    worst, alike, _ = _both_backends(motion, 50, act)
+    assert alike
+    for name, tol in POLICY_TOL.items():
+        assert worst[name] <= tol, (name, worst[name], tol)
+
+
+@pytest.mark.slow
+@needs_warp
+def test_warp_steps_per_copy_masses_frictions_and_pushes_as_batch_does():
+    """Random dynamics (per-copy masses, inertias, frictions: expand + set_const) and pushes
+    (xfrc_applied): one control step from the same state on both backends agrees to float32,
+    and the copies' differences (heavy against light) are far larger than that."""
+    cfg = il.Config(num_envs=4, threads=1, motions="wave_left", mass_scale_min=0.6,
+                    mass_scale_max=1.4, friction_scale_min=0.3, friction_scale_max=1.5,
+                    push_impulse=30.0, push_interval=0.1, k_b=0.0, switch_window=0)
+    clip = il.load_motions(cfg)["wave_left"]
+    b, w = (il.InstructionEnv(dataclasses.replace(cfg, backend=x), clip)
+            for x in ("batch", "warp"))
+    np.testing.assert_array_equal(b.mass_scale, w.mass_scale)     # the same draws
+    np.testing.assert_allclose(w.batch.expanded("body_mass").sum(axis=1),
+                               w.mass_scale * w.model.body_mass.sum())
+    b.reset(), w.reset()
+    zero = np.zeros((4, 19))
+    for _ in range(3):                # past the first contact (see REPLAY_TOL)
+        b.step(zero)
+    pushed_spread = []
+    for _ in range(8):                # 0.16 s: pushes every 0.1 s
+        w.batch.state[:] = b.batch.state
+        w.step_count[:], w.push_step[:], w.u_fb[:] = b.step_count, b.push_step, b.u_fb
+        w.rng.bit_generator.state = b.rng.bit_generator.state    # the same push directions
+        b.step(zero), w.step(zero)
+        assert np.abs(b.qvel - w.qvel).max() < 1e-3
+        assert np.abs(b.qpos - w.qpos).max() < 1e-4
+        pushed_spread.append(np.ptp(b.qvel[:, :2], axis=0).max())
+    assert max(pushed_spread) > 0.1       # copies do differ (pushes, masses): a real check
+
+
+def test_backend_warp_without_mujoco_warp_says_what_to_install(monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "mujoco_warp", None)      # as if not installed
+    assert il.main(["--motions", "wave_left", "--steps", "1000", "--backend", "warp"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "pip install -r requirements-warp.txt" in err[0], err
+    with pytest.raises(il.BackendError, match="requirements-warp.txt"):
+        il.InstructionEnv(il.Config(num_envs=1, backend="warp"))
+
+
+def test_backend_and_device_are_checked(capsys):
+    with pytest.raises(ValueError, match=r"backend \(--backend\) must be batch or warp"):
+        il.Config(backend="jax")
+    with pytest.raises(ValueError, match=r"device \(--device\) must be cpu, cuda or cuda:N"):
+        il.Config(device="gpu")
+    if not torch.cuda.is_available():      # this torch (the CPU build): one clear line
+        assert il.main(["--motions", "wave_left", "--device", "cuda"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "torch has no CUDA GPU" in err[0], err
+
+
+@pytest.mark.slow
+@needs_warp
+def test_a_short_training_run_on_warp_makes_episodes_longer_and_evaluates(tmp_path):
+    """The batch backend's training test (test_a_short_training_run_makes_episodes_longer),
+    on --backend warp --device cpu: the episodes get longer as they do there; then --eval
+    --backend warp plays the checkpoint."""
+    run = tmp_path / "run"
+    proc = train_cli("--motions", "golf", "--steps", "160000", "--run-dir", str(run),
+                     "--seed", "3", "--init-log-std", "-1", "--backend", "warp")
+    out, _ = proc.communicate(timeout=900)
+    assert proc.returncode == 0, out
+    assert json.loads((run / "config.json").read_text())["backend"] == "warp"
+    metrics = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    first, last = metrics[0]["episode_length"], np.mean([m["episode_length"] for m in metrics[-2:]])
+    assert last > 1.05 * first, (first, last)
+    done = run_cli("--eval", str(run / "checkpoint.pt"), "--motions", "golf", "--episodes", "2",
+                   "--backend", "warp", "--json", str(tmp_path / "eval.json"), timeout=600)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert json.loads((tmp_path / "eval.json").read_text())["motions"]["golf"]["episodes"] == 2
+
+
 # ============================================================================== notebooks
 
 NOTEBOOKS = Path(__file__).resolve().parent / "notebooks"
