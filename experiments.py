@@ -1166,6 +1166,39 @@ def _cpu_comparisons(cfg: Config, model, recorded: list, k: int) -> dict:
     return results
 
 
+def backend_differences(cfg: Config, motion: str, steps: int = 50, checkpoint: str | None = None,
+                        other: str = "warp") -> dict:
+    """Play `motion` `steps` control steps on the batch backend and on `other` (the device of
+    cfg.device), each with its own copies from the same start: pure replay (checkpoint None,
+    k_b as given) or a policy acting on each backend's own observations (a closed loop). The
+    largest difference of qpos, qvel, the observation, the pelvis errors of Eqs. (5)-(6) and
+    the reward over all copies and steps, and how many steps the terminations disagreed on."""
+    agent = norm = None
+    if checkpoint:
+        agent, norm, pcfg = load_policy(checkpoint)
+        cfg = dataclasses.replace(pcfg, num_envs=cfg.num_envs, threads=cfg.threads,
+                                  device=cfg.device)
+    clip = load_motions(dataclasses.replace(cfg, motions=motion))[motion]
+    envs = [InstructionEnv(dataclasses.replace(cfg, backend=b), clip) for b in ("batch", other)]
+    obs = [e.reset() for e in envs]
+    act = (lambda o: np.zeros((len(o), NUM_JOINTS))) if agent is None else \
+        (lambda o: mean_action(agent, norm, o, cfg.action_clip))
+    worst = dict.fromkeys(("qpos", "qvel", "obs", "pos_err", "angle_deg", "reward"), 0.0)
+    disagree = 0
+    for _ in range(steps):
+        (b, w) = [e.step(act(o)) for e, o in zip(envs, obs)]
+        obs = [b[0], w[0]]
+        for name, x, y in (("qpos", envs[0].qpos, envs[1].qpos),
+                           ("qvel", envs[0].qvel, envs[1].qvel), ("obs", b[0], w[0]),
+                           ("pos_err", b[4]["pos_err"], w[4]["pos_err"]),
+                           ("angle_deg", b[4]["angle_deg"], w[4]["angle_deg"]),
+                           ("reward", b[1], w[1])):
+            worst[name] = max(worst[name], float(np.abs(x - y).max()))
+        disagree += int((b[2] != w[2]).any())
+    return {**worst, "termination_disagreements": disagree, "steps": steps,
+            "copies": cfg.num_envs, "motion": motion, "policy": checkpoint or "replay"}
+
+
 def _timed(fn, clock: dict, key: str):
     """fn, adding the seconds each call takes to clock[key]."""
     def timed(*args, **kwargs):
@@ -1537,6 +1570,28 @@ def _run(args: argparse.Namespace, argv: list[str], parser: argparse.ArgumentPar
                 return 2
         bench(cfg, steps=args.control_steps, json_path=args.json,
               train_updates=args.train_updates)
+    elif args.command == "backends":
+        try:
+            check_device(dataclasses.replace(cfg, backend="warp"))
+        except BackendError as error:
+            print(f"error: {error}", file=sys.stderr)
+            return 2
+        print(f"batch against warp ({cfg.device}), {args.seconds:g} s of each motion, "
+              f"{cfg.num_envs} copies; largest differences over copies and steps:")
+        print(f"{'motion':<14}{'policy':<22}{'qpos':>9}{'qvel':>9}{'obs':>9}{'pos err m':>11}"
+              f"{'rot err deg':>12}{'reward':>9}  terminations")
+        rows = []
+        for motion in motion_paths(cfg.motions, cfg.clips):
+            for policy in (None, args.policy) if args.policy else (None,):
+                r = backend_differences(cfg, motion, int(round(args.seconds / cfg.control_dt)),
+                                        policy)
+                rows.append(r)
+                print(f"{motion:<14}{Path(r['policy']).name if policy else 'replay':<22}"
+                      f"{r['qpos']:9.1e}{r['qvel']:9.1e}{r['obs']:9.1e}{r['pos_err']:11.1e}"
+                      f"{r['angle_deg']:12.2e}{r['reward']:9.1e}  "
+                      f"{'alike' if not r['termination_disagreements'] else 'differ on %d steps' % r['termination_disagreements']}")
+        if args.json:
+            write_json_atomic(args.json, rows)
     elif args.command == "drives":
         ahead = measure_joint_tracking(cfg, args.frequency, args.amplitude, aim_ahead=True)
         behind = measure_joint_tracking(cfg, args.frequency, args.amplitude, aim_ahead=False)
@@ -1579,6 +1634,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--train-updates", type=int, default=3,
                    help="PPO updates of a real training run to time (0: skip)")
     p.add_argument("--json", metavar="PATH", help="also write the figures as JSON to PATH")
+    add_config_flags(p)
+
+    p = sub.add_parser("backends", allow_abbrev=False,
+                       help="step --motions on the batch and the warp backend from the same "
+                       "start and print the largest differences (needs mujoco-warp)")
+    p.add_argument("--seconds", type=float, default=1.0, help="seconds of each motion")
+    p.add_argument("--policy", metavar="CHECKPOINT", help="also play this policy in closed "
+                   "loop on both (default: replay only)")
+    p.add_argument("--json", metavar="PATH", help="also write the rows as JSON to PATH")
     add_config_flags(p)
 
     p = sub.add_parser("drives", allow_abbrev=False,

@@ -1549,8 +1549,8 @@ def train(cfg: Config, run_dir: str | os.PathLike, resume: bool = False, log=pri
     every checkpoint_every steps, at the end, on Ctrl-C / SIGTERM). resume: continue from
     run_dir/checkpoint.pt. Returns the last metrics row."""
     with training_run(cfg, run_dir, resume, log, resume_overrides) as run:
-        if run.cfg.eval_every and run.step == 0:   # the starting policy: a fine-tune's may
-            evaluate_run(run, log)                 # play the motion already (step 0)
+        if run.cfg.eval_every and run.cfg.init_from and run.step == 0:
+            evaluate_run(run, log)   # the policy fine-tuning starts from may play it already
         while run.step < run.cfg.steps and not run.stop and not reached_bar(run):
             train_one_update(run, log)
             if evaluation_due(run):     # ours: time to result (Config "time to result")
@@ -1880,8 +1880,8 @@ def _learning_command(args: argparse.Namespace, argv: list[str],
 
 
 # The tools around the method live in experiments.py; these commands are forwarded there.
-EXPERIMENT_COMMANDS = ("clips", "bench", "drives", "show", "play", "figures", "ablation",
-                       "leaveout", "robustness", "progress", "bar", "export")
+EXPERIMENT_COMMANDS = ("clips", "bench", "backends", "drives", "show", "play", "figures",
+                       "ablation", "leaveout", "robustness", "progress", "bar", "export")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1718,44 +1718,17 @@ REPLAY_TOL = {"qpos": 2e-3, "qvel": 5e-2, "pos_err": 1e-3, "angle_deg": 0.1, "re
 POLICY_TOL = {"qpos": 0.1, "qvel": 3.0, "pos_err": 0.02, "angle_deg": 5.0, "reward": 0.05}
 
 
-def _both_backends(motion: str, steps: int, act, num_envs: int = 3, **settings):
-    """Step `motion` `steps` control steps on Batch and on Warp (CPU device), actions
-    act(obs) per backend; the largest difference of each quantity, and whether the two ever
-    disagreed on a termination."""
-    cfg = il.Config(num_envs=num_envs, threads=1, motions=motion, **settings)
-    clip = il.load_motions(cfg)[motion]
-    envs = [il.InstructionEnv(dataclasses.replace(cfg, backend=b), clip)
-            for b in ("batch", "warp")]
-    obs = [e.reset() for e in envs]
-    worst = dict.fromkeys(REPLAY_TOL, 0.0)
-    terminated_alike = True
-    for _ in range(steps):
-        out = [e.step(act(o)) for e, o in zip(envs, obs)]
-        obs = [o[0] for o in out]
-        (b, w) = out
-        for name, x, y in (("qpos", envs[0].qpos, envs[1].qpos),
-                           ("qvel", envs[0].qvel, envs[1].qvel),
-                           ("pos_err", b[4]["pos_err"], w[4]["pos_err"]),
-                           ("angle_deg", b[4]["angle_deg"], w[4]["angle_deg"]),
-                           ("reward", b[1], w[1])):
-            worst[name] = max(worst[name], float(np.abs(x - y).max()))
-        terminated_alike &= bool((b[2] == w[2]).all())
-        np.testing.assert_allclose(b[0], w[0], atol=REPLAY_TOL["qvel"] * 100)  # (obs: sane)
-    return worst, terminated_alike, envs
-
-
 @pytest.mark.slow
 @needs_warp
 @pytest.mark.parametrize("motion", ["golf", "wave_left"])
 def test_warp_and_batch_agree_on_a_replayed_clip(motion):
     """1 s (50 control steps, 200 physics steps) of pure replay: qpos, qvel, the observation,
-    the reward and the termination of every copy agree to REPLAY_TOL."""
-    worst, alike, envs = _both_backends(motion, 50, lambda o: np.zeros((len(o), 19)), k_b=0.0)
-    assert alike
-    for name, tol in REPLAY_TOL.items():
+    the reward and the termination of every copy agree to REPLAY_TOL
+    (experiments.backend_differences, `experiments.py backends` prints the same)."""
+    worst = ex.backend_differences(il.Config(num_envs=3, threads=1, k_b=0.0), motion, 50)
+    assert worst["termination_disagreements"] == 0
+    for name, tol in {**REPLAY_TOL, "obs": REPLAY_TOL["qvel"]}.items():
         assert worst[name] <= tol, (name, worst[name], tol)
-    np.testing.assert_allclose(envs[0].observation(), envs[1].observation(),
-                               atol=REPLAY_TOL["qvel"])
 
 
 @pytest.mark.slow
@@ -1763,12 +1736,11 @@ def test_warp_and_batch_agree_on_a_replayed_clip(motion):
 @pytest.mark.parametrize("motion", ["golf", "wave_left"])
 def test_warp_and_batch_agree_under_the_shipped_policy(motion):
     """1 s of the shipped policy in closed loop on both backends (each acts on its own
-    observations): the same terminations, errors within POLICY_TOL."""
-    agent, norm, cfg = il.load_policy(Path(il.__file__).parent / "shipped" / "policy.pt")
-    act = lambda o: il.mean_action(agent, norm, o, cfg.action_clip)   # noqa: E731
-    worst, alike, _ = _both_backends(motion, 50, act)
-    assert alike
-    for name, tol in POLICY_TOL.items():
+    observations): the same terminations, differences within POLICY_TOL."""
+    worst = ex.backend_differences(il.Config(num_envs=3, threads=1), motion, 50,
+                                   str(Path(il.__file__).parent / "shipped" / "policy.pt"))
+    assert worst["termination_disagreements"] == 0
+    for name, tol in {**POLICY_TOL, "obs": POLICY_TOL["qvel"]}.items():
         assert worst[name] <= tol, (name, worst[name], tol)
 
 
@@ -3429,3 +3401,22 @@ def test_finetune_rehearses_the_checkpoints_motions_and_judges_only_the_new_ones
     kept = il.rehearse_clips(cfg, other)
     assert list(kept) == ["wave_left (kept)"]
     assert il.rehearse_clips(cfg, own) == {}          # the run's own motion: not twice
+
+
+@pytest.mark.slow
+def test_a_fine_tune_evaluates_its_starting_policy_and_stops_there_if_it_plays_already(
+        tmp_path, tiny_run):
+    """Fine-tuning (--init-from) with --eval-every evaluates before the first update: a
+    motion the checkpoint already plays (wave_right, near replay) is at the bar at step 0,
+    no training; a run from scratch evaluates first after its first update, as before."""
+    lines = []
+    row = il.train(tiny_config(motions="wave_right", init_from=str(tiny_run / "checkpoint.pt"),
+                               steps=1900, eval_every=960, eval_episodes=2, stop_at_bar=True),
+                   tmp_path / "ft", log=lines.append)
+    evals = il.read_jsonl(tmp_path / "ft" / "evals.jsonl")
+    assert [e["step"] for e in evals] == [0] and evals[0]["at_bar"], evals
+    assert any(line.startswith("at the bar at step 0 after") for line in lines), lines
+    assert il.load_checkpoint(tmp_path / "ft")["step"] == 0 and row == {}
+    il.train(tiny_config(motions="wave_right", steps=1900, eval_every=960, eval_episodes=2),
+             tmp_path / "scratch", log=lambda *a: None)
+    assert [e["step"] for e in il.read_jsonl(tmp_path / "scratch" / "evals.jsonl")] == [960, 1920]
