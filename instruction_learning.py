@@ -505,7 +505,8 @@ class WarpBatch:
     mocap_quat, bind("xfrc_applied")), step(nstep), reset(ids), xpos, warning,
     expand(field) + set_const() for per-copy masses and frictions."""
 
-    def __init__(self, model: mujoco.MjModel, nsim: int, device: str = "cpu"):
+    def __init__(self, model: mujoco.MjModel, nsim: int, device: str = "cpu",
+                 nconmax: int = 64, njmax: int = 256):
         mjw, wp = import_warp()
         self.mjw, self.wp, self.model, self.nsim = mjw, wp, model, nsim
         self.device = wp.get_device(device)
@@ -529,12 +530,18 @@ class WarpBatch:
             nsim, model.nmocap, 3)
         self.mocap_quat = rows("mocap_quat").reshape(nsim, model.nmocap, 4)
         self.xpos = np.zeros((nsim, model.nbody, 3))
-        self.warning = np.zeros((nsim, len(data.warning), 2), dtype=np.int64)  # never raised
+        # MuJoCo's warning counters, as Batch keeps them: a world whose contacts or
+        # constraints overflowed their buffers (below) counts one, and the env resets it
+        self.warning = np.zeros((nsim, len(data.warning), 2), dtype=np.int64)
+        full = mjw.OverflowType
+        self._overflow = int(full.NEFC | full.NJMAX_NNZ | full.BROADPHASE | full.NARROWPHASE |
+                             full.CCD | full.NVMAX)   # (not the solver's iteration limits)
         self._expanded: dict[str, np.ndarray] = {}
         with wp.ScopedDevice(self.device):
             self.m = mjw.put_model(model)
-            # contacts: the feet's boxes on the floor (4-8 per foot) and the self-collisions
-            self.d = mjw.put_data(model, data, nworld=nsim, nconmax=64, njmax=256)
+            # per world: contacts (standing: 2-8, a fallen robot more) and constraint rows
+            # (4 per contact, pyramidal friction; joint limits; the pelvis weld's 6)
+            self.d = mjw.put_data(model, data, nworld=nsim, nconmax=nconmax, njmax=njmax)
             self.rows = wp.zeros((nsim, self.nstate), dtype=float)
         self._graph = None      # cuda: the substeps captured once as a graph and replayed
         self._loaded = False    # (a graph is captured after one plain step has loaded kernels)
@@ -598,6 +605,10 @@ class WarpBatch:
             mjw.get_state(self.m, self.d, self.rows, int(STATE_SPEC))
             self.state[:] = self.rows.numpy()
             self.xpos[:] = self.d.xpos.numpy()
+            overflowed = (self.d.overflow.numpy() & self._overflow) != 0
+            if overflowed.any():
+                self.warning[overflowed, int(mujoco.mjtWarning.mjWARN_CNSTRFULL), 1] += 1
+            self.d.overflow.zero_()
 
 
 # ff_posture_deg: one degree of "stand more bent" -- knees +1, hip and ankle pitches -1/2 each.

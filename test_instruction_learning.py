@@ -1775,6 +1775,22 @@ def test_warp_steps_per_copy_masses_frictions_and_pushes_as_batch_does():
     assert max(pushed_spread) > 0.1       # copies do differ (pushes, masses): a real check
 
 
+@pytest.mark.slow
+@needs_warp
+def test_a_world_whose_constraints_overflow_counts_as_a_warning():
+    """Warp cannot grow its buffers: a world with more constraint rows than njmax is counted
+    in `warning` (as MuJoCo counts mjWARN_CNSTRFULL), so the environment resets it as a
+    fault instead of stepping on with forces left out."""
+    model = il.load_model()
+    few, enough = il.WarpBatch(model, 2, njmax=2), il.WarpBatch(model, 2)
+    for batch in (few, enough):
+        batch.state[:, batch._views["qpos"]] = model.qpos0      # a robot in the floor
+        batch.state[:, batch._views["qpos"].start + 2] = 0.5
+        batch.step(1)
+    assert (few.warning[:, :, 1].sum(axis=1) == 1).all()
+    assert enough.warning.sum() == 0
+
+
 def test_backend_warp_without_mujoco_warp_says_what_to_install(monkeypatch, capsys):
     monkeypatch.setitem(sys.modules, "mujoco_warp", None)      # as if not installed
     assert il.main(["--motions", "wave_left", "--steps", "1000", "--backend", "warp"]) == 2
