@@ -136,6 +136,8 @@ class Config:
     k_p: float = setting(1.0, "[0, 1000]", "Eq. (5): weight per metre of position error")
     k_f: float = setting(0.0, "[0, 1000]", "ours, not the paper's: weight per metre of the "
                          "feet's horizontal distance from the clip's (0: Eq. (5) as published)")
+    k_u: float = setting(0.0, "[0, 1000]", "ours, not the paper's: weight of the feedback's "
+                         "size, the mean of u_fb^2 over the joints (0: Eq. (5) as published)")
     observe_ff: bool = setting(False, "", "ours, not the paper's: append u_ff - Theta to "
                                "Eq. (2), each joint's distance from the feedforward target it "
                                "was last given (65 values)")
@@ -409,13 +411,18 @@ def quat_angle_deg(q_b: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
 
 def reward(angle_deg: np.ndarray, pos_err: np.ndarray, k_r: float, k_p: float,
            in_window: np.ndarray | bool = False, feet_err: np.ndarray | float = 0.0,
-           k_f: float = 0.0) -> np.ndarray:
+           k_f: float = 0.0, feedback_size: np.ndarray | float = 0.0,
+           k_u: float = 0.0) -> np.ndarray:
     r_alive = 1.0                                 # r_a = 1 at every step before termination
     r_body = -k_r * angle_deg - k_p * pos_err     # Eq. (5): r_b = -k_r angle - k_p |p_b - p_ref|
     # Ours, off by default (k_f = 0): Eq. (5) leaves the feet free, and a policy learns to
     # re-place them, harmless on its own clips, the start of its falls on others
     # (docs/generalist.md).
     r_body = r_body - k_f * feet_err
+    # Ours, off by default (k_u = 0): a price on correcting at all, mean(u_fb^2), so that a
+    # stabiliser leaves alone what replay would play (a policy that never saw a motion then
+    # does less harm to it).
+    r_body = r_body - k_u * feedback_size
     # Sec. 2.3: during the switching window only the alive term counts.
     return r_alive + np.where(in_window, 0.0, r_body)
 
@@ -903,7 +910,9 @@ class InstructionEnv:
             ref_feet = np.stack([self.ref_feet[c][k] for c, k in zip(self.clip_id, k_next)])
             away = self.batch.xpos[:, self.feet, :2] - ref_feet
             feet_err = np.sqrt(np.einsum("nfi,nfi->nf", away, away)).sum(axis=1)
-        rew = reward(angle, pos_err, cfg.k_r, cfg.k_p, in_window, feet_err, cfg.k_f)  # Eq. (5)
+        feedback_size = np.mean(self.u_fb ** 2, axis=1) if cfg.k_u else 0.0
+        rew = reward(angle, pos_err, cfg.k_r, cfg.k_p, in_window, feet_err, cfg.k_f,
+                     feedback_size, cfg.k_u)                              # Eq. (5)
         term = terminated(angle, pos_err, cfg.max_angle_deg, cfg.max_pos_err, in_window) \
             | fault                                                       # Eq. (6)
         # Truncated, not terminated, at the clip's end and at the step cap: the value of the

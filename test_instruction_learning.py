@@ -279,6 +279,23 @@ def test_environment_reward_is_eq5_of_the_pelvis_error_after_the_step():
     assert (pos_err > 1e-4).all() and (rew < 1.0).all()     # the robot moved: not a trivial 1
 
 
+def test_feedback_cost_ours_is_off_by_default_and_charges_k_u_per_mean_squared_u_fb():
+    assert il.Config().k_u == 0.0                       # Eq. (5) as published
+    # mean(u_fb^2) = 0.25 at k_u = 2: 0.5 off; in the switching window only the alive term
+    assert il.reward(np.array([0.0]), np.array([0.0]), 0.01, 1.0, False, 0.0, 0.0,
+                     np.array([0.25]), 2.0)[0] == pytest.approx(0.5)
+    assert il.reward(np.array([0.0]), np.array([0.0]), 0.01, 1.0, np.array([True]), 0.0, 0.0,
+                     np.array([0.25]), 2.0)[0] == 1.0
+    env = small_env(num_envs=3, switch_window=0, hold_pelvis=False, k_u=2.0)
+    plain = small_env(num_envs=3, switch_window=0, hold_pelvis=False)
+    u = np.random.default_rng(0).uniform(-1, 1, (3, 19))
+    for _ in range(3):
+        _, rew, *_ = env.step(u)
+        _, rew_plain, *_ = plain.step(u)
+        np.testing.assert_allclose(rew, rew_plain - 2.0 * np.mean(env.u_fb ** 2, axis=1),
+                                   atol=1e-12)
+
+
 def test_feet_term_ours_is_off_by_default_and_charges_k_f_per_metre_of_both_feet():
     assert il.Config().k_f == 0.0                       # Eq. (5) as published
     # 0.1 m of feet away at k_f = 2: 0.2 off; in the switching window only the alive term
