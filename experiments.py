@@ -1586,10 +1586,11 @@ def _run(args: argparse.Namespace, argv: list[str], parser: argparse.ArgumentPar
                 r = backend_differences(cfg, motion, int(round(args.seconds / cfg.control_dt)),
                                         policy)
                 rows.append(r)
+                differ = r["termination_disagreements"]
                 print(f"{motion:<14}{Path(r['policy']).name if policy else 'replay':<22}"
                       f"{r['qpos']:9.1e}{r['qvel']:9.1e}{r['obs']:9.1e}{r['pos_err']:11.1e}"
                       f"{r['angle_deg']:12.2e}{r['reward']:9.1e}  "
-                      f"{'alike' if not r['termination_disagreements'] else 'differ on %d steps' % r['termination_disagreements']}")
+                      f"{f'differ on {differ} steps' if differ else 'alike'}")
         if args.json:
             write_json_atomic(args.json, rows)
     elif args.command == "drives":
