@@ -639,8 +639,9 @@ ARMS_HZ = (0.1, 1.0)
 
 class InstructionEnv:
     """N copies of H1 playing clips, with the paper's observation, action, reward and
-    termination. All copies are stepped together by mujoco.batch.Batch on a thread pool, so
-    the per-step Python work is a handful of numpy operations on (N, ...) arrays.
+    termination. All copies are stepped together by mujoco.batch.Batch on a thread pool (or
+    MuJoCo Warp, backend "warp": make_physics), so the per-step Python work is a handful of
+    numpy operations on (N, ...) arrays.
 
     step(u_nn) applies Eqs. (3)-(4) for one control step and returns
     (obs, reward, terminated, truncated, info); copies whose episode ended are reset at once
@@ -1088,7 +1089,7 @@ HALF_LOG_2PI = 0.5 * float(np.log(2 * np.pi))
 def use_bf16(cfg: Config) -> bool:
     """Whether the actor's matrix products run in bfloat16 (Config.precision)."""
     import torch
-    if cfg.device != "cpu":     # torch.autocast("cpu") below; a GPU runs float32 (TF32)
+    if cfg.device != "cpu":     # torch.autocast("cpu") below; on a GPU: float32
         return False
     if cfg.precision == "auto":
         return cpu_has_bf16() and bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
