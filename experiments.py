@@ -1166,9 +1166,9 @@ def _cpu_comparisons(cfg: Config, model, recorded: list, k: int) -> dict:
     return results
 
 
-def backend_differences(cfg: Config, motion: str, steps: int = 50, checkpoint: str | None = None,
+def backend_differences(cfg: Config, clip: Clip, steps: int = 50, checkpoint: str | None = None,
                         other: str = "warp") -> dict:
-    """Play `motion` `steps` control steps on the batch backend and on `other` (the device of
+    """Play `clip` `steps` control steps on the batch backend and on `other` (the device of
     cfg.device), each with its own copies from the same start: pure replay (checkpoint None,
     k_b as given) or a policy acting on each backend's own observations (a closed loop). The
     largest difference of qpos, qvel, the observation, the pelvis errors of Eqs. (5)-(6) and
@@ -1178,7 +1178,6 @@ def backend_differences(cfg: Config, motion: str, steps: int = 50, checkpoint: s
         agent, norm, pcfg = load_policy(checkpoint)
         cfg = dataclasses.replace(pcfg, num_envs=cfg.num_envs, threads=cfg.threads,
                                   device=cfg.device)
-    clip = load_motions(dataclasses.replace(cfg, motions=motion))[motion]
     envs = [InstructionEnv(dataclasses.replace(cfg, backend=b), clip) for b in ("batch", other)]
     obs = [e.reset() for e in envs]
     act = (lambda o: np.zeros((len(o), NUM_JOINTS))) if agent is None else \
@@ -1196,7 +1195,7 @@ def backend_differences(cfg: Config, motion: str, steps: int = 50, checkpoint: s
             worst[name] = max(worst[name], float(np.abs(x - y).max()))
         disagree += int((b[2] != w[2]).any())
     return {**worst, "termination_disagreements": disagree, "steps": steps,
-            "copies": cfg.num_envs, "motion": motion, "policy": checkpoint or "replay"}
+            "copies": cfg.num_envs, "motion": clip.name, "policy": checkpoint or "replay"}
 
 
 def _timed(fn, clock: dict, key: str):
@@ -1557,11 +1556,7 @@ def _run(args: argparse.Namespace, argv: list[str], parser: argparse.ArgumentPar
     elif args.command == "bench":
         if args.control_steps < 10:
             parser.error(f"--control-steps must be at least 10, got {args.control_steps}")
-        try:
-            check_device(cfg)
-        except BackendError as error:
-            print(f"error: {error}", file=sys.stderr)
-            return 2
+        check_device(cfg)             # (a BackendError is one line: main)
         if args.json:
             try:
                 check_output(args.json, "--json")
@@ -1571,19 +1566,18 @@ def _run(args: argparse.Namespace, argv: list[str], parser: argparse.ArgumentPar
         bench(cfg, steps=args.control_steps, json_path=args.json,
               train_updates=args.train_updates)
     elif args.command == "backends":
-        try:
-            check_device(dataclasses.replace(cfg, backend="warp"))
-        except BackendError as error:
-            print(f"error: {error}", file=sys.stderr)
-            return 2
+        check_device(dataclasses.replace(cfg, backend="warp"))
+        if args.json:
+            check_output(args.json, "--json")
+        clips = load_motions(cfg)     # names, paths and folders, as for training
         print(f"batch against warp ({cfg.device}), {args.seconds:g} s of each motion, "
               f"{cfg.num_envs} copies; largest differences over copies and steps:")
         print(f"{'motion':<14}{'policy':<22}{'qpos':>9}{'qvel':>9}{'obs':>9}{'pos err m':>11}"
               f"{'rot err deg':>12}{'reward':>9}  terminations")
         rows = []
-        for motion in motion_paths(cfg.motions, cfg.clips):
+        for motion, clip in clips.items():
             for policy in (None, args.policy) if args.policy else (None,):
-                r = backend_differences(cfg, motion, int(round(args.seconds / cfg.control_dt)),
+                r = backend_differences(cfg, clip, int(round(args.seconds / cfg.control_dt)),
                                         policy)
                 rows.append(r)
                 differ = r["termination_disagreements"]
@@ -1767,7 +1761,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return _run(args, argv, parser)
-    except (MotionFileError, CheckpointError, OutputError) as error:
+    except (MotionFileError, CheckpointError, OutputError, BackendError) as error:
         print(f"error: {error}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except TrainingError as error:        # (the ablation's and leave-out's trainings)

@@ -612,10 +612,11 @@ class WarpBatch:
             mjw.get_state(self.m, self.d, self.rows, int(STATE_SPEC))
             self.state[:] = self.rows.numpy()
             self.xpos[:] = self.d.xpos.numpy()
-            overflowed = (self.d.overflow.numpy() & self._overflow) != 0
-            if overflowed.any():
+            overflow = self.d.overflow.numpy()       # (the solver's limits set bits too)
+            if overflow.any():
+                overflowed = (overflow & self._overflow) != 0
                 self.warning[overflowed, int(mujoco.mjtWarning.mjWARN_CNSTRFULL), 1] += 1
-            self.d.overflow.zero_()
+                self.d.overflow.zero_()
 
 
 # ff_posture_deg: one degree of "stand more bent" -- knees +1, hip and ankle pitches -1/2 each.

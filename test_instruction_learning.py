@@ -1742,7 +1742,8 @@ def test_warp_and_batch_agree_on_a_replayed_clip(motion):
     """1 s (50 control steps, 200 physics steps) of pure replay: qpos, qvel, the observation,
     the reward and the termination of every copy agree to REPLAY_TOL
     (experiments.backend_differences, `experiments.py backends` prints the same)."""
-    worst = ex.backend_differences(il.Config(num_envs=3, threads=1, k_b=0.0), motion, 50)
+    cfg = il.Config(num_envs=3, threads=1, k_b=0.0)
+    worst = ex.backend_differences(cfg, il.load_motions(cfg, motion)[motion], 50)
     assert worst["termination_disagreements"] == 0
     for name, tol in {**REPLAY_TOL, "obs": REPLAY_TOL["qvel"]}.items():
         assert worst[name] <= tol, (name, worst[name], tol)
@@ -1754,7 +1755,8 @@ def test_warp_and_batch_agree_on_a_replayed_clip(motion):
 def test_warp_and_batch_agree_under_the_shipped_policy(motion):
     """1 s of the shipped policy in closed loop on both backends (each acts on its own
     observations): the same terminations, differences within POLICY_TOL."""
-    worst = ex.backend_differences(il.Config(num_envs=3, threads=1), motion, 50,
+    cfg = il.Config(num_envs=3, threads=1)
+    worst = ex.backend_differences(cfg, il.load_motions(cfg, motion)[motion], 50,
                                    str(Path(il.__file__).parent / "shipped" / "policy.pt"))
     assert worst["termination_disagreements"] == 0
     for name, tol in {**POLICY_TOL, "obs": POLICY_TOL["qvel"]}.items():
