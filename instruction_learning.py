@@ -1012,8 +1012,10 @@ def rehearse_clips(cfg: Config, clips: dict[str, Clip]) -> dict[str, Clip]:
         return {}
     spec, folder = cfg.rehearse, cfg.clips
     if spec == "own":
-        config = load_checkpoint(cfg.init_from)["config"]
+        config = load_checkpoint(_resolve_file(cfg.init_from))["config"]
         spec, folder = config.get("motions", "all"), config.get("clips", cfg.clips)
+        spec = ",".join(item if item.strip() in ("all", *MOTIONS) else str(_resolve_file(
+            item.strip())) for item in spec.split(","))
     kept = {}
     for name, clip in load_motions(dataclasses.replace(cfg, clips=folder), spec).items():
         if name in clips and np.array_equal(clip.joints, clips[name].joints):
@@ -1282,7 +1284,7 @@ def start_run(cfg: Config, run_dir: Path, resume: bool = False, log=print,
               rng, obs=None, ep_return=np.zeros(cfg.num_envs),
               ep_length=np.zeros(cfg.num_envs, dtype=np.int64))
     if state is None and cfg.init_from:     # fine-tuning: what was learnt, a new schedule
-        start = load_checkpoint(cfg.init_from)
+        start = load_checkpoint(_resolve_file(cfg.init_from))
         observed = int(start["obs_mean"].shape[0])
         if observed != cfg.obs_size:
             raise CheckpointError(f"--init-from {cfg.init_from}: its networks observe "
@@ -1886,7 +1888,7 @@ def _learning_command(args: argparse.Namespace, argv: list[str],
         parser.error(str(error))
     names = list(motion_paths(cfg.motions, cfg.clips))   # a clear error before training
     if cfg.init_from:
-        load_checkpoint(cfg.init_from)
+        load_checkpoint(_resolve_file(cfg.init_from))
     unknown = sorted(set(cfg.curriculum.split(",")) - set(names)) if cfg.curriculum else []
     if unknown:
         parser.error(f"--curriculum: {unknown} are not among the motions {names}")
@@ -2301,6 +2303,21 @@ def retarget_angles(motion: HumanMotion) -> tuple[np.ndarray, np.ndarray]:
     return q, pelvis
 
 
+def unwrap_joint_angles(joints: np.ndarray, model: mujoco.MjModel | None = None) -> np.ndarray:
+    """retarget_angles' angles come from atan2, in (-pi, pi]: an arm raised overhead turns its
+    shoulder pitch or yaw past 180 degrees and the value jumps by 360 in one frame, which the
+    clamp then throws to the opposite joint limit (a 330-degree swing of the target). Make each
+    joint continuous in time (np.unwrap), then turn its whole trajectory by the multiple of 2 pi
+    (-1, 0 or +1) that leaves the least of it outside the joint's range (0 where tied)."""
+    model = model or load_model()
+    q = np.unwrap(joints, axis=0)
+    lo, hi = model.jnt_range[1:, 0], model.jnt_range[1:, 1]
+    turns = np.array([0.0, -1.0, 1.0])                       # 0 first: it wins ties
+    shifted = q[None] + 2 * np.pi * turns[:, None, None]      # (3, T, 19)
+    outside = (np.clip(lo - shifted, 0, None) + np.clip(shifted - hi, 0, None)).sum(axis=1)
+    return q + 2 * np.pi * turns[np.argmin(outside, axis=0)]
+
+
 def clamp_to_joint_limits(joints: np.ndarray, model: mujoco.MjModel | None = None) -> np.ndarray:
     model = model or load_model()
     return np.clip(joints, model.jnt_range[1:, 0], model.jnt_range[1:, 1])
@@ -2629,13 +2646,14 @@ class RetargetReport:
 def retarget(motion: HumanMotion, model: mujoco.MjModel | None = None,
              dt: float | None = 0.02, balance: bool = True) -> tuple[Clip, RetargetReport]:
     """A human motion as an H1 clip: the joint angles by direct mapping (retarget_angles,
-    shift_yaw_to_torso), clamped to H1's limits; the pelvis orientation the human's, its position
+    unwrap_joint_angles, shift_yaw_to_torso), clamped to H1's limits; the pelvis orientation the human's, its position
     the human's scaled to H1's leg length, at the height that puts the lower sole on the floor;
     balance: then the centre of mass over the planted feet (balance_over_feet). Resampled to dt
     (None: the file's rate). Also measures the retargeting's quality (RetargetReport)."""
     model = model or load_model()
     human_pos, _ = smpl_forward_kinematics(motion)
     raw, pelvis_rot = retarget_angles(motion)
+    raw = unwrap_joint_angles(raw, model)
     raw, pelvis_rot = shift_yaw_to_torso(raw, pelvis_rot, model)
     joints = clamp_to_joint_limits(raw, model)
     clamped = float(np.mean(np.abs(joints - raw) > 1e-9))
@@ -2935,6 +2953,15 @@ def _resolve(folder: str) -> Path:
     """A clips folder relative to the working directory, or else to this file."""
     path = Path(folder)
     return path if path.is_dir() or path.is_absolute() else HERE / path
+
+
+def _resolve_file(name: str) -> Path:
+    """A file or folder relative to the working directory, or else to this file, where it is
+    there (the finetune preset's shipped/generalist/policy.pt and the clips its checkpoint
+    names, from any folder)."""
+    path = Path(name)
+    return HERE / path if not path.exists() and not path.is_absolute() and \
+        (HERE / path).exists() else path
 
 
 def motion_paths(spec: str, clips_dir: str | os.PathLike = CLIPS_DIR) -> dict[str, Path]:

@@ -859,6 +859,34 @@ def test_clamping_to_joint_limits():
     np.testing.assert_allclose(il.clamp_to_joint_limits(-wild, model)[0], model.jnt_range[1:, 0])
 
 
+def test_angles_past_180_degrees_stay_continuous_and_in_range():
+    """atan2 wraps at +-180 degrees: the shoulder yaw 170, 179, -179, -170 is the arm turning
+    on to 181 and 190 (within H1's left shoulder yaw range, -74.5 to 255 deg), not a jump to the
+    opposite limit; a trajectory that lies outside the range as written but inside it one turn
+    on is turned."""
+    model = il.load_model()
+    col = il.JOINT_NAMES.index
+    q = np.zeros((4, 19))
+    q[:, col("left_shoulder_yaw")] = np.radians([170, 179, -179, -170])
+    q[:, col("right_shoulder_yaw")] = np.radians([-100, -110, -120, -130])  # range -255..74.5
+    q[:, col("left_shoulder_roll")] = np.radians(-200)                       # = +160, range -19..178
+    out = np.degrees(il.unwrap_joint_angles(q, model))
+    np.testing.assert_allclose(out[:, col("left_shoulder_yaw")], [170, 179, 181, 190], atol=1e-9)
+    np.testing.assert_allclose(out[:, col("right_shoulder_yaw")], [-100, -110, -120, -130], atol=1e-9)
+    np.testing.assert_allclose(out[:, col("left_shoulder_roll")], 160, atol=1e-9)
+    np.testing.assert_allclose(np.delete(out, [col("left_shoulder_yaw"), col("right_shoulder_yaw"),
+                                               col("left_shoulder_roll")], axis=1), 0)
+
+
+def test_arms_overhead_retarget_without_a_flip():
+    """The library's overhead claps raise both arms past 180 degrees of shoulder pitch and yaw;
+    before unwrap_joint_angles the clamp threw them to the opposite limits for a few frames (a
+    329-degree jump of the target in one step). Now no joint target moves more than 12 degrees
+    in a 20 ms step."""
+    clip, _ = il.retarget(il.load_amass(Path(__file__).resolve().parent / "clips" / "library" / "overhead_claps.npz"))
+    assert np.degrees(np.abs(np.diff(clip.joints, axis=0))).max() < 12.0
+
+
 def test_pelvis_turn_beyond_the_hip_range_moves_into_the_torso():
     model = il.load_model()
     joints = np.zeros((1, 19))
@@ -3409,6 +3437,18 @@ def test_rehearse_needs_mixed_motions_and_own_needs_a_checkpoint():
     ft = il.preset_config("finetune", motions="wave_left")
     assert ft.init_from.endswith("generalist/policy.pt") and ft.rehearse == "own"
     assert ft.stop_at_bar and ft.eval_every > 0
+
+
+def test_finetune_finds_the_shipped_generalist_and_its_clips_from_any_folder(tmp_path,
+                                                                         monkeypatch):
+    """The finetune preset names shipped/generalist/policy.pt and that checkpoint names its
+    clips relative to the repository: from another working folder both are found there."""
+    monkeypatch.chdir(tmp_path)
+    cfg = il.preset_config("finetune", motions="wave_left")
+    assert il._resolve_file(cfg.init_from) == il.HERE / "shipped" / "generalist" / "policy.pt"
+    kept = il.rehearse_clips(cfg, {})
+    assert "golf" in kept and "bend_forward" in kept and len(kept) > 30
+    assert il._resolve_file("no/such.pt") == Path("no/such.pt")  # the error names it as given
 
 
 @pytest.mark.slow
