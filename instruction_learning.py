@@ -138,6 +138,9 @@ class Config:
                          "feet's horizontal distance from the clip's (0: Eq. (5) as published)")
     k_u: float = setting(0.0, "[0, 1000]", "ours, not the paper's: weight of the feedback's "
                          "size, the mean of u_fb^2 over the joints (0: Eq. (5) as published)")
+    fb_gate: float = setting(0.0, "[0, 1]", "ours, not the paper's: m; the feedback enters "
+                             "Eq. (4) scaled by min(1, e / fb_gate), e the pelvis position "
+                             "error of the last step (0: Eq. (4) as published)")
     observe_ff: bool = setting(False, "", "ours, not the paper's: append u_ff - Theta to "
                                "Eq. (2), each joint's distance from the feedforward target it "
                                "was last given (65 values)")
@@ -389,6 +392,13 @@ def feedback_filter(u_fb_last: np.ndarray, u_nn: np.ndarray, k_k: float) -> np.n
     # Eq. (3): u_fb = k_k * u_fb_last + (1 - k_k) * u_nn, with u_nn clipped to [-1, 1]
     # (the reference clamps the network output the same way), so |u_fb| <= 1 always.
     return k_k * u_fb_last + (1.0 - k_k) * np.clip(u_nn, -1.0, 1.0)
+
+
+def feedback_gate(pos_err: np.ndarray, fb_gate: float) -> np.ndarray:
+    # Ours, not the paper's (fb_gate > 0): the share of the feedback Eq. (4) applies, min(1,
+    # e / fb_gate) for a pelvis error e (m). A policy that never saw a motion corrects states
+    # that need no correcting (docs/generalist.md); gated, it acts only as the pelvis drifts.
+    return np.minimum(1.0, pos_err / fb_gate)
 
 
 def joint_targets(u_fb: np.ndarray, u_ff: np.ndarray, k_b_deg: float) -> np.ndarray:
@@ -686,6 +696,7 @@ class InstructionEnv:
         self.step_count = np.zeros(self.n, dtype=np.int64)
         self.start_step = np.zeros(self.n, dtype=np.int64)     # the frame each episode began at
         self.u_fb = np.zeros((self.n, NUM_JOINTS))
+        self.pos_err = np.zeros(self.n)        # m, the last step's pelvis error (fb_gate)
         self.u_ff = np.zeros((self.n, NUM_JOINTS))      # the feedforward last applied
         self.episode_steps = np.zeros(self.n, dtype=np.int64)   # when each episode truncates
         self.faults = 0             # numerical faults (MuJoCo warning or NaN), each reset
@@ -802,6 +813,7 @@ class InstructionEnv:
         # The last step of a clip ends on its last frame; the step cap may come first.
         self.episode_steps[ids] = np.minimum(last, start + self.cfg.max_episode_steps)
         self.u_fb[ids] = 0.0
+        self.pos_err[ids] = 0.0
         for clip in np.unique(c):
             mine = c == clip
             self.batch.state[ids[mine]] = self.start_states[clip][start[mine]]
@@ -863,7 +875,11 @@ class InstructionEnv:
         u_ff = self.feedforward(k_next)
 
         self.u_fb = feedback_filter(self.u_fb, u_nn, cfg.k_k)             # Eq. (3)
-        self.ctrl[:] = joint_targets(self.u_fb, u_ff, cfg.k_b)            # Eq. (4)
+        u_fb = self.u_fb
+        if cfg.fb_gate:   # ours, off by default: where the pelvis tracks its reference as
+            # replay does, the feedback stays out; the further it drifts, the more acts
+            u_fb = feedback_gate(self.pos_err, cfg.fb_gate)[:, None] * u_fb
+        self.ctrl[:] = joint_targets(u_fb, u_ff, cfg.k_b)                 # Eq. (4)
         self.u_ff = u_ff
         # (MuJoCo clamps each target to its joint's range: ctrlrange = joint range.)
 
@@ -923,6 +939,7 @@ class InstructionEnv:
         if any_fault:
             rew[fault] = 0.0
 
+        self.pos_err = pos_err.copy()       # the next step's feedback gate (fb_gate)
         info = {"angle_deg": angle, "pos_err": pos_err, "fault": fault, "in_window": in_window,
                 "feet_err": feet_err, "final_obs": obs}
         done = np.flatnonzero(term | trunc)

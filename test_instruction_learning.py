@@ -222,6 +222,27 @@ def test_environment_applies_the_filter_and_gain():
     np.testing.assert_allclose(np.clip(env.ctrl, *env.model.actuator_ctrlrange.T), expected)
 
 
+def test_feedback_gate_lets_the_feedback_in_as_the_pelvis_drifts():
+    """fb_gate (ours): Eq. (4) applies min(1, e / fb_gate) of the feedback, e the last step's
+    pelvis error: none right after a reset, all of it from fb_gate on."""
+    np.testing.assert_allclose(il.feedback_gate(np.array([0.0, 0.05, 0.1, 0.3]), 0.1),
+                               [0.0, 0.5, 1.0, 1.0])
+    env = small_env(num_envs=2, fb_gate=0.1)
+    u_nn = np.full((2, 19), 1.0)
+    env.step(u_nn)                       # after the reset: e = 0, the feedforward alone
+    u_ff, _, _ = env.reference(env.step_count)
+    np.testing.assert_array_equal(env.ctrl, u_ff)
+    env.pos_err[:] = [0.02, 0.5]         # as the last step would have left them
+    env.step(u_nn)
+    u_ff, _, _ = env.reference(env.step_count)
+    np.testing.assert_allclose(env.ctrl, u_ff + np.radians(30.0) * env.u_fb * [[0.2], [1.0]])
+    # the filter's state (Eq. 3) is the policy's, ungated
+    np.testing.assert_allclose(env.u_fb, 1 - 0.9 ** 2)
+    assert np.all(env.pos_err != [0.02, 0.5])               # set again by the step
+    with pytest.raises(ValueError, match="fb_gate"):
+        il.Config(fb_gate=-0.1)
+
+
 def _waving_clip(seconds=1.0):
     """A clip whose arm joints move: to see that k_b = 0 replays it."""
     model = il.load_model()
