@@ -106,8 +106,9 @@ PRESETS = {
     "paper": {},
     "class": {"mix_motions": True, "random_start": 0.5, "init_log_std": -1.0,
               "k_r": 0.03, "steps": 4_000_000, "eval_every": 500_000, "stop_at_bar": True},
-    # a new motion (--motions my.npz) from the shipped generalist, its own clips rehearsed
-    "finetune": {"init_from": "shipped/generalist/policy.pt", "rehearse": "own",
+    # a new motion (--motions my.npz) from the shipped starter generalist (shipped/starter/:
+    # it plays what replay plays on real motion), its own clips rehearsed
+    "finetune": {"init_from": "shipped/starter/policy.pt", "rehearse": "own",
                  "rehearse_share": 0.5, "mix_motions": True, "random_start": 0.5,
                  "steps": 2_000_000, "eval_every": 100_000, "stop_at_bar": True},
 }
@@ -2974,7 +2975,7 @@ def _resolve(folder: str) -> Path:
 
 def _resolve_file(name: str) -> Path:
     """A file or folder relative to the working directory, or else to this file, where it is
-    there (the finetune preset's shipped/generalist/policy.pt and the clips its checkpoint
+    there (the finetune preset's shipped/starter/policy.pt and the clips its checkpoint
     names, from any folder)."""
     path = Path(name)
     return HERE / path if not path.exists() and not path.is_absolute() and \

@@ -3456,17 +3456,17 @@ def test_rehearse_needs_mixed_motions_and_own_needs_a_checkpoint():
     with pytest.raises(ValueError, match=r"rehearse_share .* must be in \[0, 1\)"):
         il.Config(rehearse="wave_left", mix_motions=True, rehearse_share=1.0)
     ft = il.preset_config("finetune", motions="wave_left")
-    assert ft.init_from.endswith("generalist/policy.pt") and ft.rehearse == "own"
+    assert ft.init_from.endswith("starter/policy.pt") and ft.rehearse == "own"
     assert ft.stop_at_bar and ft.eval_every > 0
 
 
 def test_finetune_finds_the_shipped_generalist_and_its_clips_from_any_folder(tmp_path,
                                                                          monkeypatch):
-    """The finetune preset names shipped/generalist/policy.pt and that checkpoint names its
+    """The finetune preset names shipped/starter/policy.pt and that checkpoint names its
     clips relative to the repository: from another working folder both are found there."""
     monkeypatch.chdir(tmp_path)
     cfg = il.preset_config("finetune", motions="wave_left")
-    assert il._resolve_file(cfg.init_from) == il.HERE / "shipped" / "generalist" / "policy.pt"
+    assert il._resolve_file(cfg.init_from) == il.HERE / "shipped" / "starter" / "policy.pt"
     kept = il.rehearse_clips(cfg, {})
     assert "golf" in kept and "bend_forward" in kept and len(kept) > 30
     assert il._resolve_file("no/such.pt") == Path("no/such.pt")  # the error names it as given
