@@ -2879,11 +2879,74 @@ def load_motion(path: str | os.PathLike, model: mujoco.MjModel | None = None,
         return _read_motion(path, model, *settings)
     key = _file_key(path) + settings
     if key not in _LOADED:
-        _LOADED[key] = _read_motion(path, model, *settings)
+        _LOADED[key] = _cached_read_motion(path, settings)
     return copy.deepcopy(_LOADED[key])
 
 
 _LOADED: dict = {}     # (file stats, settings) -> (clip, report), filled by load_motion
+
+# --- the clip cache: a prepared clip kept on disk, so the next process reads it in milliseconds
+# (a fine-tune rehearses 66 clips; retargeting them again took 2.4 min on the 2-core machine).
+# The key is the file's bytes, the settings, the source of sections 2 and 12 (clips,
+# retargeting) and the robot model: an edit to any of them prepares the clip afresh.
+# INSTRUCTION_LEARNING_CACHE names the folder; set to "" it turns the cache off.
+CLIP_CACHE = os.environ.get("INSTRUCTION_LEARNING_CACHE",
+                            str(Path.home() / ".cache" / "instruction_learning"))
+
+
+def _code_version() -> str:
+    import hashlib
+    source = Path(__file__).read_text()
+    sections = re.split(r"\n# =+\n# (?=\d+\. )", source)   # "# N. Title" section headers
+    digest = hashlib.sha256()
+    for text in sections:
+        if text.startswith(("2. ", "12. ")):
+            digest.update(text.encode())
+    for model_file in sorted((HERE / "h1").glob("*.xml")):
+        digest.update(model_file.read_bytes())
+    return digest.hexdigest()
+
+
+def _cache_file(path: Path, settings: tuple) -> Path:
+    import hashlib
+    digest = hashlib.sha256(repr(settings).encode() + _code_version().encode())
+    for file in (sorted(f for f in path.rglob("*") if f.is_file()) if path.is_dir() else [path]):
+        digest.update(file.relative_to(path).as_posix().encode() if path.is_dir() else b"")
+        digest.update(file.read_bytes())
+    return Path(CLIP_CACHE) / f"{path.name.split('.')[0]}-{digest.hexdigest()[:24]}.npz"
+
+
+def _cached_read_motion(path: Path, settings: tuple):
+    """_read_motion through the clip cache (above); an unreadable cache file is prepared again
+    and replaced, a cache folder that cannot be written is only skipped."""
+    if not CLIP_CACHE:
+        return _read_motion(path, None, *settings)
+    cache = _cache_file(path, settings)
+    try:
+        with np.load(cache, allow_pickle=False) as data:
+            clip = Clip(str(data["name"]), data["time"], data["joints"], data["pelvis_pos"],
+                        data["pelvis_quat"])
+            report = json.loads(str(data["report"]))
+        return clip, (RetargetReport(**report) if report else None)
+    except (OSError, ValueError, KeyError, TypeError, zipfile.BadZipFile, EOFError):
+        pass                                             # not there (or damaged): prepare it
+    clip, report = _read_motion(path, None, *settings)
+    temporary = None
+    try:
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=cache.parent, suffix=".tmp", delete=False) as f:
+            temporary = f.name
+            np.savez(f, name=clip.name, time=clip.time, joints=clip.joints,
+                     pelvis_pos=clip.pelvis_pos, pelvis_quat=clip.pelvis_quat,
+                     report=json.dumps(dataclasses.asdict(report) if report else None))
+        os.replace(temporary, cache)                     # whole, or not at all
+    except OSError as error:
+        if temporary:
+            with contextlib.suppress(OSError):
+                os.unlink(temporary)
+        warnings.warn(f"clip cache {CLIP_CACHE}: not written ({error}); set "
+                      f"INSTRUCTION_LEARNING_CACHE to a folder that can be, or to '' for none")
+    return clip, report
 
 
 def _file_key(path: Path) -> tuple:

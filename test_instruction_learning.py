@@ -16,6 +16,20 @@ import experiments as ex
 import instruction_learning as il
 
 
+@pytest.fixture(autouse=True, scope="session")
+def _own_clip_cache(tmp_path_factory):
+    """The suite prepares its clips afresh into a cache of its own (the commands it runs too),
+    never reading one a user's runs left."""
+    folder = str(tmp_path_factory.mktemp("clip_cache"))
+    il.CLIP_CACHE, saved = folder, os.environ.get("INSTRUCTION_LEARNING_CACHE")
+    os.environ["INSTRUCTION_LEARNING_CACHE"] = folder
+    yield
+    if saved is None:
+        os.environ.pop("INSTRUCTION_LEARNING_CACHE")
+    else:
+        os.environ["INSTRUCTION_LEARNING_CACHE"] = saved
+
+
 def small_env(clips=None, num_envs=4, **overrides) -> il.InstructionEnv:
     return il.InstructionEnv(il.Config(num_envs=num_envs, threads=1, **overrides), clips)
 
@@ -1043,6 +1057,61 @@ def test_a_motion_read_twice_is_a_fresh_copy_and_a_changed_file_is_read_again(tm
     il.save_clip(changed, path, source="test")     # a new file (new mtime, rename)
     os.utime(path, ns=(1, 1))                      # (even where the clock is coarse)
     np.testing.assert_allclose(il.load_motion(path)[0].joints, changed.joints)
+
+
+def _forget_in_process(path):
+    """As a new process would: the in-process cache no longer holds path."""
+    for key in [k for k in il._LOADED if k[0] == str(path.resolve())]:
+        del il._LOADED[key]
+
+
+def test_a_prepared_clip_is_kept_on_disk_and_read_back_the_same(tmp_path, monkeypatch):
+    monkeypatch.setattr(il, "CLIP_CACHE", str(tmp_path / "cache"))
+    path = tmp_path / "punches.npz"
+    path.write_bytes((LIBRARY / "punches.npz").read_bytes())
+    first, report = il.load_motion(path, dt=0.02)
+    cached = list((tmp_path / "cache").glob("punches-*.npz"))
+    assert len(cached) == 1 and not list((tmp_path / "cache").glob("*.tmp"))
+    _forget_in_process(path)
+    read_motion = il._read_motion
+
+    def prepared_again(*args):
+        raise AssertionError("the clip was retargeted again")
+    monkeypatch.setattr(il, "_read_motion", prepared_again)
+    again, report_again = il.load_motion(path, dt=0.02)
+    for key in ("time", "joints", "pelvis_pos", "pelvis_quat"):
+        np.testing.assert_array_equal(getattr(again, key), getattr(first, key))
+    assert again.name == first.name and report_again == report
+    # a damaged cache file is prepared again and replaced
+    monkeypatch.setattr(il, "_read_motion", read_motion)
+    cached[0].write_bytes(b"half a file")
+    _forget_in_process(path)
+    np.testing.assert_array_equal(il.load_motion(path, dt=0.02)[0].joints, first.joints)
+    with np.load(cached[0]) as data:
+        np.testing.assert_array_equal(data["joints"], first.joints)
+    # other settings, other bytes, edited retargeting code: another cache file
+    settings = (0.02, False, 0.05, True, False)
+    other = tmp_path / "other" / "punches.npz"
+    other.parent.mkdir()
+    other.write_bytes((LIBRARY / "reach_forward.npz").read_bytes())
+    assert il._cache_file(path, settings) == cached[0]
+    assert il._cache_file(path, (None,) + settings[1:]) != cached[0]
+    assert il._cache_file(other, settings) != cached[0]
+    monkeypatch.setattr(il, "_code_version", lambda: "an edited section 12")
+    assert il._cache_file(path, settings) != cached[0]
+
+
+def test_a_clip_cache_that_cannot_be_written_is_skipped_with_a_warning(tmp_path, monkeypatch):
+    path = tmp_path / "wave.clip.npz"
+    il.save_clip(_waving_clip(), path, source="test")
+    monkeypatch.setattr(il, "CLIP_CACHE", "/dev/full/cache")    # /dev/full is no folder
+    with pytest.warns(UserWarning, match=r"clip cache /dev/full/cache: not written"):
+        clip, _ = il.load_motion(path)
+    np.testing.assert_allclose(clip.joints, _waving_clip().joints)
+    monkeypatch.setattr(il, "CLIP_CACHE", "")                  # off: nothing written anywhere
+    _forget_in_process(path)
+    assert il.load_motion(path)[0].name == clip.name
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["wave.clip.npz"]
 
 
 def test_the_seven_motions_are_found_by_name():
