@@ -2931,19 +2931,12 @@ def _cached_read_motion(path: Path, settings: tuple):
     except (OSError, ValueError, KeyError, TypeError, zipfile.BadZipFile, EOFError):
         pass                                             # not there (or damaged): prepare it
     clip, report = _read_motion(path, None, *settings)
-    temporary = None
     try:
-        cache.parent.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=cache.parent, suffix=".tmp", delete=False) as f:
-            temporary = f.name
-            np.savez(f, name=clip.name, time=clip.time, joints=clip.joints,
+        with atomic_path(cache, suffix=".npz") as temporary:     # whole, or not at all
+            np.savez(temporary, name=clip.name, time=clip.time, joints=clip.joints,
                      pelvis_pos=clip.pelvis_pos, pelvis_quat=clip.pelvis_quat,
                      report=json.dumps(dataclasses.asdict(report) if report else None))
-        os.replace(temporary, cache)                     # whole, or not at all
     except OSError as error:
-        if temporary:
-            with contextlib.suppress(OSError):
-                os.unlink(temporary)
         warnings.warn(f"clip cache {CLIP_CACHE}: not written ({error}); set "
                       f"INSTRUCTION_LEARNING_CACHE to a folder that can be, or to '' for none")
     return clip, report
