@@ -3,15 +3,17 @@
 instruction_learning.py is the method (the environment, Eqs. 1-6, the curriculum, PPO,
 training and evaluation); this file holds the tools that study it, each using the method only
 through its public functions:
+  - robustness (RobustEnv): training with perturbed feedforward, pushes, masses and frictions
+    (`train`, the recipe of shipped/starter), and the largest push and the mass and friction
+    ranges each motion withstands (`robustness`)
   - watching a policy (play) and a clip (show, render_clip), the paper's Figs. 3, 5, 6
-  - robustness: the largest push and the mass and friction ranges each motion withstands
   - the ablation: what instruction learning buys (a k_b sweep, pure RL; not in the paper)
   - leave-out evaluation on motion families never trained on
   - the clips report (how well each clip was retargeted or prepared), the joint-drive check
     and the benchmark; export of a policy for shipping
 
-Run `python experiments.py --help` (or `python instruction_learning.py COMMAND ...`, which
-forwards these commands here).
+Run `python experiments.py --help`. The arrow points one way: this file imports
+instruction_learning.py, never the reverse.
 """
 
 from __future__ import annotations
@@ -32,9 +34,9 @@ import numpy as np
 from instruction_learning import (  # noqa: F401  (the method's public functions)
     CLIPS_DIR, CheckpointError, Clip, Config, InstructionEnv, JOINT_NAMES, MOTIONS,
     MotionFileError, NUM_JOINTS, OBS_JOINT_POS, OBS_SIZE, OutputError, PAPER_FAMILY,
-    POLICY_KEYS, SCENE_XML, TRAINING_PERTURBATIONS, add_config_flags, anchor_planted_feet,
-    CONFIG_RANGES, EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_TRAINING_FAILED, TrainingError,
-    in_interval, BackendError, check_device,
+    PLANTED_TOL, POLICY_KEYS, RESUME_OVERRIDES, SCENE_XML, add_config_flags, anchor_planted_feet,
+    EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_TRAINING_FAILED, TrainingError,
+    in_interval, BackendError, check_device, exit_code,
     append_jsonl, atomic_path, check_output, collect_rollout, config_from_args, evaluate,
     evaluate_clip, find_motion, given_settings, h1_kinematics, load_checkpoint, load_model,
     load_motion, load_motions, load_policy, mean_action, motion_paths, pose_h1, ppo_update,
@@ -45,7 +47,143 @@ from instruction_learning import (  # noqa: F401  (the method's public functions
 
 
 # =============================================================================================
-# 1. Watching a policy, the paper's figures, what each motion withstands, export
+# 1. Robustness (ours, not the paper's): a variant of the environment that perturbs it
+# =============================================================================================
+# What a stabiliser should withstand, to train it (the recipe of shipped/starter: `python
+# experiments.py train ... --ff-yaw-deg 15 --ff-arms-deg 45 --ff-posture-deg 25 --push-impulse
+# 5`) and to test it (`robustness`). Training-only: evaluation plays InstructionEnv, where none
+# of this exists (a policy is judged on the motion as given).
+
+@dataclass
+class RobustConfig(Config):
+    """Config with the perturbations of RobustEnv (all off by default)."""
+    ff_posture_deg: float = setting(0.0, "[0, 90]", "u_ff stood straighter or more bent by d in "
+                                    "[-x, x] deg per episode (POSTURE_DIRECTION)")
+    ff_yaw_deg: float = setting(0.0, "[0, 90]", "each hip yaw of u_ff turned by its own y in "
+                                "[-x, x] deg per episode (feet turned in or out)")
+    ff_arms_deg: float = setting(0.0, "[0, 180]", "a smooth random motion of up to this, deg, "
+                                 "added to u_ff of the torso and arms per episode")
+    push_impulse: float = setting(0.0, "[0, 1000]", "horizontal push of the pelvis, N s, in a "
+                                  "random direction over one control step")
+    push_interval: float = setting(2.0, "(0, 3600]", "seconds between two pushes of a copy")
+    mass_scale_min: float = setting(1.0, "(0, 10]", "each copy's masses and inertias scaled "
+                                    "by U[min, max], drawn at every PPO update")
+    mass_scale_max: float = setting(1.0, "(0, 10]", "see mass_scale_min")
+    friction_scale_min: float = setting(1.0, "(0, 10]", "each copy's sliding friction scaled "
+                                        "by U[min, max], drawn at every PPO update")
+    friction_scale_max: float = setting(1.0, "(0, 10]", "see friction_scale_min")
+
+    def __post_init__(self):
+        super().__post_init__()
+        for name in ("mass_scale", "friction_scale"):
+            lo, hi = getattr(self, name + "_min"), getattr(self, name + "_max")
+            if not lo <= hi:
+                raise ValueError(f"{name}_min/max must satisfy 0 < min <= max, got {lo}, {hi}")
+
+
+# ff_posture_deg: one degree of "stand more bent" -- knees +1, hip and ankle pitches -1/2 each.
+# H1's hip, knee and ankle pitch about parallel axes, so the foot's pitch (their sum plus the
+# pelvis's) is unchanged and, with thigh and shank of equal length, the ankle stays under the hip.
+POSTURE_DIRECTION = np.array([{"hip_pitch": -0.5, "knee": 1.0, "ankle": -0.5}.get(
+    name.removeprefix("left_").removeprefix("right_"), 0.0) for name in JOINT_NAMES])
+HIP_YAWS = [JOINT_NAMES.index("left_hip_yaw"), JOINT_NAMES.index("right_hip_yaw")]
+# ff_arms_deg: the joints it moves (the upper body: a stance stays balanced) and the frequency
+# range of its two sines per joint, Hz (people move their arms at about 0.2-1 Hz in the clips).
+UPPER_BODY = np.array([JOINT_NAMES.index(n) for n in JOINT_NAMES
+                       if n == "torso" or "shoulder" in n or "elbow" in n])
+ARMS_HZ = (0.1, 1.0)
+
+
+class RobustEnv(InstructionEnv):
+    """InstructionEnv with RobustConfig's perturbations: per episode a posture, hip-yaw and
+    upper-body offset added to u_ff; pushes of the pelvis; per copy a mass and friction
+    scale, drawn again every PPO update (every buffer_size / num_envs steps)."""
+    config_class = RobustConfig
+
+    def __init__(self, cfg: RobustConfig, clips=None):
+        n = cfg.num_envs       # (before InstructionEnv.__init__, whose last act is a reset)
+        self.ff_offset = np.zeros((n, NUM_JOINTS))        # posture and hip yaw offsets, rad
+        self.arms_amp = np.zeros((n, NUM_JOINTS))         # ff_arms: amplitude, rad
+        self.arms_hz = np.zeros((n, NUM_JOINTS, 2))       # ... and two frequencies, Hz
+        self.push_step = np.zeros(n, dtype=np.int64)      # episode step of the next push
+        self.random_dynamics = (cfg.mass_scale_min, cfg.mass_scale_max, cfg.friction_scale_min,
+                                cfg.friction_scale_max) != (1.0, 1.0, 1.0, 1.0)
+        self.mass_scale = self.friction_scale = None
+        self.steps_taken = 0
+        super().__init__(cfg, clips)
+
+    def sample_dynamics(self) -> None:
+        """Each copy's mass and friction scale: masses and inertias scaled together (the same
+        shape, another density), the sliding friction of every geom."""
+        cfg = self.cfg
+        mass = self.rng.uniform(cfg.mass_scale_min, cfg.mass_scale_max, self.n)
+        friction = self.rng.uniform(cfg.friction_scale_min, cfg.friction_scale_max, self.n)
+        self.batch.expand("body_mass")[:] = mass[:, None] * self.model.body_mass
+        self.batch.expand("body_inertia")[:] = mass[:, None, None] * self.model.body_inertia
+        self.batch.expand("geom_friction")[:, :, 0] = friction[:, None] * \
+            self.model.geom_friction[:, 0]
+        self.batch.set_const()          # derived constants (subtree masses, ...) follow
+        self.mass_scale, self.friction_scale = mass, friction
+
+    def _reset(self, ids=None) -> None:
+        cfg = self.cfg
+        if self.random_dynamics and self.mass_scale is None:
+            self.sample_dynamics()      # the first draw, before the first episodes
+        super()._reset(ids)
+        ids = self.all_ids if ids is None else np.asarray(ids)
+        if cfg.ff_posture_deg:    # knees d, hips and ankles -d/2: pitches still sum to 0
+            d = np.radians(cfg.ff_posture_deg) * self.rng.uniform(-1, 1, len(ids))
+            self.ff_offset[ids] = d[:, None] * POSTURE_DIRECTION
+        if cfg.ff_yaw_deg:        # the real clips' hip yaws stand 10-20 deg from ours
+            self.ff_offset[np.ix_(ids, HIP_YAWS)] = np.radians(cfg.ff_yaw_deg) * \
+                self.rng.uniform(-1, 1, (len(ids), 2))
+        if cfg.ff_arms_deg:       # up to the amplitude on each upper-body joint
+            self.arms_amp[ids] = 0.0
+            self.arms_amp[np.ix_(ids, UPPER_BODY)] = np.radians(cfg.ff_arms_deg) * \
+                self.rng.uniform(0, 1, (len(ids), len(UPPER_BODY)))
+            self.arms_hz[ids] = self.rng.uniform(*ARMS_HZ, (len(ids), NUM_JOINTS, 2))
+        if cfg.push_impulse:
+            every = max(1, int(round(cfg.push_interval / cfg.control_dt)))
+            self.push_step[ids] = cfg.switch_window + self.rng.integers(1, every + 1, len(ids))
+
+    def feedforward(self, k: np.ndarray) -> np.ndarray:
+        cfg = self.cfg
+        u_ff = super().feedforward(k)
+        if cfg.ff_posture_deg or cfg.ff_yaw_deg:
+            u_ff = u_ff + self.ff_offset
+        if cfg.ff_arms_deg:   # the mean of two sines, 0 at the episode start: no jump there
+            t = ((k - self.start_step) * cfg.control_dt)[:, None, None]
+            u_ff = u_ff + self.arms_amp * np.sin(2 * np.pi * self.arms_hz * t).mean(-1)
+        return u_ff
+
+    def step(self, u_nn: np.ndarray):
+        cfg = self.cfg
+        per_update = cfg.buffer_size // cfg.num_envs
+        ranged = cfg.mass_scale_min < cfg.mass_scale_max or \
+            cfg.friction_scale_min < cfg.friction_scale_max
+        if ranged and self.steps_taken % per_update == 0:
+            self.sample_dynamics()      # new masses and frictions for each PPO update
+        self.steps_taken += 1
+        if cfg.push_impulse:  # F = J / control_dt over this step, horizontal
+            xfrc, pelvis = self.batch.bind("xfrc_applied"), self.model.body("pelvis").id
+            xfrc[:, pelvis, :] = 0.0
+            pushed = np.flatnonzero(self.step_count + 1 - self.start_step == self.push_step)
+            if len(pushed):
+                angle = self.rng.uniform(0, 2 * np.pi, len(pushed))
+                force = cfg.push_impulse / cfg.control_dt
+                xfrc[pushed, pelvis, 0] = force * np.cos(angle)
+                xfrc[pushed, pelvis, 1] = force * np.sin(angle)
+                self.push_step[pushed] += max(1, int(round(cfg.push_interval / cfg.control_dt)))
+        return super().step(u_nn)
+
+
+def robust_config(cfg: Config, **change) -> RobustConfig:
+    """A Config (a checkpoint's, say) as a RobustConfig, with changes."""
+    return RobustConfig(**{**dataclasses.asdict(cfg), **change})
+
+
+# =============================================================================================
+# 2. Watching a policy, the paper's figures, what each motion withstands, export
 # =============================================================================================
 
 def export_policy(checkpoint: str | os.PathLike, path: str | os.PathLike) -> None:
@@ -64,17 +202,16 @@ def robustness(checkpoint: str | None, motions: str, clips_dir: str, episodes: i
     push (N s, every push_interval seconds, random horizontal directions) and the ranges of
     body mass and friction scale (around 1, contiguous) in which at least min_completed of
     `episodes` evaluation episodes play the clip to the end. Returns {motion: {who: row}}."""
-    players = {"replay": (None, None, Config(**{**(overrides or {}), "k_b": 0.0}))}
+    players = {"replay": (None, None, RobustConfig(**{**(overrides or {}), "k_b": 0.0}))}
     if checkpoint is not None:
         agent, norm, cfg = load_policy(checkpoint)
-        players = {"policy": (agent, norm, dataclasses.replace(cfg, **(overrides or {}))),
-                   **players}
+        players = {"policy": (agent, norm, robust_config(cfg, **(overrides or {}))), **players}
     clips = load_motions(dataclasses.replace(players["replay"][2], clips=clips_dir), motions)
     need = int(np.ceil(min_completed * episodes - 1e-9))
 
     def completes(cfg, clip, agent, norm, **change) -> bool:
         return evaluate_clip(dataclasses.replace(cfg, **change), clip, agent, norm,
-                             episodes)["completed"] >= need
+                             episodes, env_class=RobustEnv)["completed"] >= need
 
     def widest(values, ok) -> list:   # the contiguous run of passing values around 1.0
         values = sorted(values)
@@ -245,10 +382,12 @@ def pelvis_error_parts(checkpoint: str | None, motions: str, clips_dir: str,
         obs, errors, feedback, ended = env.reset(), [], [], False
         data = mujoco.MjData(env.model)
 
-        def feet_xy():                      # the ankles (env.feet) of the state reached
+        feet = [env.model.body(f"{side}_ankle_link").id for side in ("left", "right")]
+
+        def feet_xy():                      # the ankles of the state reached
             data.qpos[:] = env.qpos[0]
             mujoco.mj_kinematics(env.model, data)
-            return data.xpos[env.feet, :2].copy()
+            return data.xpos[feet, :2].copy()
         feet_start, feet_moved = feet_xy(), None
         while not ended:
             u_nn = np.zeros((1, NUM_JOINTS)) if agent is None \
@@ -469,7 +608,7 @@ def paper_figures(run_dir: str | os.PathLike, checkpoint: str | os.PathLike | No
 
 
 # =============================================================================================
-# 2. What instruction learning buys: the ablation (not in the paper)
+# 3. What instruction learning buys: the ablation (not in the paper)
 # =============================================================================================
 # The paper says the feedforward "significantly" speeds up training but never trains without
 # it. Here every variant trains on one motion with the same seed and step budget and is
@@ -591,7 +730,7 @@ def ablation_run(cfg: Config, clip: Clip, run_dir: Path, eval_every: int, episod
         last = done[-1]["step"] if done else None
         if not (last is None or step >= last + eval_every or (step >= cfg.steps and step != last)):
             return
-        result = evaluate_clip(dataclasses.replace(cfg, **TRAINING_PERTURBATIONS), clip, agent,
+        result = evaluate_clip(dataclasses.replace(cfg, random_start=0.0), clip, agent,
                                norm, episodes, env_class=AblationEnv)
         row = {"step": step, **{k: result[k] for k in (
             "completed", "episodes", "mean_length", "clip_steps", "pos_err_mean",
@@ -846,7 +985,8 @@ def leave_out(base: Config, folds: list[list[str]], run_dir: str | os.PathLike,
                                       f"vs now: {differ}); delete it or give another --run-dir")
         done = resume and state["step"] >= cfg.steps
         if not done:
-            last = train(cfg, folder, resume=resume, log=lambda m: log(f"  [fold{k}] {m}"))
+            last = train(cfg, folder, resume=resume, log=lambda m: log(f"  [fold{k}] {m}"),
+                         env_class=RobustEnv)
             if last.get("step", 0) < cfg.steps:
                 log("leave-out interrupted: run the same command again to resume")
                 return None
@@ -854,8 +994,7 @@ def leave_out(base: Config, folds: list[list[str]], run_dir: str | os.PathLike,
         policy = evaluate(str(folder / "checkpoint.pt"), tests, base.clips, episodes, {},
                           log=lambda m: None)
         replay = evaluate(None, tests, base.clips, episodes,
-                          {"k_b": 0.0, **{k: getattr(base, k) for k in (
-                              "prepare_clips", "planted_tol", "anchor_feet", "hold_feet")}},
+                          {"k_b": 0.0, "prepare_clips": base.prepare_clips},
                           log=lambda m: None)
         rows = {name: {who: {key: r["motions"][name][key] for key in (
             "completed", "episodes", "pos_err_mean", "rot_err_mean_deg")}
@@ -896,11 +1035,11 @@ def leave_out(base: Config, folds: list[list[str]], run_dir: str | os.PathLike,
 
 
 # =============================================================================================
-# 3. The clips report, the joint-drive check, the benchmark, and seeing a clip
+# 4. The clips report, the joint-drive check, the benchmark, and seeing a clip
 # =============================================================================================
 
 def one_foot_support(clip: Clip, model: mujoco.MjModel,
-                     planted_tol: float = 0.05) -> tuple[float, float]:
+                     planted_tol: float = PLANTED_TOL) -> tuple[float, float]:
     """Where a clip stands on one foot (standing_feet), how far beside that foot's centre
     line its centre of mass is, sideways. H1 has no ankle roll, and its foot touches the
     floor on the centre line at the heel and on a toe bar 8.8 cm wide (h1/h1.xml), so
@@ -924,7 +1063,7 @@ def one_foot_support(clip: Clip, model: mujoco.MjModel,
 
 
 def clips_report(motions: str, clips_dir: str | os.PathLike = CLIPS_DIR,
-                 planted_tol: float = Config.planted_tol, json_path: str | None = None) -> dict:
+                 planted_tol: float = PLANTED_TOL, json_path: str | None = None) -> dict:
     """`clips`: each motion's clip as training plays it, and how good it is (a row per motion):
     AMASS files, the retargeting's report; imported H1 clips, where their soles are and what
     prepare_clip moves; both, how much they stand on one foot (one_foot_support)."""
@@ -1374,13 +1513,45 @@ def plot_joints(clip: Clip, path: str | os.PathLike) -> None:
 
 
 # =============================================================================================
-# Command line: python experiments.py COMMAND (instruction_learning.py COMMAND forwards here)
+# Command line: python experiments.py COMMAND
 # =============================================================================================
 
 def _check_number(parser: argparse.ArgumentParser, flag: str, value, interval: str) -> None:
     """A numeric option: finite and in its interval ("(0, 1000]"), or one line and exit 2."""
     if value is not None and not (np.isfinite(value) and in_interval(value, interval)):
         parser.error(f"{flag} must be a finite number in {interval}, got {value}")
+
+
+ROBUST_RANGES = {f.name: f.metadata["range"] for f in dataclasses.fields(RobustConfig)
+                 if "range" in f.metadata}
+
+
+def _train_command(args: argparse.Namespace, argv: list[str],
+                   parser: argparse.ArgumentParser) -> int:
+    """Training with the robustness variant (RobustEnv): as `python instruction_learning.py`
+    trains, with RobustConfig's perturbations as flags."""
+    given = given_settings(argv, RobustConfig)
+    overrides = {k: getattr(args, k) for k in given}
+    if args.resume:
+        other = sorted(given - set(RESUME_OVERRIDES)) + (["run_dir"] if args.run_dir else [])
+        if other:
+            parser.error(f"--resume continues the run with its own config; only "
+                         f"{', '.join('--' + k.replace('_', '-') for k in RESUME_OVERRIDES)} "
+                         f"may be given with it, not "
+                         f"{', '.join('--' + k.replace('_', '-') for k in other)}")
+        return exit_code(train(RobustConfig(), args.resume, resume=True,
+                                resume_overrides=overrides, env_class=RobustEnv))
+    try:
+        cfg = config_from_args(args, RobustConfig, argv)
+    except ValueError as error:
+        parser.error(str(error))
+    motion_paths(cfg.motions, cfg.clips)       # a clear error before training
+    if cfg.init_from:
+        load_checkpoint(cfg.init_from)
+    run_dir = args.run_dir or str(Path("runs") / ("robust-" + time.strftime("%Y%m%d-%H%M%S")))
+    print(f"training {cfg.motions} with the robustness variant for {cfg.steps:,} steps; "
+          f"run folder {run_dir}")
+    return exit_code(train(cfg, run_dir, env_class=RobustEnv))
 
 
 def _run(args: argparse.Namespace, argv: list[str], parser: argparse.ArgumentParser) -> int:
@@ -1394,10 +1565,7 @@ def _run(args: argparse.Namespace, argv: list[str], parser: argparse.ArgumentPar
         _check_number(parser, "--" + flag.replace("_", "-"), getattr(args, flag, None),
                       interval)
     if args.command == "clips":
-        try:
-            Config(planted_tol=args.planted_tol)
-        except ValueError as error:
-            parser.error(str(error))
+        _check_number(parser, "--planted-tol", args.planted_tol, "(0, 1]")
         if args.json:
             check_output(args.json, "--json")
         clips_report(args.motions, args.clips, args.planted_tol, args.json)
@@ -1468,7 +1636,7 @@ def _run(args: argparse.Namespace, argv: list[str], parser: argparse.ArgumentPar
         if args.episodes < 1 or not 0 < args.min_completed <= 1:
             parser.error("--episodes must be >= 1 and --min-completed in (0, 1]")
         # each value as the Config setting it becomes (push_impulse, mass_scale_*, ...) allows
-        ranges = {k: CONFIG_RANGES[name] for k, name in (
+        ranges = {k: ROBUST_RANGES[name] for k, name in (
             ("pushes", "push_impulse"), ("masses", "mass_scale_max"),
             ("frictions", "friction_scale_max"))}
         if not all(np.isfinite(v) and in_interval(v, ranges[k])
@@ -1508,9 +1676,11 @@ def _run(args: argparse.Namespace, argv: list[str], parser: argparse.ArgumentPar
         play(args.checkpoint, args.motion, args.clips, args.video, overrides, fps=args.fps,
              frames_path=args.frames)
         return 0
+    if args.command == "train":
+        return _train_command(args, argv, parser)
     try:
-        cfg = config_from_args(args, AblationConfig if args.command == "ablation" else Config,
-                               argv)
+        cfg = config_from_args(args, {"ablation": AblationConfig, "leaveout": RobustConfig}.get(
+            args.command, Config), argv)
     except ValueError as error:
         parser.error(str(error))
     if args.command == "leaveout":
@@ -1618,7 +1788,7 @@ def main(argv: list[str] | None = None) -> int:
                         "(default: the project's clips/)")
     p.add_argument("--motions", default="all", help="as for training: 'all', motion names "
                    "(" + ", ".join(MOTIONS) + "), clip paths and folders, comma-separated")
-    p.add_argument("--planted-tol", type=float, default=Config.planted_tol,
+    p.add_argument("--planted-tol", type=float, default=PLANTED_TOL,
                    help="H1 clips: prepare_clip's planted-foot tolerance (m)")
     p.add_argument("--json", metavar="PATH", help="also write the report as JSON to PATH")
 
@@ -1713,7 +1883,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--episodes", type=int, default=10, help="evaluation episodes per motion")
     p.add_argument("--run-dir", default="runs/leaveout", help="where the runs and "
                    "leaveout.json go")
-    add_config_flags(p)
+    add_config_flags(p, RobustConfig)
+
+    p = sub.add_parser("train", allow_abbrev=False,
+                       help="train as instruction_learning.py does, in the robustness variant "
+                       "(RobustEnv): perturbed u_ff, pushes, masses and frictions as flags "
+                       "(the recipe of shipped/starter)")
+    p.add_argument("--run-dir", metavar="DIR", help="where the config, metrics and "
+                   "checkpoints go (default: runs/robust-<date-time>)")
+    p.add_argument("--resume", metavar="RUN_DIR", help="continue the run in RUN_DIR")
+    add_config_flags(p, RobustConfig)
 
     p = sub.add_parser("robustness", allow_abbrev=False,
                        help="what each motion withstands, with the policy and "
@@ -1726,7 +1905,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--episodes", type=int, default=10, help="episodes per setting")
     p.add_argument("--pushes", default="0,5,10,15,20,30,40,60",
                    help="push impulses to try (N s), comma-separated")
-    p.add_argument("--push-interval", type=float, default=Config.push_interval,
+    p.add_argument("--push-interval", type=float, default=RobustConfig.push_interval,
                    help="seconds between pushes")
     p.add_argument("--masses", default="0.6,0.7,0.8,0.9,1.0,1.1,1.2,1.3,1.5",
                    help="body mass scales to try")

@@ -10,28 +10,26 @@ episode ends when the pelvis drifts too far (Eq. 6).
 The file follows the paper's order, the method first:
   1. configuration (every constant a student may change, settable from the command line)
   2. a motion clip: the feedforward u_ff and the reference pelvis pose, per frame
-  3. observation (Eq. 2) and action (Eqs. 3-4)
-  4. reward (Eq. 5) and the feedforward-switching window (Sec. 2.3)
-  5. termination (Eq. 6)
+  3-5. observation (Eq. 2), action (Eqs. 3-4), reward (Eq. 5), termination (Eq. 6)
   6. the environment: N copies of H1 stepped together
   7. the curriculum (Sec. 2.5)
   8. PPO (Sec. 2.2)
   9. training: the loop, a function per stage
  10. evaluation (Sec. 3.2)
- 11. command line
-and then where the clips come from and the plumbing:
- 12. motion data (Sec. 2.1): rotations, the AMASS reader, the SMPL skeleton, retargeting to
+and then where the clips come from and what a program needs around the method:
+ 11. motion data (Sec. 2.1): rotations, the AMASS reader, the SMPL skeleton, retargeting to
      H1, Eq. (1), already-retargeted H1 clips, clip files, the motions by name and path
- 13. plumbing: the settings' checks, files written whole, run folders, checkpoints
+ 12. runs: starting, resuming, fine-tuning, the log, checkpoints, signals
+ 13. plumbing: the settings' checks, files written whole, run folders, checkpoint files
+ 14. the command line: `python instruction_learning.py --help`; README.md has the details
 
-The tools that study the method (watching a policy, the paper's figures, robustness, the
-ablation, leave-out evaluation, the drive check, the benchmark, export) are in
-experiments.py, which uses only this file's public functions.
-
-Run `python instruction_learning.py --help` for the commands; README.md has the details.
+The lab is beside it and this file never imports it: experiments.py (watching a policy, the
+paper's figures, robustness training and testing, the ablation, leave-out evaluation, the
+drive check, the benchmark, export) and warp_backend.py (--backend warp: MuJoCo Warp).
 
 Conventions: MuJoCo world, Z up, x forward, metres and radians; quaternions are (w, x, y, z)
-as in MuJoCo. The paper's k_b and the reward's angles are in degrees, as in the paper.
+as in MuJoCo. k_b and the reward's angles are in degrees: the paper gives them no unit, and
+degrees are the reference system's choice (it adds k_b u_fb to joint targets in degrees).
 """
 
 from __future__ import annotations
@@ -100,8 +98,8 @@ def setting(default, valid: str = "", doc: str = ""):
 # Named recipes, --preset NAME: the settings a preset gives; the flags given on the command line
 # override them. "paper" is the paper's method and schedule (every default below). "class" is
 # this project's recipe, not the paper's: the same method (Eqs. 2-6, k_b = 30, the 13 slots as
-# motion weights) trained to stop by itself once the seven motions meet the paper's bar, so a
-# class can retrain them in a lesson (docs/speed.md: what each setting buys).
+# motion weights) trained to stop by itself once the seven motions meet the bar (ours: see
+# bar_pos_err), so a class can retrain them in a lesson (docs/speed.md: what each setting buys).
 PRESETS = {
     "paper": {},
     "class": {"mix_motions": True, "random_start": 0.5, "init_log_std": -1.0,
@@ -115,8 +113,7 @@ PRESETS = {
 
 
 def preset_config(name: str, config_class=None, **given) -> "Config":
-    """The Config (or config_class) of a preset with the settings given (the command line's
-    flags) over it."""
+    """The Config (or config_class) of a preset with the settings given (flags) over it."""
     if name not in PRESETS:
         raise ValueError(f"preset (--preset) must be one of {', '.join(PRESETS)}, got {name!r}")
     return (config_class or Config)(**{**PRESETS[name], "preset": name, **given})
@@ -130,54 +127,33 @@ def describe_preset(name: str) -> str:
 
 @dataclass
 class Config:
-    # --- the method: Eqs. (3)-(6) and the switching window of Sec. 2.3
-    k_b: float = setting(30.0, "[0, 360]", "Eq. (4): feedback gain, DEGREES (u_fb in [-1, 1])")
+    # --- the paper's method: Eqs. (3)-(6), the switching window (Sec. 2.3), the clock
+    k_b: float = setting(30.0, "[0, 360]", "Eq. (4): feedback gain, degrees as the reference "
+                         "system's (u_fb in [-1, 1]; the paper gives no unit)")
     k_k: float = setting(0.9, "[0, 1)", "Eq. (3): low-pass coefficient of u_fb (0: no filter)")
     k_r: float = setting(0.01, "[0, 10]", "Eq. (5): weight per degree of orientation error")
     k_p: float = setting(1.0, "[0, 1000]", "Eq. (5): weight per metre of position error")
-    k_f: float = setting(0.0, "[0, 1000]", "ours, not the paper's: weight per metre of the "
-                         "feet's horizontal distance from the clip's (0: Eq. (5) as published)")
-    k_u: float = setting(0.0, "[0, 1000]", "ours, not the paper's: weight of the feedback's "
-                         "size, the mean of u_fb^2 over the joints (0: Eq. (5) as published)")
-    fb_gate: float = setting(0.0, "[0, 1]", "ours, not the paper's: m; the feedback enters "
-                             "Eq. (4) scaled by min(1, e / fb_gate), e the pelvis position "
-                             "error of the last step (0: Eq. (4) as published)")
-    observe_ff: bool = setting(False, "", "ours, not the paper's: append u_ff - Theta to "
-                               "Eq. (2), each joint's distance from the feedforward target it "
-                               "was last given (65 values)")
+    max_angle_deg: float = setting(30.0, "(0, 180]", "Eq. (6): the largest orientation error")
+    max_pos_err: float = setting(0.3, "(0, 100]", "Eq. (6): the largest position error, m")
     switch_window: int = setting(3, "[0, inf)", "Sec. 2.3: W steps after each episode start "
                                  "with the alive reward only and no termination")
     hold_pelvis: bool = setting(True, "", "weld the pelvis to its reference in the switching "
                                 "window (as the reference system)")
-    max_angle_deg: float = setting(30.0, "(0, 180]", "Eq. (6): the largest orientation error")
-    max_pos_err: float = setting(0.3, "(0, 100]", "Eq. (6): the largest position error, m")
     max_episode_steps: int = setting(1000, "[1, inf)", "truncate an episode after this many "
                                      "control steps (the reference's MaxStep)")
     control_dt: float = setting(0.02, "(0, 1]", "control step, s (paper: 0.02)")
     physics_dt: float = setting(0.005, "(0, 1]", "physics step, s (control_dt / a whole number)")
-    # --- motions and curriculum, Sec. 2.5
+    # --- the paper's motions and curriculum, Sec. 2.5
     motions: str = setting("all", "", "comma-separated mix: 'all' (the paper's seven), motion "
                            "names, clip paths (AMASS .npz, H2O folder, .clip.npz), folders")
     clips: str = setting("clips", "", "folder where motion names are looked up (name prefix)")
-    prepare_clips: bool = setting(True, "", "imported H1 clips: soles flat, centre of mass over "
-                                  "the feet (prepare_clip); false: as they are")
-    planted_tol: float = setting(0.05, "(0, 1]", "prepare_clip: a foot stands within this "
-                                 "many m of the other foot's sole")
-    anchor_feet: bool = setting(True, "", "prepare_clip: standing feet do not turn or slide "
-                                "(the turn goes into the waist)")
-    hold_feet: bool = setting(False, "", "prepare_clip: also hold each standing foot where it "
-                              "was put down")
     slot_seconds: float = setting(300.0, "(0, inf)", "phase 1: simulated s per slot and copy")
     fast_slot_seconds: float = setting(30.0, "(0, inf)", "phase 2: simulated s per slot")
     fast_phase_fraction: float = setting(2 / 12, "[0, 1)", "share of the run in phase 2 "
                                          "(paper: the last 2 M of 12 M steps)")
     curriculum: str = setting("", "", "the slot pattern, comma-separated motions (empty: the "
                               "paper's, or plan_curriculum's for other motions)")
-    mix_motions: bool = setting(False, "", "each copy draws its motion at every episode start, "
-                                "weighted by its slots (the generalist)")
-    random_start: float = setting(0.0, "[0, 1]", "share of training episodes that start at a "
-                                  "random frame (0: the reference system)")
-    # --- PPO, Sec. 2.2
+    # --- the paper's PPO, Sec. 2.2 (with ML-Agents' schedules, as the reference system)
     steps: int = setting(12_000_000, "[1, inf)", "environment steps, summed over the copies")
     num_envs: int = setting(24, "[1, inf)", "copies of the robot stepped together (paper: 24)")
     buffer_size: int = setting(20480, "[1, inf)", "samples collected per PPO update")
@@ -193,46 +169,36 @@ class Config:
     max_grad_norm: float = setting(0.5, "(0, 1000]", "gradient norm clip")
     init_log_std: float = setting(0.0, "[-20, 5]", "initial log std of the Gaussian over a")
     action_clip: float = setting(3.0, "(0, 100]", "u_nn = clip(a, -c, c) / c (the reference: 3)")
-    # --- robustness (not in the paper): what a stabiliser should withstand, to train and test
-    start_noise_deg: float = setting(0.0, "[0, 180]", "training: joint angles at each episode "
-                                     "start perturbed by up to this, deg (uniform)")
-    ff_noise_deg: float = setting(0.0, "[0, 180]", "Gaussian noise on u_ff every step, std deg")
-    ff_shift: float = setting(0.0, "[0, 60]", "each episode's u_ff shifted in time by up to "
-                              "this, s (the reference of Eqs. 5-6 is not)")
-    ff_posture_deg: float = setting(0.0, "[0, 90]", "training: u_ff stood straighter or more "
-                                    "bent by d in [-x, x] deg per episode (POSTURE_DIRECTION)")
-    ff_yaw_deg: float = setting(0.0, "[0, 90]", "training: each hip yaw of u_ff turned by its "
-                                "own y in [-x, x] deg per episode (feet turned in or out)")
-    ff_leg_deg: float = setting(0.0, "[0, 90]", "training: one leg of u_ff at a time shortened "
-                                "(knee bent by up to this, deg, hip and ankle half), left and "
-                                "right in turn at 0.1-0.3 Hz per episode: single support")
-    ff_arms_deg: float = setting(0.0, "[0, 180]", "training: a smooth random motion of up to "
-                                 "this, deg, added to u_ff of the torso and arms per episode")
-    push_impulse: float = setting(0.0, "[0, 1000]", "horizontal push of the pelvis, N s, in a "
-                                  "random direction over one control step")
-    push_interval: float = setting(2.0, "(0, 3600]", "seconds between two pushes of a copy")
-    mass_scale_min: float = setting(1.0, "(0, 10]", "each copy's masses and inertias scaled "
-                                    "by U[min, max], drawn at every PPO update")
-    mass_scale_max: float = setting(1.0, "(0, 10]", "see mass_scale_min")
-    friction_scale_min: float = setting(1.0, "(0, 10]", "each copy's sliding friction scaled "
-                                        "by U[min, max], drawn at every PPO update")
-    friction_scale_max: float = setting(1.0, "(0, 10]", "see friction_scale_min")
-    # --- time to result (ours, not the paper's): evaluation during training, the paper's bar
+    # --- ours, not the paper's: what the presets need (clips, the generalist, time to result)
+    prepare_clips: bool = setting(True, "", "imported H1 clips: soles flat, centre of mass over "
+                                  "the feet (prepare_clip); false: as they are")
+    mix_motions: bool = setting(False, "", "each copy draws its motion at every episode start, "
+                                "weighted by its slots (the generalist)")
+    random_start: float = setting(0.0, "[0, 1]", "share of training episodes that start at a "
+                                  "random frame (0: the reference system)")
     eval_every: int = setting(0, "[0, inf)", "evaluate every motion every this many steps of "
                               "training and at its end, as --eval does (0: never); evals.jsonl")
     eval_episodes: int = setting(10, "[1, 1000]", "episodes per motion of those evaluations")
-    bar_pos_err: float = setting(0.10, "(0, inf)", "the bar a motion meets: every episode "
-                                 "complete, mean pelvis position error at most this, m")
-    bar_rot_err_deg: float = setting(10.0, "(0, 180]", "... and mean orientation error at "
-                                     "most this, deg (Fig. 6 of the paper: 'less than 0.1')")
+    bar_pos_err: float = setting(0.10, "(0, inf)", "the bar (ours) a motion meets: every "
+                                 "episode complete, mean pelvis position error at most this, m")
+    bar_rot_err_deg: float = setting(10.0, "(0, 180]", "... and mean orientation error at most "
+                                     "this, deg (the paper's Fig. 6 says only 'less than 0.1')")
     stop_at_bar: bool = setting(False, "", "end training at the first evaluation where every "
                                 "motion meets the bar; its checkpoint is that policy")
     preset: str = setting("paper", "", "the named settings the others start from, flags given "
                           "override them: " + "; ".join(f"{n}: {describe_preset(n)}"
                                                         for n in PRESETS))
+    init_from: str = setting("", "", "fine-tuning: a new run whose networks, observation "
+                             "statistics (and optimiser, from a training checkpoint) start "
+                             "as this checkpoint's; the schedules start again over --steps")
+    rehearse: str = setting("", "", "fine-tuning: motions trained beside --motions so the "
+                            "policy keeps them ('own': the --init-from checkpoint's; needs "
+                            "--mix-motions true); evaluation and the bar are --motions' only")
+    rehearse_share: float = setting(0.5, "[0, 1)", "share of the episodes that play a rehearse "
+                                    "motion (each equally often)")
     # --- system: how the run uses the machine (may change on --resume), reproducibility
     backend: str = setting("batch", "", "physics: batch (mujoco.batch, CPU threads) or warp "
-                           "(MuJoCo Warp, pip install -r requirements-warp.txt)")
+                           "(MuJoCo Warp, warp_backend.py; pip install -r requirements-warp.txt)")
     device: str = setting("cpu", "", "where warp steps the copies and the networks run: cpu "
                           "or cuda (a GPU; cuda:1 the second)")
     threads: int = setting(0, "[0, inf)", "physics threads (0: all cores)")
@@ -241,15 +207,6 @@ class Config:
                              "(bf16 where the CPU has bf16 instructions)")
     checkpoint_every: int = setting(400_000, "[1, inf)", "steps between checkpoints")
     seed: int = setting(1, "[0, inf)", "random seed")
-    init_from: str = setting("", "", "fine-tuning: a new run whose networks, observation "
-                             "statistics (and optimiser, from a training checkpoint) start "
-                             "as this checkpoint's; the schedules start again over --steps")
-    # --- fine-tuning (ours): a new motion on top of a policy, without forgetting its own
-    rehearse: str = setting("", "", "motions trained beside --motions so the policy keeps "
-                            "them ('own': the --init-from checkpoint's motions; needs "
-                            "--mix-motions true); evaluation and the bar are --motions' only")
-    rehearse_share: float = setting(0.5, "[0, 1)", "share of the episodes that play a rehearse "
-                                    "motion (each equally often)")
 
     def __post_init__(self):
         for f in dataclasses.fields(self):     # Config(init_log_std=-1): a float all the same
@@ -265,8 +222,7 @@ class Config:
 
     @property
     def obs_size(self) -> int:
-        # Eq. (2), + 19 with observe_ff; a variant may observe more (experiments.AblationConfig)
-        return OBS_SIZE + NUM_JOINTS * self.observe_ff
+        return OBS_SIZE         # Eq. (2); a variant may observe more (experiments.AblationConfig)
 
 
 # =============================================================================================
@@ -395,13 +351,6 @@ def feedback_filter(u_fb_last: np.ndarray, u_nn: np.ndarray, k_k: float) -> np.n
     return k_k * u_fb_last + (1.0 - k_k) * np.clip(u_nn, -1.0, 1.0)
 
 
-def feedback_gate(pos_err: np.ndarray, fb_gate: float) -> np.ndarray:
-    # Ours, not the paper's (fb_gate > 0): the share of the feedback Eq. (4) applies, min(1,
-    # e / fb_gate) for a pelvis error e (m). A policy that never saw a motion corrects states
-    # that need no correcting (docs/generalist.md); gated, it acts only as the pelvis drifts.
-    return np.minimum(1.0, pos_err / fb_gate)
-
-
 def joint_targets(u_fb: np.ndarray, u_ff: np.ndarray, k_b_deg: float) -> np.ndarray:
     # Eq. (4): u_total = k_b * u_fb + u_ff. The paper gives k_b (30) no unit; k_b is in
     # degrees here because the reference system adds k_b * u_fb to joint targets in degrees.
@@ -421,19 +370,9 @@ def quat_angle_deg(q_b: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
 
 
 def reward(angle_deg: np.ndarray, pos_err: np.ndarray, k_r: float, k_p: float,
-           in_window: np.ndarray | bool = False, feet_err: np.ndarray | float = 0.0,
-           k_f: float = 0.0, feedback_size: np.ndarray | float = 0.0,
-           k_u: float = 0.0) -> np.ndarray:
+           in_window: np.ndarray | bool = False) -> np.ndarray:
     r_alive = 1.0                                 # r_a = 1 at every step before termination
     r_body = -k_r * angle_deg - k_p * pos_err     # Eq. (5): r_b = -k_r angle - k_p |p_b - p_ref|
-    # Ours, off by default (k_f = 0): Eq. (5) leaves the feet free, and a policy learns to
-    # re-place them, harmless on its own clips, the start of its falls on others
-    # (docs/generalist.md).
-    r_body = r_body - k_f * feet_err
-    # Ours, off by default (k_u = 0): a price on correcting at all, mean(u_fb^2), so that a
-    # stabiliser leaves alone what replay would play (a policy that never saw a motion then
-    # does less harm to it).
-    r_body = r_body - k_u * feedback_size
     # Sec. 2.3: during the switching window only the alive term counts.
     return r_alive + np.where(in_window, 0.0, r_body)
 
@@ -456,7 +395,7 @@ def terminated(angle_deg: np.ndarray, pos_err: np.ndarray, max_angle_deg: float,
 # Joint drives: a MuJoCo position servo per joint, torque = kp (target - q) - kv qdot, clipped
 # at the paper's Table 1 limits; kp/kv (N m/rad, N m s/rad) 3000/30 for hip, knee and torso,
 # 750/8 ankle, 1000/8 arm. Physics: 0.005 s steps (4 per 0.02 s control step), implicitfast
-# (stiff servos stay stable). `instruction_learning.py drives` measures how they track; why
+# (stiff servos stay stable). `experiments.py drives` measures how they track; why
 # these values: docs/clips_and_retargeting.md, "Joint drives".
 
 def load_model(physics_dt: float | None = None) -> mujoco.MjModel:
@@ -466,194 +405,22 @@ def load_model(physics_dt: float | None = None) -> mujoco.MjModel:
     return model
 
 
-# --- the physics backend: what steps the N copies (Config backend)
-# "batch": mujoco.batch.Batch, the copies on a CPU thread pool, float64. "warp": MuJoCo Warp
-# (optional: requirements-warp.txt), the copies as "worlds" on a GPU (device cuda) or on
-# Warp's CPU device, float32. Both read the same model file. The environment only ever
-# touches the host arrays below (one row of mjSTATE_INTEGRATION per copy, as Batch keeps
-# them); WarpBatch sends the rows to the device before each control step's substeps and
-# reads them back after, so Eqs. (2)-(6), resets and perturbations are the same numpy code.
-STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
-
-
-class BackendError(RuntimeError):
-    """--backend or --device asks for what this installation does not have."""
-
-
 def make_physics(model: mujoco.MjModel, cfg: Config):
-    """The N copies' physics: mujoco.batch.Batch or, with backend "warp", a WarpBatch."""
+    """The N copies' physics (Config backend): mujoco.batch.Batch, the copies on a CPU thread
+    pool; or, with backend "warp", MuJoCo Warp's WarpBatch (warp_backend.py, optional), the
+    same interface over a GPU or Warp's CPU device."""
     if cfg.backend == "batch":
         return mujoco.batch.Batch(model, cfg.num_envs, nthread=cfg.threads)
+    check_device(cfg)                       # one line if MuJoCo Warp is not installed
+    from warp_backend import WarpBatch
     return WarpBatch(model, cfg.num_envs, cfg.device)
-
-
-def import_warp():
-    """mujoco_warp and warp, or one line saying how to install them."""
-    try:
-        import warp
-        import mujoco_warp
-    except ImportError as error:
-        raise BackendError(f"--backend warp needs MuJoCo Warp ({error.name} is not "
-                           f"installed): pip install -r requirements-warp.txt") from None
-    warp.config.log_level = warp.LOG_WARNING     # not a line per kernel module loaded
-    return mujoco_warp, warp
-
-
-_WARP_NOTED = []      # the first WarpBatch of a process says that its first step compiles
-
-
-def check_device(cfg: Config) -> None:
-    """A clear error, before any work, when --backend/--device ask for what is missing."""
-    if cfg.backend == "warp":
-        _, wp = import_warp()
-        if cfg.device != "cpu" and not wp.is_cuda_available():
-            raise BackendError(f"--device {cfg.device}: Warp finds no CUDA GPU here "
-                               f"(--device cpu runs Warp on the CPU)")
-    if cfg.device != "cpu":
-        import torch
-        if not torch.cuda.is_available():
-            raise BackendError(f"--device {cfg.device}: this torch has no CUDA GPU "
-                               f"(torch {torch.__version__}; the networks need torch's CUDA "
-                               f"build: requirements-warp.txt says how)")
-
-
-class WarpBatch:
-    """The part of mujoco.batch.Batch's interface InstructionEnv uses, over MuJoCo Warp:
-    `state` (N, nstate) host rows and their views (qpos, qvel, ctrl, eq_active, mocap_pos,
-    mocap_quat, bind("xfrc_applied")), step(nstep), reset(ids), xpos, warning,
-    expand(field) + set_const() for per-copy masses and frictions."""
-
-    def __init__(self, model: mujoco.MjModel, nsim: int, device: str = "cpu",
-                 nconmax: int = 64, njmax: int = 256):
-        mjw, wp = import_warp()
-        self.mjw, self.wp, self.model, self.nsim = mjw, wp, model, nsim
-        self.device = wp.get_device(device)
-        self.nstate = mujoco.mj_stateSize(model, STATE_SPEC)
-        data = mujoco.MjData(model)
-        self.reset_row = np.empty(self.nstate)           # the model's default state
-        mujoco.mj_getState(model, data, self.reset_row, STATE_SPEC)
-        self.state = np.tile(self.reset_row, (nsim, 1))
-        # mj_getState's order: each component of the spec in the order of its bit
-        offset, self._views = 0, {}
-        for bit in sorted(int(b) for b in mujoco.mjtState.__members__.values()
-                          if int(b) & (int(b) - 1) == 0 and int(b) & int(STATE_SPEC)):
-            size = mujoco.mj_stateSize(model, bit)
-            self._views[mujoco.mjtState(bit).name.removeprefix("mjSTATE_").lower()] = \
-                slice(offset, offset + size)
-            offset += size
-        assert offset == self.nstate
-        rows = lambda name: self.state[:, self._views[name]]       # noqa: E731 (views)
-        self.qpos, self.qvel, self.ctrl = rows("qpos"), rows("qvel"), rows("ctrl")
-        self.eq_active, self.mocap_pos = rows("eq_active"), rows("mocap_pos").reshape(
-            nsim, model.nmocap, 3)
-        self.mocap_quat = rows("mocap_quat").reshape(nsim, model.nmocap, 4)
-        self.xpos = np.zeros((nsim, model.nbody, 3))
-        # MuJoCo's warning counters, as Batch keeps them: a world whose contacts or
-        # constraints overflowed their buffers (below) counts one, and the env resets it
-        self.warning = np.zeros((nsim, len(data.warning), 2), dtype=np.int64)
-        full = mjw.OverflowType
-        self._overflow = int(full.NEFC | full.NJMAX_NNZ | full.BROADPHASE | full.NARROWPHASE |
-                             full.CCD | full.NVMAX)   # (not the solver's iteration limits)
-        self._expanded: dict[str, np.ndarray] = {}
-        with wp.ScopedDevice(self.device):
-            self.m = mjw.put_model(model)
-            # per world: contacts (standing: 2-8, a fallen robot more) and constraint rows
-            # (4 per contact, pyramidal friction; joint limits; the pelvis weld's 6)
-            self.d = mjw.put_data(model, data, nworld=nsim, nconmax=nconmax, njmax=njmax)
-            self.rows = wp.zeros((nsim, self.nstate), dtype=float)
-        self._graph = None      # cuda: the substeps captured once as a graph and replayed
-        self._loaded = False    # (a graph is captured after one plain step has loaded kernels)
-        if not _WARP_NOTED:
-            _WARP_NOTED.append(True)
-            print(f"MuJoCo Warp {mjw.__version__} on {self.device}: the first step compiles "
-                  f"its kernels (a minute or more the first time; cached after that)",
-                  flush=True)
-
-    def bind(self, name: str) -> np.ndarray:
-        if name != "xfrc_applied":
-            raise KeyError(f"WarpBatch binds xfrc_applied only, not {name!r}")
-        return self.state[:, self._views["xfrc_applied"]].reshape(self.nsim, -1, 6)
-
-    def expand(self, name: str) -> np.ndarray:
-        """A per-copy (N, ...) host array of model field `name`; set_const() sends it."""
-        if name not in self._expanded:
-            value = getattr(self.model, name)
-            self._expanded[name] = np.repeat(value[None], self.nsim, axis=0)
-        return self._expanded[name]
-
-    def expanded(self, name: str) -> np.ndarray:
-        return self._expanded[name] if name in self._expanded else \
-            np.repeat(getattr(self.model, name)[None], self.nsim, axis=0)
-
-    # what set_const derives from masses and inertias: one per world as well
-    DERIVED = ("body_subtreemass", "body_invweight0", "dof_invweight0", "actuator_acc0")
-
-    def set_const(self) -> None:
-        wp = self.wp
-        with wp.ScopedDevice(self.device):
-            if any(getattr(self.m, name).shape[0] != self.nsim for name in self._expanded):
-                # first time: a model whose expanded fields (and what derives from them)
-                # hold one value per world; a captured graph holds the old arrays
-                batched = {name: self.nsim for name in (*self._expanded, *self.DERIVED)}
-                self.m, self._graph = self.mjw.put_model(self.model, batch_sizes=batched), None
-            for name, value in self._expanded.items():
-                field = getattr(self.m, name)
-                field.assign(wp.array(value.astype(np.float32), dtype=field.dtype))
-            self.mjw.set_const(self.m, self.d)
-
-    def reset(self, ids, stage=None) -> None:
-        self.state[np.asarray(ids)] = self.reset_row
-
-    def step(self, nstep: int = 1) -> None:
-        wp, mjw = self.wp, self.mjw
-        with wp.ScopedDevice(self.device):
-            self.rows.assign(self.state.astype(np.float32))
-            mjw.set_state(self.m, self.d, self.rows, int(STATE_SPEC))
-            if self.device.is_cuda and self._loaded:   # one graph launch for the substeps
-                if self._graph is None or self._graph[0] != nstep:
-                    with wp.ScopedCapture() as capture:
-                        for _ in range(nstep):
-                            mjw.step(self.m, self.d)
-                    self._graph = (nstep, capture.graph)
-                wp.capture_launch(self._graph[1])
-            else:
-                for _ in range(nstep):
-                    mjw.step(self.m, self.d)
-                self._loaded = True
-            mjw.get_state(self.m, self.d, self.rows, int(STATE_SPEC))
-            self.state[:] = self.rows.numpy()
-            self.xpos[:] = self.d.xpos.numpy()
-            overflow = self.d.overflow.numpy()       # (the solver's limits set bits too)
-            if overflow.any():
-                overflowed = (overflow & self._overflow) != 0
-                self.warning[overflowed, int(mujoco.mjtWarning.mjWARN_CNSTRFULL), 1] += 1
-                self.d.overflow.zero_()
-
-
-# ff_posture_deg: one degree of "stand more bent" -- knees +1, hip and ankle pitches -1/2 each.
-# H1's hip, knee and ankle pitch about parallel axes, so the foot's pitch (their sum plus the
-# pelvis's) is unchanged and, with thigh and shank of equal length, the ankle stays under the hip.
-POSTURE_DIRECTION = np.array([{"hip_pitch": -0.5, "knee": 1.0, "ankle": -0.5}.get(
-    name.removeprefix("left_").removeprefix("right_"), 0.0) for name in JOINT_NAMES])
-HIP_YAWS = [JOINT_NAMES.index("left_hip_yaw"), JOINT_NAMES.index("right_hip_yaw")]  # ff_yaw_deg
-# ff_leg_deg: POSTURE_DIRECTION on one leg only shortens it, the foot flat: it lifts that foot.
-SHORTEN_LEFT, SHORTEN_RIGHT = (POSTURE_DIRECTION * [n.startswith(side) for n in JOINT_NAMES]
-                               for side in ("left_", "right_"))
-LEG_HZ = (0.1, 0.3)
-
-
-# ff_arms_deg: the joints it moves (the upper body: a stance stays balanced) and the frequency
-# range of its two sines per joint, Hz (people move their arms at about 0.2-1 Hz in the clips).
-UPPER_BODY = np.array([JOINT["torso"]] + [JOINT[f"{side}_{part}"] for side in ("left", "right")
-                      for part in ("shoulder_pitch", "shoulder_roll", "shoulder_yaw", "elbow")])
-ARMS_HZ = (0.1, 1.0)
 
 
 class InstructionEnv:
     """N copies of H1 playing clips, with the paper's observation, action, reward and
-    termination. All copies are stepped together by mujoco.batch.Batch on a thread pool (or
-    MuJoCo Warp, backend "warp": make_physics), so the per-step Python work is a handful of
-    numpy operations on (N, ...) arrays.
+    termination. All copies are stepped together by mujoco.batch.Batch on a thread pool
+    (make_physics), so the per-step Python work is a handful of numpy operations on (N, ...)
+    arrays.
 
     step(u_nn) applies Eqs. (3)-(4) for one control step and returns
     (obs, reward, terminated, truncated, info); copies whose episode ended are reset at once
@@ -665,6 +432,8 @@ class InstructionEnv:
 
     Clips: set_clip(i) chooses the clip that copies play from their next episode start, so a
     motion switch always coincides with an episode start and the switching window covers it.
+    (experiments.py's variants of this class change the feedforward, the observation, the
+    reward or the robot; the method is this class.)
     """
 
     config_class = Config       # the settings it reads (a variant may read more)
@@ -676,17 +445,13 @@ class InstructionEnv:
         if isinstance(clips, Clip):
             clips = [clips]
         self.clips = [resample_clip(c, cfg.control_dt) for c in clips]
-        self.rng = np.random.default_rng(cfg.seed)    # random start frames (random_start)
+        self.rng = np.random.default_rng(cfg.seed)    # episode draws (motion, start frame)
         # Per clip and control step: [feedforward joints (19) | p_ref (3) | q_ref (4)].
         self.refs = [np.hstack([c.joints, c.pelvis_pos, c.pelvis_quat]) for c in self.clips]
         self.clip_last = np.array([len(r) - 1 for r in self.refs])   # last step of each clip
         self.model = load_model(cfg.physics_dt)
         self.n = cfg.num_envs
-        # Ours (k_f > 0): where each clip puts the ankles, (x, y) per control step.
-        self.feet = [self.model.body(f"{side}_ankle_link").id for side in ("left", "right")]
-        self.ref_feet = [feet_yaw_and_position(c, self.model)[1] for c in self.clips] \
-            if cfg.k_f else None
-        self.batch = make_physics(self.model, cfg)        # Batch or WarpBatch (backend)
+        self.batch = make_physics(self.model, cfg)        # Batch (or WarpBatch: backend)
         # Live (N, ...) views of the batch's state rows: writing them sets the simulation state.
         self.qpos, self.qvel, self.ctrl = self.batch.qpos, self.batch.qvel, self.batch.ctrl
         self.eq_active, self.mocap_pos = self.batch.eq_active, self.batch.mocap_pos
@@ -696,10 +461,8 @@ class InstructionEnv:
         self.clip_id = np.zeros(self.n, dtype=np.int64)
         self.step_count = np.zeros(self.n, dtype=np.int64)
         self.start_step = np.zeros(self.n, dtype=np.int64)     # the frame each episode began at
-        self.u_fb = np.zeros((self.n, NUM_JOINTS))
-        self.pos_err = np.zeros(self.n)        # m, the last step's pelvis error (fb_gate)
-        self.u_ff = np.zeros((self.n, NUM_JOINTS))      # the feedforward last applied
         self.episode_steps = np.zeros(self.n, dtype=np.int64)   # when each episode truncates
+        self.u_fb = np.zeros((self.n, NUM_JOINTS))
         self.faults = 0             # numerical faults (MuJoCo warning or NaN), each reset
         self.all_ids = np.arange(self.n)
         self._holding = False
@@ -710,36 +473,7 @@ class InstructionEnv:
         # reference system), at a later one (random_start) with the clip's own velocities.
         # Build these states once per clip; a reset is then one copy of a state row.
         self.start_states = [self._start_states(ref) for ref in self.refs]
-        # Robustness perturbations (Config, "robustness"; all off by default).
-        self.ff_offset = np.zeros(self.n, dtype=np.int64)     # feedforward time shift, steps
-        self.ff_posture = np.zeros((self.n, NUM_JOINTS))      # feedforward posture offset, rad
-        self.push_step = np.zeros(self.n, dtype=np.int64)     # episode step of the next push
-        self.arms_amp = np.zeros((self.n, NUM_JOINTS))        # ff_arms: amplitude, rad
-        self.arms_hz = np.zeros((self.n, NUM_JOINTS, 2))      # ... and two frequencies, Hz
-        self.leg_amp = np.zeros(self.n)                       # ff_leg: amplitude, rad
-        self.leg_hz = np.zeros(self.n)                        # ... and frequency, Hz
-        self.pelvis = self.model.body("pelvis").id
-        if cfg.push_impulse:
-            self.xfrc = self.batch.bind("xfrc_applied")       # (N, nbody, 6), part of the state
-        self.random_dynamics = (cfg.mass_scale_min, cfg.mass_scale_max, cfg.friction_scale_min,
-                                cfg.friction_scale_max) != (1.0, 1.0, 1.0, 1.0)
-        if self.random_dynamics:
-            self.sample_dynamics()
         self._reset()
-
-    def sample_dynamics(self) -> None:
-        """Draw each copy's mass and friction scale (Config mass_scale_*, friction_scale_*):
-        masses and inertias scaled together (the same shape, another density), sliding
-        friction of every geom."""
-        cfg = self.cfg
-        mass = self.rng.uniform(cfg.mass_scale_min, cfg.mass_scale_max, self.n)
-        friction = self.rng.uniform(cfg.friction_scale_min, cfg.friction_scale_max, self.n)
-        self.batch.expand("body_mass")[:] = mass[:, None] * self.model.body_mass
-        self.batch.expand("body_inertia")[:] = mass[:, None, None] * self.model.body_inertia
-        self.batch.expand("geom_friction")[:, :, 0] = friction[:, None] * \
-            self.model.geom_friction[:, 0]
-        self.batch.set_const()          # derived constants (subtree masses, ...) follow
-        self.mass_scale, self.friction_scale = mass, friction
 
     def _start_states(self, ref: np.ndarray) -> np.ndarray:
         """(K, nstate): the simulation state at each frame k of a clip (ref, per control step)."""
@@ -763,7 +497,7 @@ class InstructionEnv:
             states[k] = self.batch.state[0]
         return states
 
-    # ------------------------------------------------------------------ clip bookkeeping
+    # ------------------------------------------------------------------ clips
     def set_clip(self, index: int) -> None:
         """Play clip `index` from each copy's next episode start."""
         if not 0 <= index < len(self.clips):
@@ -778,6 +512,10 @@ class InstructionEnv:
             ref = np.stack([self.refs[c][kk] for c, kk in zip(self.clip_id, k)])
         return ref[:, :19], ref[:, 19:22], ref[:, 22:]
 
+    def feedforward(self, k: np.ndarray) -> np.ndarray:
+        """u_ff of Eq. (4) for every copy at its clip step k: the clip's joint angles."""
+        return self.reference(k)[0]
+
     # ------------------------------------------------------------------ reset
     def reset(self, ids: np.ndarray | None = None) -> np.ndarray:
         """Reset copies ids (all by default) to their clip's first frame: pelvis pose and joint
@@ -787,16 +525,7 @@ class InstructionEnv:
 
     def observation(self) -> np.ndarray:
         """The observation of every copy's current state (Eq. 2; a variant may add to it)."""
-        return self._observe()
-
-    def _observe(self, ids: np.ndarray | slice = slice(None)) -> np.ndarray:
-        """Eq. (2) of copies ids (all: views, no copies), and with observe_ff (ours) u_ff - Theta: the policy then sees
-        what the feedforward asks of each joint, so a posture it never met in training is a
-        familiar small distance from its target."""
-        obs = observe(self.qpos[ids], self.qvel[ids])
-        if self.cfg.observe_ff:
-            obs = np.hstack([obs, self.u_ff[ids] - obs[:, OBS_JOINT_POS]])
-        return obs
+        return observe(self.qpos, self.qvel)
 
     def _reset(self, ids: np.ndarray | None = None) -> None:
         ids = self.all_ids if ids is None else np.asarray(ids)
@@ -814,61 +543,12 @@ class InstructionEnv:
         # The last step of a clip ends on its last frame; the step cap may come first.
         self.episode_steps[ids] = np.minimum(last, start + self.cfg.max_episode_steps)
         self.u_fb[ids] = 0.0
-        self.pos_err[ids] = 0.0
         for clip in np.unique(c):
             mine = c == clip
             self.batch.state[ids[mine]] = self.start_states[clip][start[mine]]
         self._one_clip = bool((self.clip_id == self.clip_id[0]).all())
-        cfg = self.cfg
-        if cfg.start_noise_deg:
-            self.qpos[ids, 7:] += np.radians(cfg.start_noise_deg) * \
-                self.rng.uniform(-1, 1, (len(ids), NUM_JOINTS))
-        if cfg.ff_shift:
-            most = int(round(cfg.ff_shift / cfg.control_dt))
-            self.ff_offset[ids] = self.rng.integers(-most, most + 1, len(ids))
-        if cfg.ff_posture_deg:    # knees d, hips and ankles -d/2: pitches still sum to 0
-            d = np.radians(cfg.ff_posture_deg) * self.rng.uniform(-1, 1, len(ids))
-            self.ff_posture[ids] = d[:, None] * POSTURE_DIRECTION
-        if cfg.ff_yaw_deg:        # the real clips' hip yaws stand 10-20 deg from ours
-            self.ff_posture[np.ix_(ids, HIP_YAWS)] = np.radians(cfg.ff_yaw_deg) * \
-                self.rng.uniform(-1, 1, (len(ids), 2))
-        if cfg.ff_leg_deg:        # up to the amplitude, each leg in turn
-            self.leg_amp[ids] = np.radians(cfg.ff_leg_deg) * self.rng.uniform(0, 1, len(ids))
-            self.leg_hz[ids] = self.rng.uniform(*LEG_HZ, len(ids))
-        if cfg.ff_arms_deg:       # up to the amplitude on each upper-body joint
-            self.arms_amp[ids] = 0.0
-            self.arms_amp[np.ix_(ids, UPPER_BODY)] = np.radians(cfg.ff_arms_deg) * \
-                self.rng.uniform(0, 1, (len(ids), len(UPPER_BODY)))
-            self.arms_hz[ids] = self.rng.uniform(*ARMS_HZ, (len(ids), NUM_JOINTS, 2))
-        if cfg.push_impulse:
-            every = max(1, int(round(cfg.push_interval / cfg.control_dt)))
-            self.push_step[ids] = cfg.switch_window + self.rng.integers(1, every + 1, len(ids))
-        if cfg.observe_ff:        # the start frame's feedforward, as the servos hold it
-            self.u_ff[ids] = self.feedforward(self.step_count)[ids]
 
     # ------------------------------------------------------------------ step
-    def feedforward(self, k: np.ndarray) -> np.ndarray:
-        """u_ff of every copy at its clip step k: the clip's joint angles, with the robustness
-        perturbations that are switched on (time shift, noise, posture offset)."""
-        cfg = self.cfg
-        u_ff = self.reference(k)[0]
-        if cfg.ff_shift:      # robustness: the feedforward early or late, the reference not
-            last = self.clip_last[self.clip_id]
-            u_ff = self.reference(np.clip(k + self.ff_offset, 0, last))[0]
-        if cfg.ff_noise_deg:
-            u_ff = u_ff + np.radians(cfg.ff_noise_deg) * self.rng.standard_normal(u_ff.shape)
-        if cfg.ff_posture_deg or cfg.ff_yaw_deg:
-            u_ff = u_ff + self.ff_posture
-        if cfg.ff_leg_deg:    # s = sin(2 pi f t): the left leg shortened by a s^2 while s > 0,
-            t = (k - self.start_step) * cfg.control_dt       # the right while s < 0; 0 at t = 0
-            s = np.sin(2 * np.pi * self.leg_hz * t)
-            u_ff = u_ff + (self.leg_amp * s * s)[:, None] * np.where(
-                (s > 0)[:, None], SHORTEN_LEFT, SHORTEN_RIGHT)
-        if cfg.ff_arms_deg:   # the mean of two sines, 0 at the episode start: no jump there
-            t = ((k - self.start_step) * cfg.control_dt)[:, None, None]
-            u_ff = u_ff + self.arms_amp * np.sin(2 * np.pi * self.arms_hz * t).mean(-1)
-        return u_ff
-
     def step(self, u_nn: np.ndarray):
         cfg = self.cfg
         k_next = self.step_count + 1
@@ -876,12 +556,7 @@ class InstructionEnv:
         u_ff = self.feedforward(k_next)
 
         self.u_fb = feedback_filter(self.u_fb, u_nn, cfg.k_k)             # Eq. (3)
-        u_fb = self.u_fb
-        if cfg.fb_gate:   # ours, off by default: where the pelvis tracks its reference as
-            # replay does, the feedback stays out; the further it drifts, the more acts
-            u_fb = feedback_gate(self.pos_err, cfg.fb_gate)[:, None] * u_fb
-        self.ctrl[:] = joint_targets(u_fb, u_ff, cfg.k_b)                 # Eq. (4)
-        self.u_ff = u_ff
+        self.ctrl[:] = joint_targets(self.u_fb, u_ff, cfg.k_b)            # Eq. (4)
         # (MuJoCo clamps each target to its joint's range: ctrlrange = joint range.)
 
         in_window = k_next - self.start_step <= cfg.switch_window         # Sec. 2.3
@@ -890,16 +565,6 @@ class InstructionEnv:
             self.mocap_pos[:, 0], self.mocap_quat[:, 0] = ref_pos, ref_quat  # ... at p_ref, q_ref
             self._holding = bool(in_window.any())
 
-        if cfg.push_impulse:  # robustness: F = J / control_dt over this step, horizontal
-            self.xfrc[:, self.pelvis, :] = 0.0
-            pushed = np.flatnonzero(k_next - self.start_step == self.push_step)
-            if len(pushed):
-                angle = self.rng.uniform(0, 2 * np.pi, len(pushed))
-                force = cfg.push_impulse / cfg.control_dt
-                self.xfrc[pushed, self.pelvis, 0] = force * np.cos(angle)
-                self.xfrc[pushed, self.pelvis, 1] = force * np.sin(angle)
-                self.push_step[pushed] += max(1, int(round(cfg.push_interval / cfg.control_dt)))
-
         fault = np.zeros(self.n, dtype=bool)
         try:
             self.batch.step(nstep=cfg.substeps)                           # physics
@@ -907,7 +572,7 @@ class InstructionEnv:
             fault[error.ids] = True
         self.step_count = k_next
 
-        obs = self._observe()
+        obs = observe(self.qpos, self.qvel)                               # Eq. (2)
         angle = quat_angle_deg(self.qpos[:, 3:7], ref_quat)
         offset = self.qpos[:, 0:3] - ref_pos
         pos_err = np.sqrt(np.einsum("ij,ij->i", offset, offset))
@@ -918,36 +583,25 @@ class InstructionEnv:
         warning_counts = self.batch.warning[:, :, 1].sum(axis=1)   # (lastinfo, number) per kind
         fault |= (warning_counts != self._warnings) | ~np.isfinite(obs.sum(axis=1) + pos_err)
         self._warnings = warning_counts
-        any_fault = fault.any()
-        if any_fault:
+        if fault.any():
             self.faults += int(fault.sum())
             obs[fault], angle[fault], pos_err[fault] = 0.0, 0.0, 0.0
 
-        feet_err = np.zeros(self.n)
-        if cfg.k_f:   # ours: both ankles' horizontal distance from the clip's, summed (the
-            # positions of the last physics substep's start, 5 ms old: what MuJoCo keeps)
-            ref_feet = np.stack([self.ref_feet[c][k] for c, k in zip(self.clip_id, k_next)])
-            away = self.batch.xpos[:, self.feet, :2] - ref_feet
-            feet_err = np.sqrt(np.einsum("nfi,nfi->nf", away, away)).sum(axis=1)
-        feedback_size = np.mean(self.u_fb ** 2, axis=1) if cfg.k_u else 0.0
-        rew = reward(angle, pos_err, cfg.k_r, cfg.k_p, in_window, feet_err, cfg.k_f,
-                     feedback_size, cfg.k_u)                              # Eq. (5)
+        rew = reward(angle, pos_err, cfg.k_r, cfg.k_p, in_window)         # Eq. (5)
         term = terminated(angle, pos_err, cfg.max_angle_deg, cfg.max_pos_err, in_window) \
             | fault                                                       # Eq. (6)
+        rew[fault] = 0.0
         # Truncated, not terminated, at the clip's end and at the step cap: the value of the
         # state that was reached still counts (the learner bootstraps from final_obs).
         trunc = ~term & (k_next >= self.episode_steps)
-        if any_fault:
-            rew[fault] = 0.0
 
-        self.pos_err = pos_err.copy()       # the next step's feedback gate (fb_gate)
         info = {"angle_deg": angle, "pos_err": pos_err, "fault": fault, "in_window": in_window,
-                "feet_err": feet_err, "final_obs": obs}
+                "final_obs": obs}
         done = np.flatnonzero(term | trunc)
         if len(done):
             info["final_obs"] = obs.copy()
             self._reset(done)
-            obs[done] = self._observe(done)
+            obs[done] = observe(self.qpos[done], self.qvel[done])
         return obs, rew, term, trunc, info
 
 
@@ -1010,36 +664,13 @@ def plan_curriculum(cfg: Config, clips: dict[str, Clip], log=print) -> tuple:
     start, k_b = 0), as the paper repeated the two motions that need the feedback most."""
     if set(clips) <= set(MOTIONS):
         return make_curriculum(dataclasses.replace(cfg, motions=",".join(clips))).slots
-    replay = dataclasses.replace(cfg, k_b=0.0, threads=1, **TRAINING_PERTURBATIONS)
+    replay = dataclasses.replace(cfg, k_b=0.0, threads=1)
     hard = {name for name, clip in clips.items()
             if not evaluate_clip(replay, clip, episodes=1)["completed"]}
     log(f"curriculum: pure replay cannot play {sorted(hard) or 'none'} to the end: "
         f"{'they get' if hard else 'a hard motion would get'} two slots in a row, twice a "
         f"cycle (as the paper's golf and tennis); the others one slot each")
     return curriculum_pattern(list(clips), hard)
-
-
-def rehearse_clips(cfg: Config, clips: dict[str, Clip]) -> dict[str, Clip]:
-    """Fine-tuning (ours, cfg.rehearse): the clips trained beside the run's own so that a
-    policy learning a new motion keeps the old ones, as training on a mix does ('own': the
-    motions and clips folder of the --init-from checkpoint). A motion of the run's own is
-    not rehearsed twice; another clip of the same name (the real golf beside our stand-in
-    golf) is rehearsed as 'golf (kept)'. They take cfg.rehearse_share of the episodes
-    (start_run)."""
-    if not cfg.rehearse:
-        return {}
-    spec, folder = cfg.rehearse, cfg.clips
-    if spec == "own":
-        config = load_checkpoint(_resolve_file(cfg.init_from))["config"]
-        spec, folder = config.get("motions", "all"), config.get("clips", cfg.clips)
-        spec = ",".join(item if item.strip() in ("all", *MOTIONS) else str(_resolve_file(
-            item.strip())) for item in spec.split(","))
-    kept = {}
-    for name, clip in load_motions(dataclasses.replace(cfg, clips=folder), spec).items():
-        if name in clips and np.array_equal(clip.joints, clips[name].joints):
-            continue                               # the run's own motion
-        kept[name + " (kept)" if name in clips else name] = clip
-    return kept
 
 
 def curriculum_slot(cur: Curriculum, step: int) -> tuple[int, str, int]:
@@ -1202,172 +833,6 @@ def schedule(start: float, end: float, progress: float) -> float:
 # 9. Training: `python instruction_learning.py --motions all`
 # =============================================================================================
 
-# What may change when a run is resumed: how it uses the machine, and its length (--steps, to
-# extend a run: the schedules of the learning rate, epsilon and beta then stretch to the new end).
-RESUME_OVERRIDES = ("threads", "torch_threads", "checkpoint_every", "steps", "eval_every",
-                    "eval_episodes", "stop_at_bar", "backend", "device")
-
-
-@dataclass
-class Run:
-    """A training run between two PPO updates: what the loop carries from one to the next
-    and what a checkpoint saves."""
-    cfg: Config
-    run_dir: Path
-    env: InstructionEnv
-    cur: Curriculum
-    motions: list[str]      # the clip names, in the environment's clip order
-    agent: object           # torch ModuleDict: actor, critic, log_std (make_agent)
-    optimizer: object       # torch.optim.Adam
-    norm: RunningNorm
-    rng: np.random.Generator
-    obs: np.ndarray         # (N, obs_size): the copies' current observations
-    step: int = 0           # environment steps so far, summed over the copies
-    iteration: int = 0      # PPO updates so far
-    wall_before: float = 0.0       # seconds of training before this process
-    started: float = 0.0           # time.perf_counter() when this process started training
-    first_step: int = 0            # the step this process started at (for its steps/s)
-    last_checkpoint: int = 0
-    last_print: float = 0.0
-    episodes: list = field(default_factory=list)    # (return, length, completed), last 100
-    episodes_before: int = 0       # episodes that have left that list
-    by_motion: dict = field(default_factory=dict)   # mix_motions: name -> [episodes, completed]
-    row: dict = field(default_factory=dict)         # the last metrics row
-    ep_return: np.ndarray = None   # (N,) return and length of each copy's current episode
-    ep_length: np.ndarray = None
-    stop: str = ""                 # the name of the signal that asked the run to stop
-    clips: dict = field(default_factory=dict)       # name -> Clip, as loaded (for evaluation)
-    at_bar: dict | None = None     # the first evaluation at which every motion met the bar
-
-    @property
-    def end(self) -> int:
-        """The step training stops at: cfg.steps rounded up to whole updates."""
-        per_update = self.cfg.buffer_size // self.cfg.num_envs * self.cfg.num_envs
-        return -(-self.cfg.steps // per_update) * per_update
-
-
-def start_run(cfg: Config, run_dir: Path, resume: bool = False, log=print,
-              resume_overrides: dict | None = None, env_class=InstructionEnv) -> Run:
-    """Everything a run needs before its first update: the clips, the curriculum (planned
-    from replay when not given), the environment, the networks; from the checkpoint when
-    resuming (its config wins, except the RESUME_OVERRIDES given). env_class: the
-    environment, InstructionEnv or a variant of it (the ablation's)."""
-    import torch
-    state, resume_overrides = None, resume_overrides or {}
-    if resume:
-        state = load_checkpoint(run_dir / "checkpoint.pt", True, env_class.config_class)
-        if resume_overrides.get("steps", np.inf) < state["step"]:
-            raise CheckpointError(f"{run_dir}: --steps {resume_overrides['steps']:,} is below "
-                                  f"the step the run has reached ({state['step']:,})")
-        cfg = config_from_checkpoint(state, env_class.config_class, **resume_overrides)
-        changed = {k: (state["config"].get(k), resume_overrides[k]) for k in RESUME_OVERRIDES
-                   if k in resume_overrides and state["config"].get(k) != resume_overrides[k]}
-        if changed:
-            log("resume: applied " + ", ".join(f"--{k.replace('_', '-')} {old} -> {new}"
-                                               for k, (old, new) in changed.items()))
-    check_device(cfg)
-    torch.manual_seed(cfg.seed)
-    rng = np.random.default_rng(cfg.seed)
-    clips = load_motions(cfg)
-    motions = list(clips)
-    if not cfg.curriculum:
-        cfg = dataclasses.replace(cfg, curriculum=",".join(plan_curriculum(cfg, clips, log)))
-    unknown = set(cfg.curriculum.split(",")) - set(motions)
-    if unknown:
-        raise MotionFileError(f"curriculum: {sorted(unknown)} are not among the motions "
-                              f"{motions}")
-    rehearsed = rehearse_clips(cfg, clips)     # fine-tuning: the motions kept
-    env = env_class(cfg, list(clips.values()) + list(rehearsed.values()))
-    cur = make_curriculum(cfg)
-    log(f"curriculum ({len(cur.slots)} slot{'s' * (len(cur.slots) != 1)} per cycle): "
-        f"{', '.join(cur.slots)}")
-    if cfg.mix_motions:     # the slots become weights: each episode draws its motion
-        counts = np.array([cur.slots.count(m) for m in motions], dtype=float)
-        env.motion_weights = counts / counts.sum()
-        log(f"mix_motions: each copy draws its motion at every episode start, "
-            f"{len(cur.slots)} slots -> weights " +
-            ", ".join(f"{m} {int(c)}/{len(cur.slots)}" for m, c in zip(motions, counts)))
-        if rehearsed:       # the new motions keep 1 - share of the episodes
-            share = cfg.rehearse_share
-            n = len(rehearsed)
-            env.motion_weights = np.concatenate([env.motion_weights * (1.0 - share),
-                                                 np.full(n, share / n)])
-            motions = motions + list(rehearsed)
-            log(f"rehearse: {n} motion{'s' * (n != 1)} beside them "
-                f"({', '.join(list(rehearsed)[:5])}{', ...' * (n > 5)}), {share:.0%} of the "
-                f"episodes")
-    agent = make_agent(cfg).to(cfg.device)       # (device cuda: the networks on the GPU)
-    optimizer = torch.optim.Adam(agent.parameters(), lr=cfg.learning_rate, eps=1e-5)
-    run = Run(cfg, run_dir, env, cur, motions, agent, optimizer, RunningNorm(cfg.obs_size),
-              rng, obs=None, ep_return=np.zeros(cfg.num_envs),
-              ep_length=np.zeros(cfg.num_envs, dtype=np.int64))
-    if state is None and cfg.init_from:     # fine-tuning: what was learnt, a new schedule
-        start = load_checkpoint(_resolve_file(cfg.init_from))
-        observed = int(start["obs_mean"].shape[0])
-        if observed != cfg.obs_size:
-            raise CheckpointError(f"--init-from {cfg.init_from}: its networks observe "
-                                  f"{observed} values, this run's {cfg.obs_size} (give the "
-                                  f"same --observe-ff as it was trained with: "
-                                  f"{bool(start['config'].get('observe_ff', False))})")
-        try:
-            _restore(agent, optimizer if "optimizer" in start else None, run.norm, start)
-        except (CheckpointError, RuntimeError) as error:   # (networks of another shape)
-            raise CheckpointError(f"--init-from {cfg.init_from}: {error}") from None
-        log(f"init: networks{', optimiser' * ('optimizer' in start)} and observation "
-            f"statistics from {cfg.init_from} (step {int(start['step']):,})")
-    if state is not None:
-        try:
-            _restore(agent, optimizer, run.norm, state)
-            rng.bit_generator.state = state["numpy_rng"]
-            torch.set_rng_state(state["torch_rng"])
-        except (CheckpointError, KeyError, TypeError, ValueError, RuntimeError) as error:
-            raise CheckpointError(f"{run_dir / 'checkpoint.pt'}: cannot resume from it "
-                                  f"({error})") from None
-        run.step = run.first_step = run.last_checkpoint = int(state["step"])
-        run.iteration, run.wall_before = int(state["iteration"]), float(state["wall_seconds"])
-        log(f"resuming {run_dir} at step {run.step:,} of {cfg.steps:,}")
-        # rows logged after the checkpoint are of updates about to be redone, and a row
-        # torn by a crash would swallow the next one: drop both
-        repair_jsonl(run_dir / "metrics.jsonl", run.step, log)
-    write_json_atomic(run_dir / "config.json", dataclasses.asdict(cfg))
-    if cur.scaled:
-        log(f"note: {cfg.steps:,} steps are too few for the paper's slot lengths; slots "
-            f"shortened to {cur.slot_steps[0] // cfg.num_envs * cfg.control_dt:.0f} s "
-            f"(phase 1) and {cur.slot_steps[1] // cfg.num_envs * cfg.control_dt:.0f} s "
-            f"(phase 2) of simulated time so every motion is visited")
-    if run.end != cfg.steps:
-        log(f"note: training runs whole PPO updates of "
-            f"{cfg.buffer_size // cfg.num_envs * cfg.num_envs:,} steps; it ends at step "
-            f"{run.end:,}")
-    run.clips = clips
-    if state is not None:
-        run.at_bar = state.get("at_bar")
-        repair_jsonl(run_dir / "evals.jsonl", run.step, log)
-    run.started = run.last_print = time.perf_counter()
-    if state is None:
-        save_run(run)       # a run killed at any time can be resumed, even before update 1
-    slot, motion, phase = curriculum_slot(cur, run.step)
-    env.set_clip(motions.index(motion))
-    run.obs = env.reset()
-    return run
-
-
-def save_run(run: Run, tag: str = "", log=print) -> None:
-    """The run's checkpoint: networks, optimiser, observation statistics, random states."""
-    import torch
-    save_checkpoint(run.run_dir / "checkpoint.pt", {
-        "format": "instruction-learning-1", "config": dataclasses.asdict(run.cfg),
-        "agent": run.agent.state_dict(), "optimizer": run.optimizer.state_dict(),
-        "obs_mean": torch.tensor(run.norm.mean), "obs_var": torch.tensor(run.norm.var),
-        "obs_count": float(run.norm.count), "step": run.step, "iteration": run.iteration,
-        "wall_seconds": run.wall_before + time.perf_counter() - run.started,
-        "numpy_rng": run.rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
-        "at_bar": run.at_bar})
-    run.last_checkpoint = run.step
-    if tag:
-        log(f"checkpoint saved ({tag}) at step {run.step:,}: {run.run_dir / 'checkpoint.pt'}")
-
-
 def collect_rollout(run: Run) -> dict[str, np.ndarray]:
     """T = buffer_size / N steps of each of the N copies with the current policy: arrays
     (T, N, ...) of observations (normalised), actions, log-probabilities, values, rewards,
@@ -1388,8 +853,6 @@ def collect_rollout(run: Run) -> dict[str, np.ndarray]:
     acting = copy.deepcopy(run.agent["actor"]).to(act_dtype) if bf16 else run.agent["actor"]
     critic = run.agent["critic"]
     device = cfg.device           # the networks' (the arrays below stay numpy, on the host)
-    if env.random_dynamics:            # robustness: new masses and frictions
-        env.sample_dynamics()
     log_std = run.agent.log_std.detach().cpu().numpy().copy()
     std = np.exp(log_std)
     obs = run.obs
@@ -1487,50 +950,6 @@ def ppo_update(run: Run, buf: dict[str, np.ndarray]) -> dict:
             **{k: float(np.mean([s[k] for s in stats])) for k in stats[0]}}
 
 
-# How many of the latest episodes the logged episode reward, length and completion average.
-EPISODE_WINDOW = 100
-
-
-def log_update(run: Run, update: dict, log=print) -> dict:
-    """Append the update's metrics row to metrics.jsonl (and print a progress line every
-    30 s): the curriculum's slot, the mean return, length and completion of the last
-    EPISODE_WINDOW episodes, the schedule and the losses (with mix_motions, also per motion
-    the episodes that ended in this update and how many of them completed: `by_motion`)."""
-    cfg = run.cfg
-    slot, motion, phase = curriculum_slot(run.cur, run.step - cfg.num_envs)  # the last step's
-    if cfg.mix_motions:
-        slot, motion = 0, "mixed"
-    recent = run.episodes[-EPISODE_WINDOW:]
-    mean = lambda i: float(np.mean([e[i] for e in recent])) if recent else None  # noqa: E731
-    row = {"step": run.step, "iteration": run.iteration,
-           "wall_seconds": round(run.wall_before + time.perf_counter() - run.started, 1),
-           "motion": motion, "slot": slot, "phase": phase, "episode_reward": mean(0),
-           "episode_length": mean(1), "completed": mean(2),
-           "episodes": run.episodes_before + len(run.episodes), "faults": run.env.faults,
-           **update}
-    if cfg.mix_motions:     # per motion: [episodes ended, of them completed] in this update
-        row["by_motion"], run.by_motion = dict(sorted(run.by_motion.items())), {}
-    run.episodes_before += max(0, len(run.episodes) - EPISODE_WINDOW)
-    run.episodes = recent
-    try:
-        append_jsonl(run.run_dir / "metrics.jsonl", row)
-    except OSError as error:
-        raise OutputError(f"{run.run_dir / 'metrics.jsonl'}: could not append "
-                          f"({error.strerror or error})") from None
-    now = time.perf_counter()
-    if now - run.last_print >= 30 or run.step >= cfg.steps or run.iteration == 1:
-        run.last_print = now
-        rate = (run.step - run.first_step) / (now - run.started)
-        log(f"step {run.step:>11,}/{run.end:,}  {rate:6.0f} steps/s  ETA "
-            f"{'<=' if cfg.stop_at_bar else ''}"           # (it may stop at the bar before)
-            f"{max(run.end - run.step, 0) / max(rate, 1e-9) / 60:6.1f} min  reward "
-            f"{row['episode_reward'] or 0:7.2f}  length {row['episode_length'] or 0:6.1f}  " +
-            (f"motions mixed ({len(run.motions)})" if cfg.mix_motions else
-             f"motion {motion} (slot {slot + 1}/{len(run.cur.slots)}, phase {phase})"))
-    run.row = row
-    return row
-
-
 def train_one_update(run: Run, log=print) -> dict:
     """Collect a rollout, update the networks, log; a checkpoint every checkpoint_every."""
     rollout = collect_rollout(run)
@@ -1540,57 +959,15 @@ def train_one_update(run: Run, log=print) -> dict:
     return row
 
 
-@contextlib.contextmanager
-def training_run(cfg: Config, run_dir: str | os.PathLike, resume: bool = False, log=print,
-                 resume_overrides: dict | None = None, env_class=InstructionEnv):
-    """with training_run(...) as run: the run folder claimed (claim_run_dir), the run
-    started (start_run); Ctrl-C and SIGTERM set run.stop instead of killing the process, so
-    the loop can finish its update; on the way out a checkpoint is saved (unless the disk
-    just refused one, or an update failed: its networks are not to be trusted, so the last
-    good checkpoint stays, and a TrainingError says what failed) and the folder released.
-    An interrupted run's last row says by what: run.row["interrupted"] = "SIGINT"."""
-    import signal
-    run_dir = Path(run_dir)
-    lock, created = claim_run_dir(run_dir, resume, log)
-    previous = {}
-    try:
-        run = start_run(cfg, run_dir, resume, log, resume_overrides, env_class)
-
-        def on_signal(signum, frame):
-            run.stop = signal.Signals(signum).name
-        previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-        failed = False
-        try:
-            yield run
-        except OutputError:          # a checkpoint or metrics row could not be written
-            failed = True
-            raise
-        except Exception as error:   # an update crashed or made NaN: keep the last checkpoint
-            failed = True
-            what = str(error) if isinstance(error, TrainingError) else \
-                f"update {run.iteration + 1} (step {run.step:,}) failed " \
-                f"({type(error).__name__}: {first_line(error)})"
-            raise TrainingError(f"{what}; nothing saved: {run_dir / 'checkpoint.pt'} keeps "
-                                f"the last good checkpoint (step {run.last_checkpoint:,})"
-                                ) from None
-        finally:
-            if not failed:
-                save_run(run, f"interrupted by {run.stop}" if run.stop else "end", log)
-                if run.stop:
-                    run.row = {**run.row, "interrupted": run.stop}
-    finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
-        release_run_dir(lock, created)
-
-
 def train(cfg: Config, run_dir: str | os.PathLike, resume: bool = False, log=print,
-          resume_overrides: dict | None = None) -> dict:
+          resume_overrides: dict | None = None, env_class=None) -> dict:
     """PPO with the curriculum, `python instruction_learning.py --motions all`. Writes
     run_dir/config.json, metrics.jsonl (a row per update) and checkpoint.pt (at the start,
     every checkpoint_every steps, at the end, on Ctrl-C / SIGTERM). resume: continue from
-    run_dir/checkpoint.pt. Returns the last metrics row."""
-    with training_run(cfg, run_dir, resume, log, resume_overrides) as run:
+    run_dir/checkpoint.pt. env_class: InstructionEnv (default) or a variant of it (the
+    lab's). Returns the last metrics row. The run's bookkeeping: section 12."""
+    with training_run(cfg, run_dir, resume, log, resume_overrides,
+                      env_class or InstructionEnv) as run:
         if run.cfg.eval_every and run.cfg.init_from and run.step == 0:
             evaluate_run(run, log)   # the policy fine-tuning starts from may play it already
         while run.step < run.cfg.steps and not run.stop and not reached_bar(run):
@@ -1609,31 +986,9 @@ def train(cfg: Config, run_dir: str | os.PathLike, resume: bool = False, log=pri
     return run.row
 
 
-def reached_bar(run: Run) -> bool:
-    """Whether a run that stops at the bar (stop_at_bar) has met it."""
-    return bool(run.cfg.stop_at_bar and run.at_bar)
-
-
-def evaluation_due(run: Run) -> bool:
-    """eval_every > 0: the last update crossed a multiple of eval_every, or ended the run."""
-    every, per_update = run.cfg.eval_every, run.cfg.buffer_size // run.cfg.num_envs * \
-        run.cfg.num_envs
-    return bool(every) and (run.step // every > (run.step - per_update) // every or
-                            run.step >= run.cfg.steps)
-
-
 # =============================================================================================
 # 10. Evaluation (Sec. 3.2)
 # =============================================================================================
-
-# What a run may have trained with to make the policy robust; evaluation turns them off
-# (a flag such as --push-impulse turns one on again).
-TRAINING_PERTURBATIONS = {"random_start": 0.0, "start_noise_deg": 0.0, "ff_noise_deg": 0.0,
-                          "ff_shift": 0.0, "ff_posture_deg": 0.0, "ff_yaw_deg": 0.0,
-                          "ff_leg_deg": 0.0, "ff_arms_deg": 0.0, "push_impulse": 0.0,
-                          "mass_scale_min": 1.0, "mass_scale_max": 1.0, "friction_scale_min": 1.0,
-                          "friction_scale_max": 1.0}
-
 
 # A policy is judged by the paper's Eq. (6), whatever termination it trained with (a tighter
 # one is a training choice); give --max-pos-err / --max-angle-deg to --eval to judge by another.
@@ -1642,15 +997,15 @@ PAPER_TERMINATION = {f.name: f.default for f in dataclasses.fields(Config)   # 3
 
 
 def evaluation_config(cfg: Config) -> Config:
-    """A training config as evaluation plays it: no training perturbations, Eq. (6) as
-    published."""
-    return dataclasses.replace(cfg, **TRAINING_PERTURBATIONS, **PAPER_TERMINATION)
+    """A training config as evaluation plays it: every episode from the clip's first frame,
+    Eq. (6) as published. (InstructionEnv plays it: a variant's training perturbations,
+    experiments.RobustEnv's, are not there.)"""
+    return dataclasses.replace(cfg, random_start=0.0, **PAPER_TERMINATION)
 
 
 def load_policy(checkpoint: str | os.PathLike):
-    """(agent, normaliser, config) of a checkpoint, ready to act; the config is the run's,
-    without its training perturbations (TRAINING_PERTURBATIONS) and with the paper's
-    termination (PAPER_TERMINATION)."""
+    """(agent, normaliser, config) of a checkpoint, ready to act; the config is the run's as
+    evaluation plays it (evaluation_config; settings Config does not have are left out)."""
     import torch
     state = load_checkpoint(checkpoint)
     cfg = evaluation_config(config_from_checkpoint(state, Config))
@@ -1732,8 +1087,8 @@ def evaluate_clip(cfg: Config, clip: Clip, agent=None, norm=None, episodes: int 
 
 
 def meets_bar(result: dict, cfg: Config) -> bool:
-    """The paper's bar for one motion (evaluate_clip's result): every episode completes, the
-    mean pelvis errors within bar_pos_err (m) and bar_rot_err_deg (deg)."""
+    """The bar (ours, not the paper's) for one motion (evaluate_clip's result): every episode
+    completes, the mean pelvis errors within bar_pos_err (m) and bar_rot_err_deg (deg)."""
     return (result["completed"] == result["episodes"] and
             result["pos_err_mean"] <= cfg.bar_pos_err and
             result["rot_err_mean_deg"] <= cfg.bar_rot_err_deg)
@@ -1827,182 +1182,7 @@ def evaluate(checkpoint: str | None, motions: str | list[str], clips_dir: str, e
 
 
 # =============================================================================================
-# 11. Command line
-# =============================================================================================
-
-# Exit codes: 0 done; 2 bad input, or a place that cannot be written (one line, nothing
-# written); 3 training failed (an update crashed or made NaN; its last good checkpoint is
-# kept); 128 + the signal's number when interrupted: 130 Ctrl-C (SIGINT), 143 SIGTERM
-# (training saves its checkpoint first).
-EXIT_BAD_INPUT, EXIT_TRAINING_FAILED, EXIT_INTERRUPTED = 2, 3, 130
-
-
-def _exit_code(row: dict) -> int:
-    """A training's exit code from its last metrics row: 0, or 128 + the signal's number."""
-    import signal
-    return 128 + signal.Signals[row["interrupted"]] if row.get("interrupted") else 0
-
-
-def _convert_command(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
-    """An AMASS file or an H2O folder as a .clip.npz."""
-    if not args.output.endswith(".clip.npz"):
-        parser.error(f"the output must end in .clip.npz, got {args.output}")
-    check_output(args.output, "output", inputs=[args.input])
-    clip, rep = load_motion(args.input, load_model())
-    check_clip_length(clip, Config.control_dt, args.input)
-    save_clip(clip, args.output, source=str(args.input))
-    print(f"wrote {args.output}: {len(clip.time)} frames, {clip.duration:.2f} s")
-    if rep is not None:
-        print(f"retargeting: mean keypoint error {rep.mean_keypoint_error:.3f} m, "
-              f"{rep.clamped_fraction:.1%} of joint values clamped, stance-foot slide "
-              f"{rep.foot_slide:.3f} m")
-    return 0
-
-
-def _learning_command(args: argparse.Namespace, argv: list[str],
-                      parser: argparse.ArgumentParser) -> int:
-    """Train (default), resume, evaluate or play."""
-    if sum(bool(x) for x in (args.eval, args.play, args.resume)) > 1:
-        parser.error("give only one of --eval, --play and --resume")
-    if args.play:         # watching a policy is tooling: experiments.py's `play` does it
-        if not args.motion:
-            parser.error("--play needs --motion NAME (or a clip path)")
-        import experiments
-        i = next(i for i, a in enumerate(argv) if a.split("=")[0] == "--play")
-        return experiments.main(["play", args.play, *argv[:i], *argv[i + 2 - ("=" in argv[i]):]])
-    # the options of one mode only: refused elsewhere rather than silently ignored
-    mode = "--eval" if args.eval else "--resume" if args.resume else "training"
-    flags = {a.split("=")[0] for a in argv if a.startswith("--")}
-    for flag, used_by in (("--json", "--eval"), ("--episodes", "--eval"),
-                          ("--video", "--play"), ("--motion", "--play")):
-        if flag in flags and used_by != mode:
-            parser.error(f"{flag} is an option of {used_by} only; {mode} does not use it")
-    given = given_settings(argv)
-    overrides = {k: getattr(args, k) for k in given - {"motions", "clips"}}
-    try:
-        check_device(Config(**overrides))    # validate the flags given before any work
-    except ValueError as error:
-        parser.error(str(error))
-    if args.eval:
-        if args.episodes < 1:
-            parser.error(f"--episodes must be at least 1, got {args.episodes}")
-        if args.json:
-            check_output(args.json, "--json", inputs=[args.eval])
-        motion_paths(args.motions, args.clips)      # a clear error before loading anything
-        checkpoint = None if args.eval.lower() == "none" else args.eval
-        evaluate(checkpoint, args.motions, args.clips, args.episodes, overrides, args.json)
-        return 0
-    if args.resume:
-        other = sorted(given - set(RESUME_OVERRIDES)) + \
-            (["run_dir"] if args.run_dir else [])
-        if other:
-            flags = lambda names: ", ".join("--" + k.replace("_", "-") for k in names)  # noqa
-            parser.error(f"--resume continues the run with its own config; only "
-                         f"{flags(RESUME_OVERRIDES)} may be given with it, not {flags(other)}")
-        return _exit_code(train(Config(), args.resume, resume=True, resume_overrides=overrides))
-    try:
-        cfg = config_from_args(args, Config, argv)
-    except ValueError as error:
-        parser.error(str(error))
-    names = list(motion_paths(cfg.motions, cfg.clips))   # a clear error before training
-    if cfg.init_from:
-        load_checkpoint(_resolve_file(cfg.init_from))
-    unknown = sorted(set(cfg.curriculum.split(",")) - set(names)) if cfg.curriculum else []
-    if unknown:
-        parser.error(f"--curriculum: {unknown} are not among the motions {names}")
-    label = "all" if cfg.motions == "all" else "+".join(names[:3]) + \
-        (f"+{len(names) - 3}" if len(names) > 3 else "")
-    run_dir = args.run_dir or str(HERE / "runs" / (label + "-" + time.strftime("%Y%m%d-%H%M%S")))
-    print(f"training {cfg.motions} for {cfg.steps:,} steps with {cfg.num_envs} copies; "
-          f"run folder {run_dir}")
-    if cfg.preset != "paper":
-        print(f"preset {cfg.preset} (this project's recipe, not the paper's): "
-              f"{describe_preset(cfg.preset)}")
-    return _exit_code(train(cfg, run_dir))
-
-
-# The tools around the method live in experiments.py; these commands are forwarded there.
-EXPERIMENT_COMMANDS = ("clips", "bench", "backends", "drives", "show", "play", "figures",
-                       "ablation", "leaveout", "robustness", "progress", "bar", "export")
-
-
-def main(argv: list[str] | None = None) -> int:
-    try:
-        return _main(argv)
-    except KeyboardInterrupt:    # Ctrl-C outside training (which stops by itself, saved)
-        print("interrupted (Ctrl-C); nothing was written", file=sys.stderr)
-        return EXIT_INTERRUPTED
-
-
-def _unknown_flag(parser: argparse.ArgumentParser, argv: list[str]) -> str | None:
-    """The first --flag the parser does not know (argparse would blame the value after it,
-    taken for a COMMAND)."""
-    known = {option for action in parser._actions for option in action.option_strings}
-    return next((a.split("=")[0] for a in argv
-                 if a.startswith("--") and a.split("=")[0] not in known), None)
-
-
-def _main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    if argv and argv[0] in EXPERIMENT_COMMANDS:
-        import experiments
-        return experiments.main(argv)
-    parser = argparse.ArgumentParser(
-        prog="instruction_learning.py", allow_abbrev=False,   # --step is not --steps
-        description="Instruction learning for Unitree H1 whole-body motion (Xu et al.).")
-    parser.epilog = ("Train: instruction_learning.py --motions all [--steps N] [--run-dir DIR]; "
-                     "resume: --resume RUN_DIR; evaluate: --eval CHECKPOINT [--motions ...] "
-                     "[--episodes E] [--json PATH]; watch: --play CHECKPOINT --motion NAME "
-                     "[--video PATH.gif]. Every constant of the method is a flag (below). "
-                     "The tools (" + ", ".join(EXPERIMENT_COMMANDS) + ") are in "
-                     "experiments.py: instruction_learning.py COMMAND --help works too.")
-    mode = parser.add_argument_group("what to do (default: train)")
-    mode.add_argument("--run-dir", metavar="DIR", help="training: where the config, metrics and "
-                      "checkpoints go (default: runs/<motions>-<date-time>)")
-    mode.add_argument("--resume", metavar="RUN_DIR", help="continue the training run in RUN_DIR "
-                      "from its checkpoint (its config is used)")
-    mode.add_argument("--eval", metavar="CHECKPOINT", help="evaluate a checkpoint (a .pt file or "
-                      "a run folder; 'none' for no policy, u_nn = 0) on --motions, which may "
-                      "also be paths of clips")
-    mode.add_argument("--episodes", type=int, default=10, help="evaluation episodes per motion")
-    mode.add_argument("--json", metavar="PATH", help="evaluation: also write the table as JSON")
-    mode.add_argument("--play", metavar="CHECKPOINT", help="run a checkpoint on --motion with "
-                      "physics, in the viewer or into --video")
-    mode.add_argument("--motion", help="the motion (name or clip path) for --play")
-    mode.add_argument("--video", metavar="PATH.gif", help="--play: record a GIF instead of "
-                      "opening the viewer")
-    add_config_flags(parser)
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-
-    p = sub.add_parser("convert", allow_abbrev=False,
-                       help="convert an AMASS file or an H2O folder into the "
-                       "project's clip format (.clip.npz, H1 joint angles and pelvis pose)")
-    p.add_argument("input", help="AMASS *_poses.npz / *_stageii.npz, or an H2O clip folder")
-    p.add_argument("output", help="output path, ending in .clip.npz")
-
-    unknown = _unknown_flag(parser, argv if "convert" not in argv else
-                            argv[:argv.index("convert")])
-    if unknown:
-        parser.error(f"unknown option {unknown} (the options: --help)")
-    args = parser.parse_args(argv)
-    if args.command is None and not argv:
-        parser.print_help()
-        return 0
-    try:
-        if args.command == "convert":
-            return _convert_command(args, parser)
-        if args.command is None:
-            return _learning_command(args, argv, parser)
-    except (MotionFileError, CheckpointError, OutputError, BackendError) as error:
-        print(f"error: {error}", file=sys.stderr)
-        return EXIT_BAD_INPUT
-    except TrainingError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return EXIT_TRAINING_FAILED
-
-
-# =============================================================================================
-# 12. Motion data (Sec. 2.1): from human motion capture to an H1 clip, and where clips are
+# 11. Motion data (Sec. 2.1): from human motion capture to an H1 clip, and where clips are
 # =============================================================================================
 # --- rotations (used throughout). Quaternions are (w, x, y, z), matrices act on column vectors.
 
@@ -2388,8 +1568,7 @@ H1_LEG_LENGTH, HUMAN_PLANTED_TOL = 0.8, 0.03
 
 def balance_over_feet(joints: np.ndarray, pelvis_pos: np.ndarray, pelvis_quat: np.ndarray,
                       planted: np.ndarray, model: mujoco.MjModel | None = None,
-                      iterations: int = 3, max_shift: float = 0.15, smooth: int = 0,
-                      hold_feet: bool = False):
+                      iterations: int = 3, max_shift: float = 0.15, smooth: int = 0):
     """Make each frame statically balanced fore and aft with the planted feet (planted,
     (T, 2)) flat on the floor: the pelvis moves along its heading until the centre of mass is
     over the middle of the planted feet (at most max_shift, m), the legs follow by damped
@@ -2398,8 +1577,7 @@ def balance_over_feet(joints: np.ndarray, pelvis_pos: np.ndarray, pelvis_quat: n
     mass behind its heels, where it falls whatever its controller does.
     smooth (frames, 0: off): the shifts averaged over that many frames and every frame solved
     again for its averaged shift, the pelvis height free, so a foot put down or lifted moves the
-    weight over several frames and an over-reaching leg bends instead of flipping. hold_feet
-    (with smooth): each planted foot also held where, and at the heading, it was put down.
+    weight over several frames and an over-reaching leg bends instead of flipping.
     Returns joints, pelvis positions and the shift per frame (m). The details and why:
     docs/real_motion.md."""
     model = model or load_model()
@@ -2457,18 +1635,6 @@ def balance_over_feet(joints: np.ndarray, pelvis_pos: np.ndarray, pelvis_quat: n
             pelvis_pos[t, 2] += step[0]
             joints[t, dofs] = np.clip(joints[t, dofs] + step[1:], lo[dofs], hi[dofs])
 
-    hip_yaw = [col[f"{side}_hip_yaw"] for side in ("left", "right")]
-    if hold_feet:   # where each foot was put down: its ankle x, y and heading at the first
-        put_down = np.zeros((len(joints), 2), dtype=np.int64)   # frame of each stretch on
-        for t in range(len(joints)):                             # the floor, frame by frame
-            put_down[t] = np.where(planted[t] & ((t == 0) | ~planted[max(t - 1, 0)]), t,
-                                   put_down[max(t - 1, 0)])
-        ankle_xy, heading_of_foot = np.zeros((len(joints), 2, 2)), np.zeros((len(joints), 2))
-        for t in range(len(joints)):
-            pose(t)
-            for i, leg in enumerate(legs):
-                ankle_xy[t, i] = data.site_xpos[leg[0], :2]
-                heading_of_foot[t, i] = np.arctan2(data.xmat[leg[2], 3], data.xmat[leg[2], 0])
     data.qpos[:] = model.qpos0                       # all joints 0: the feet flat
     mujoco.mj_kinematics(model, data)
     ankle_over_sole = data.site_xpos[[leg[0] for leg in legs], 2] - \
@@ -2488,8 +1654,6 @@ def balance_over_feet(joints: np.ndarray, pelvis_pos: np.ndarray, pelvis_quat: n
             for i, leg in enumerate(legs):
                 if planted[t, i]:
                     targets[i][2] = floor + ankle_over_sole[i]
-                    if hold_feet:         # ... and where it was put down
-                        targets[i][:2] = ankle_xy[put_down[t, i], i]
         # a planted foot ends level (the z of its x axis 0), a lifted one keeps its pitch
         flat = [0.0 if planted[t, i] else data.xmat[leg[2]][6] for i, leg in enumerate(legs)]
         heading = heading_of(t)
@@ -2506,15 +1670,6 @@ def balance_over_feet(joints: np.ndarray, pelvis_pos: np.ndarray, pelvis_quat: n
             if fixed_shift is None:
                 reach_each_leg(t, targets)
             else:
-                if hold_feet:             # turn each planted foot back to where it pointed
-                    pose(t)
-                    for i, leg in enumerate(legs):
-                        if planted[t, i]:
-                            now = np.arctan2(data.xmat[leg[2], 3], data.xmat[leg[2], 0])
-                            turn = np.angle(np.exp(1j * (heading_of_foot[put_down[t, i], i]
-                                                         - now)))
-                            j = hip_yaw[i]
-                            joints[t, j] = np.clip(joints[t, j] + turn, lo[j], hi[j])
                 reach_with_height(t, targets)
             pose(t)                       # level the planted feet again with the ankles
             for i, (_, _, foot_body, _, ankle_joint) in enumerate(legs):
@@ -2590,7 +1745,10 @@ def feet_yaw_and_position(clip: Clip, model: mujoco.MjModel) -> tuple[np.ndarray
     return np.unwrap(yaw, axis=0), xy
 
 
-def standing_feet(lowest: np.ndarray, planted_tol: float) -> np.ndarray:
+PLANTED_TOL = 0.05   # m: a foot stands when its sole is this close to the other foot's
+
+
+def standing_feet(lowest: np.ndarray, planted_tol: float = PLANTED_TOL) -> np.ndarray:
     """(T, 2) which feet stand: lowest sole point (lowest, (T, 2)) within planted_tol of the
     lower foot's."""
     return lowest < lowest.min(axis=1, keepdims=True) + planted_tol
@@ -2628,14 +1786,14 @@ def anchor_planted_feet(clip: Clip, planted: np.ndarray, model: mujoco.MjModel):
 
 
 def prepare_clip(clip: Clip, model: mujoco.MjModel | None = None,
-                 planted_tol: float = 0.05, anchor_feet: bool = True,
-                 smooth_s: float = 0.3, hold_feet: bool = False) -> tuple[Clip, float]:
+                 planted_tol: float = PLANTED_TOL, anchor_feet: bool = True,
+                 smooth_s: float = 0.3) -> tuple[Clip, float]:
     """An imported H1 clip (H2O folder, .clip.npz) made playable by H1's own body, with the
     corrections this project's retargeting applies to human motion: the standing feet (lowest
     sole point within planted_tol of the other's) kept from turning and sliding (anchor_feet,
     anchor_planted_feet), put flat on the floor with the centre of mass over them
-    (balance_over_feet, its shift averaged over smooth_s seconds; hold_feet: each held where it
-    was put down), then the lower sole on the floor. Why: docs/real_motion.md. Returns the clip
+    (balance_over_feet, its shift averaged over smooth_s seconds), then the lower sole on the
+    floor. Why: docs/real_motion.md. Returns the clip
     and the largest fore-aft pelvis shift (m)."""
     model = model or load_model()
     _, lowest = h1_kinematics(clip.joints, clip.pelvis_pos, clip.pelvis_quat, model)
@@ -2644,8 +1802,7 @@ def prepare_clip(clip: Clip, model: mujoco.MjModel | None = None,
         clip, _, _ = anchor_planted_feet(clip, planted, model)
     fps = 1.0 / np.diff(clip.time).mean() if len(clip.time) > 1 else 30.0
     joints, pos, shift = balance_over_feet(clip.joints, clip.pelvis_pos, clip.pelvis_quat,
-                                           planted, model, smooth=int(round(smooth_s * fps)),
-                                           hold_feet=hold_feet)
+                                           planted, model, smooth=int(round(smooth_s * fps)))
     _, lowest = h1_kinematics(joints, pos, clip.pelvis_quat, model)
     pos[:, 2] -= lowest.min(axis=1)
     return Clip(clip.name, clip.time, joints, pos, clip.pelvis_quat), float(np.abs(shift).max())
@@ -2865,8 +2022,7 @@ def load_clip_file(path: str | os.PathLike) -> Clip:
 
 
 def load_motion(path: str | os.PathLike, model: mujoco.MjModel | None = None,
-                dt: float | None = None, prepare: bool = False, planted_tol: float = 0.05,
-                anchor_feet: bool = True, hold_feet: bool = False
+                dt: float | None = None, prepare: bool = False
                 ) -> tuple[Clip, RetargetReport | None]:
     """Any motion the project reads, as an H1 clip: an AMASS file (retargeted), an H2O clip
     folder or a .clip.npz (prepare: through prepare_clip). Returns the clip and, for AMASS files,
@@ -2874,7 +2030,7 @@ def load_motion(path: str | os.PathLike, model: mujoco.MjModel | None = None,
     seconds: a notebook or an evaluation asks for the same clips again and again); each call
     gets its own copy."""
     path = Path(path)
-    settings = (dt, prepare, planted_tol, anchor_feet, hold_feet)
+    settings = (dt, prepare)
     if model is not None or not path.exists():    # another model, or an error to report
         return _read_motion(path, model, *settings)
     key = _file_key(path) + settings
@@ -2900,7 +2056,7 @@ def _code_version() -> str:
     sections = re.split(r"\n# =+\n# (?=\d+\. )", source)   # "# N. Title" section headers
     digest = hashlib.sha256()
     for text in sections:
-        if text.startswith(("2. ", "12. ")):
+        if text.startswith(("2. ", "11. ")):
             digest.update(text.encode())
     for model_file in sorted((HERE / "h1").glob("*.xml")):
         digest.update(model_file.read_bytes())
@@ -2948,11 +2104,11 @@ def _file_key(path: Path) -> tuple:
                                           for f in files if f.is_file())
 
 
-def _read_motion(path: Path, model, dt, prepare, planted_tol, anchor_feet, hold_feet):
+def _read_motion(path: Path, model, dt, prepare):
     if path.is_dir() or path.name.endswith(".clip.npz"):
         clip = load_h2o_folder(path) if path.is_dir() else load_clip_file(path)
         if prepare:
-            clip, _ = prepare_clip(clip, model, planted_tol, anchor_feet, hold_feet=hold_feet)
+            clip, _ = prepare_clip(clip, model)
         report = None
     elif path.suffix == ".npz":
         clip, report = retarget(load_amass(path), model, dt=None)
@@ -3084,13 +2240,302 @@ def load_motions(cfg: Config, spec: str | None = None, model: mujoco.MjModel | N
     prepared as the config says (prepare_clips)."""
     clips = {}
     for name, path in motion_paths(spec or cfg.motions, cfg.clips).items():
-        clip, _ = load_motion(path, model, prepare=cfg.prepare_clips,
-                              planted_tol=cfg.planted_tol, anchor_feet=cfg.anchor_feet,
-                              hold_feet=cfg.hold_feet)
+        clip, _ = load_motion(path, model, prepare=cfg.prepare_clips)
         check_clip_length(clip, cfg.control_dt, path)
         clip.name = name
         clips[name] = clip
     return clips
+
+
+# =============================================================================================
+# 12. Runs: starting and resuming, fine-tuning, the log, checkpoints, signals
+# =============================================================================================
+# What train() (section 9) does around its loop: a run folder and its files, a checkpoint to
+# resume from or to fine-tune from, the motions a fine-tune rehearses, the metrics log and the
+# progress line, Ctrl-C and SIGTERM. None of it changes what a PPO update computes.
+
+# What may change when a run is resumed: how it uses the machine, and its length (--steps, to
+# extend a run: the schedules of the learning rate, epsilon and beta then stretch to the new end).
+RESUME_OVERRIDES = ("threads", "torch_threads", "checkpoint_every", "steps", "eval_every",
+                    "eval_episodes", "stop_at_bar", "backend", "device")
+
+
+@dataclass
+class Run:
+    """A training run between two PPO updates: what the loop carries from one to the next
+    and what a checkpoint saves."""
+    cfg: Config
+    run_dir: Path
+    env: InstructionEnv
+    cur: Curriculum
+    motions: list[str]      # the clip names, in the environment's clip order
+    agent: object           # torch ModuleDict: actor, critic, log_std (make_agent)
+    optimizer: object       # torch.optim.Adam
+    norm: RunningNorm
+    rng: np.random.Generator
+    obs: np.ndarray         # (N, obs_size): the copies' current observations
+    step: int = 0           # environment steps so far, summed over the copies
+    iteration: int = 0      # PPO updates so far
+    wall_before: float = 0.0       # seconds of training before this process
+    started: float = 0.0           # time.perf_counter() when this process started training
+    first_step: int = 0            # the step this process started at (for its steps/s)
+    last_checkpoint: int = 0
+    last_print: float = 0.0
+    episodes: list = field(default_factory=list)    # (return, length, completed), last 100
+    episodes_before: int = 0       # episodes that have left that list
+    by_motion: dict = field(default_factory=dict)   # mix_motions: name -> [episodes, completed]
+    row: dict = field(default_factory=dict)         # the last metrics row
+    ep_return: np.ndarray = None   # (N,) return and length of each copy's current episode
+    ep_length: np.ndarray = None
+    stop: str = ""                 # the name of the signal that asked the run to stop
+    clips: dict = field(default_factory=dict)       # name -> Clip, as loaded (for evaluation)
+    at_bar: dict | None = None     # the first evaluation at which every motion met the bar
+
+    @property
+    def end(self) -> int:
+        """The step training stops at: cfg.steps rounded up to whole updates."""
+        per_update = self.cfg.buffer_size // self.cfg.num_envs * self.cfg.num_envs
+        return -(-self.cfg.steps // per_update) * per_update
+
+
+def start_run(cfg: Config, run_dir: Path, resume: bool = False, log=print,
+              resume_overrides: dict | None = None, env_class=InstructionEnv) -> Run:
+    """Everything a run needs before its first update: the clips, the curriculum (planned
+    from replay when not given), the environment, the networks; from the checkpoint when
+    resuming (its config wins, except the RESUME_OVERRIDES given). env_class: the
+    environment, InstructionEnv or a variant of it (the ablation's)."""
+    import torch
+    state, resume_overrides = None, resume_overrides or {}
+    if resume:
+        state = load_checkpoint(run_dir / "checkpoint.pt", True, env_class.config_class)
+        if resume_overrides.get("steps", np.inf) < state["step"]:
+            raise CheckpointError(f"{run_dir}: --steps {resume_overrides['steps']:,} is below "
+                                  f"the step the run has reached ({state['step']:,})")
+        cfg = config_from_checkpoint(state, env_class.config_class, **resume_overrides)
+        changed = {k: (state["config"].get(k), resume_overrides[k]) for k in RESUME_OVERRIDES
+                   if k in resume_overrides and state["config"].get(k) != resume_overrides[k]}
+        if changed:
+            log("resume: applied " + ", ".join(f"--{k.replace('_', '-')} {old} -> {new}"
+                                               for k, (old, new) in changed.items()))
+    check_device(cfg)
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    clips = load_motions(cfg)
+    motions = list(clips)
+    if not cfg.curriculum:
+        cfg = dataclasses.replace(cfg, curriculum=",".join(plan_curriculum(cfg, clips, log)))
+    unknown = set(cfg.curriculum.split(",")) - set(motions)
+    if unknown:
+        raise MotionFileError(f"curriculum: {sorted(unknown)} are not among the motions "
+                              f"{motions}")
+    rehearsed = rehearse_clips(cfg, clips)     # fine-tuning: the motions kept
+    env = env_class(cfg, list(clips.values()) + list(rehearsed.values()))
+    cur = make_curriculum(cfg)
+    log(f"curriculum ({len(cur.slots)} slot{'s' * (len(cur.slots) != 1)} per cycle): "
+        f"{', '.join(cur.slots)}")
+    if cfg.mix_motions:     # the slots become weights: each episode draws its motion
+        counts = np.array([cur.slots.count(m) for m in motions], dtype=float)
+        env.motion_weights = counts / counts.sum()
+        log(f"mix_motions: each copy draws its motion at every episode start, "
+            f"{len(cur.slots)} slots -> weights " +
+            ", ".join(f"{m} {int(c)}/{len(cur.slots)}" for m, c in zip(motions, counts)))
+        if rehearsed:       # the new motions keep 1 - share of the episodes
+            share = cfg.rehearse_share
+            n = len(rehearsed)
+            env.motion_weights = np.concatenate([env.motion_weights * (1.0 - share),
+                                                 np.full(n, share / n)])
+            motions = motions + list(rehearsed)
+            log(f"rehearse: {n} motion{'s' * (n != 1)} beside them "
+                f"({', '.join(list(rehearsed)[:5])}{', ...' * (n > 5)}), {share:.0%} of the "
+                f"episodes")
+    agent = make_agent(cfg).to(cfg.device)       # (device cuda: the networks on the GPU)
+    optimizer = torch.optim.Adam(agent.parameters(), lr=cfg.learning_rate, eps=1e-5)
+    run = Run(cfg, run_dir, env, cur, motions, agent, optimizer, RunningNorm(cfg.obs_size),
+              rng, obs=None, ep_return=np.zeros(cfg.num_envs),
+              ep_length=np.zeros(cfg.num_envs, dtype=np.int64))
+    if state is None and cfg.init_from:     # fine-tuning: what was learnt, a new schedule
+        start = load_checkpoint(_resolve_file(cfg.init_from))
+        try:
+            _restore(agent, optimizer if "optimizer" in start else None, run.norm, start)
+        except (CheckpointError, RuntimeError) as error:   # (networks of another shape)
+            raise CheckpointError(f"--init-from {cfg.init_from}: {error}") from None
+        log(f"init: networks{', optimiser' * ('optimizer' in start)} and observation "
+            f"statistics from {cfg.init_from} (step {int(start['step']):,})")
+    if state is not None:
+        try:
+            _restore(agent, optimizer, run.norm, state)
+            rng.bit_generator.state = state["numpy_rng"]
+            torch.set_rng_state(state["torch_rng"])
+        except (CheckpointError, KeyError, TypeError, ValueError, RuntimeError) as error:
+            raise CheckpointError(f"{run_dir / 'checkpoint.pt'}: cannot resume from it "
+                                  f"({error})") from None
+        run.step = run.first_step = run.last_checkpoint = int(state["step"])
+        run.iteration, run.wall_before = int(state["iteration"]), float(state["wall_seconds"])
+        log(f"resuming {run_dir} at step {run.step:,} of {cfg.steps:,}")
+        # rows logged after the checkpoint are of updates about to be redone, and a row
+        # torn by a crash would swallow the next one: drop both
+        repair_jsonl(run_dir / "metrics.jsonl", run.step, log)
+    write_json_atomic(run_dir / "config.json", dataclasses.asdict(cfg))
+    if cur.scaled:
+        log(f"note: {cfg.steps:,} steps are too few for the paper's slot lengths; slots "
+            f"shortened to {cur.slot_steps[0] // cfg.num_envs * cfg.control_dt:.0f} s "
+            f"(phase 1) and {cur.slot_steps[1] // cfg.num_envs * cfg.control_dt:.0f} s "
+            f"(phase 2) of simulated time so every motion is visited")
+    if run.end != cfg.steps:
+        log(f"note: training runs whole PPO updates of "
+            f"{cfg.buffer_size // cfg.num_envs * cfg.num_envs:,} steps; it ends at step "
+            f"{run.end:,}")
+    run.clips = clips
+    if state is not None:
+        run.at_bar = state.get("at_bar")
+        repair_jsonl(run_dir / "evals.jsonl", run.step, log)
+    run.started = run.last_print = time.perf_counter()
+    if state is None:
+        save_run(run)       # a run killed at any time can be resumed, even before update 1
+    slot, motion, phase = curriculum_slot(cur, run.step)
+    env.set_clip(motions.index(motion))
+    run.obs = env.reset()
+    return run
+
+
+def save_run(run: Run, tag: str = "", log=print) -> None:
+    """The run's checkpoint: networks, optimiser, observation statistics, random states."""
+    import torch
+    save_checkpoint(run.run_dir / "checkpoint.pt", {
+        "format": "instruction-learning-1", "config": dataclasses.asdict(run.cfg),
+        "agent": run.agent.state_dict(), "optimizer": run.optimizer.state_dict(),
+        "obs_mean": torch.tensor(run.norm.mean), "obs_var": torch.tensor(run.norm.var),
+        "obs_count": float(run.norm.count), "step": run.step, "iteration": run.iteration,
+        "wall_seconds": run.wall_before + time.perf_counter() - run.started,
+        "numpy_rng": run.rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
+        "at_bar": run.at_bar})
+    run.last_checkpoint = run.step
+    if tag:
+        log(f"checkpoint saved ({tag}) at step {run.step:,}: {run.run_dir / 'checkpoint.pt'}")
+
+
+def rehearse_clips(cfg: Config, clips: dict[str, Clip]) -> dict[str, Clip]:
+    """Fine-tuning (ours, cfg.rehearse): the clips trained beside the run's own so that a
+    policy learning a new motion keeps the old ones, as training on a mix does ('own': the
+    motions and clips folder of the --init-from checkpoint). A motion of the run's own is
+    not rehearsed twice; another clip of the same name (the real golf beside our stand-in
+    golf) is rehearsed as 'golf (kept)'. They take cfg.rehearse_share of the episodes
+    (start_run)."""
+    if not cfg.rehearse:
+        return {}
+    spec, folder = cfg.rehearse, cfg.clips
+    if spec == "own":
+        config = load_checkpoint(_resolve_file(cfg.init_from))["config"]
+        spec, folder = config.get("motions", "all"), config.get("clips", cfg.clips)
+        spec = ",".join(item if item.strip() in ("all", *MOTIONS) else str(_resolve_file(
+            item.strip())) for item in spec.split(","))
+    kept = {}
+    for name, clip in load_motions(dataclasses.replace(cfg, clips=folder), spec).items():
+        if name in clips and np.array_equal(clip.joints, clips[name].joints):
+            continue                               # the run's own motion
+        kept[name + " (kept)" if name in clips else name] = clip
+    return kept
+
+
+# How many of the latest episodes the logged episode reward, length and completion average.
+EPISODE_WINDOW = 100
+
+
+def log_update(run: Run, update: dict, log=print) -> dict:
+    """Append the update's metrics row to metrics.jsonl (and print a progress line every
+    30 s): the curriculum's slot, the mean return, length and completion of the last
+    EPISODE_WINDOW episodes, the schedule and the losses (with mix_motions, also per motion
+    the episodes that ended in this update and how many of them completed: `by_motion`)."""
+    cfg = run.cfg
+    slot, motion, phase = curriculum_slot(run.cur, run.step - cfg.num_envs)  # the last step's
+    if cfg.mix_motions:
+        slot, motion = 0, "mixed"
+    recent = run.episodes[-EPISODE_WINDOW:]
+    mean = lambda i: float(np.mean([e[i] for e in recent])) if recent else None  # noqa: E731
+    row = {"step": run.step, "iteration": run.iteration,
+           "wall_seconds": round(run.wall_before + time.perf_counter() - run.started, 1),
+           "motion": motion, "slot": slot, "phase": phase, "episode_reward": mean(0),
+           "episode_length": mean(1), "completed": mean(2),
+           "episodes": run.episodes_before + len(run.episodes), "faults": run.env.faults,
+           **update}
+    if cfg.mix_motions:     # per motion: [episodes ended, of them completed] in this update
+        row["by_motion"], run.by_motion = dict(sorted(run.by_motion.items())), {}
+    run.episodes_before += max(0, len(run.episodes) - EPISODE_WINDOW)
+    run.episodes = recent
+    try:
+        append_jsonl(run.run_dir / "metrics.jsonl", row)
+    except OSError as error:
+        raise OutputError(f"{run.run_dir / 'metrics.jsonl'}: could not append "
+                          f"({error.strerror or error})") from None
+    now = time.perf_counter()
+    if now - run.last_print >= 30 or run.step >= cfg.steps or run.iteration == 1:
+        run.last_print = now
+        rate = (run.step - run.first_step) / (now - run.started)
+        log(f"step {run.step:>11,}/{run.end:,}  {rate:6.0f} steps/s  ETA "
+            f"{'<=' if cfg.stop_at_bar else ''}"           # (it may stop at the bar before)
+            f"{max(run.end - run.step, 0) / max(rate, 1e-9) / 60:6.1f} min  reward "
+            f"{row['episode_reward'] or 0:7.2f}  length {row['episode_length'] or 0:6.1f}  " +
+            (f"motions mixed ({len(run.motions)})" if cfg.mix_motions else
+             f"motion {motion} (slot {slot + 1}/{len(run.cur.slots)}, phase {phase})"))
+    run.row = row
+    return row
+
+
+@contextlib.contextmanager
+def training_run(cfg: Config, run_dir: str | os.PathLike, resume: bool = False, log=print,
+                 resume_overrides: dict | None = None, env_class=InstructionEnv):
+    """with training_run(...) as run: the run folder claimed (claim_run_dir), the run
+    started (start_run); Ctrl-C and SIGTERM set run.stop instead of killing the process, so
+    the loop can finish its update; on the way out a checkpoint is saved (unless the disk
+    just refused one, or an update failed: its networks are not to be trusted, so the last
+    good checkpoint stays, and a TrainingError says what failed) and the folder released.
+    An interrupted run's last row says by what: run.row["interrupted"] = "SIGINT"."""
+    import signal
+    run_dir = Path(run_dir)
+    lock, created = claim_run_dir(run_dir, resume, log)
+    previous = {}
+    try:
+        run = start_run(cfg, run_dir, resume, log, resume_overrides, env_class)
+
+        def on_signal(signum, frame):
+            run.stop = signal.Signals(signum).name
+        previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        failed = False
+        try:
+            yield run
+        except OutputError:          # a checkpoint or metrics row could not be written
+            failed = True
+            raise
+        except Exception as error:   # an update crashed or made NaN: keep the last checkpoint
+            failed = True
+            what = str(error) if isinstance(error, TrainingError) else \
+                f"update {run.iteration + 1} (step {run.step:,}) failed " \
+                f"({type(error).__name__}: {first_line(error)})"
+            raise TrainingError(f"{what}; nothing saved: {run_dir / 'checkpoint.pt'} keeps "
+                                f"the last good checkpoint (step {run.last_checkpoint:,})"
+                                ) from None
+        finally:
+            if not failed:
+                save_run(run, f"interrupted by {run.stop}" if run.stop else "end", log)
+                if run.stop:
+                    run.row = {**run.row, "interrupted": run.stop}
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        release_run_dir(lock, created)
+
+
+def reached_bar(run: Run) -> bool:
+    """Whether a run that stops at the bar (stop_at_bar) has met it."""
+    return bool(run.cfg.stop_at_bar and run.at_bar)
+
+
+def evaluation_due(run: Run) -> bool:
+    """eval_every > 0: the last update crossed a multiple of eval_every, or ended the run."""
+    every, per_update = run.cfg.eval_every, run.cfg.buffer_size // run.cfg.num_envs * \
+        run.cfg.num_envs
+    return bool(every) and (run.step // every > (run.step - per_update) // every or
+                            run.step >= run.cfg.steps)
 
 
 # =============================================================================================
@@ -3136,10 +2581,6 @@ def check_config(cfg) -> None:
     if abs(substeps - round(substeps)) > 1e-6 or round(substeps) < 1:
         raise ValueError(f"control_dt ({cfg.control_dt}) must be a whole multiple of "
                          f"physics_dt ({cfg.physics_dt})")
-    for name in ("mass_scale", "friction_scale"):
-        lo, hi = getattr(cfg, name + "_min"), getattr(cfg, name + "_max")
-        if not lo <= hi:
-            raise ValueError(f"{name}_min/max must satisfy 0 < min <= max, got {lo}, {hi}")
     if cfg.minibatch_size > cfg.buffer_size:
         raise ValueError(f"minibatch_size ({cfg.minibatch_size}) must be between 2 and "
                          f"buffer_size ({cfg.buffer_size})")
@@ -3197,6 +2638,38 @@ def _parse_bool(text: str) -> bool:
     if text.lower() in ("0", "false", "no", "off"):
         return False
     raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
+
+
+# --- the physics backend asked for (--backend, --device): there, or one line saying what is not
+class BackendError(RuntimeError):
+    """--backend or --device asks for what this installation does not have."""
+
+
+def import_warp():
+    """mujoco_warp and warp, or one line saying how to install them."""
+    try:
+        import warp
+        import mujoco_warp
+    except ImportError as error:
+        raise BackendError(f"--backend warp needs MuJoCo Warp ({error.name} is not "
+                           f"installed): pip install -r requirements-warp.txt") from None
+    warp.config.log_level = warp.LOG_WARNING     # not a line per kernel module loaded
+    return mujoco_warp, warp
+
+
+def check_device(cfg: Config) -> None:
+    """A clear error, before any work, when --backend/--device ask for what is missing."""
+    if cfg.backend == "warp":
+        _, wp = import_warp()
+        if cfg.device != "cpu" and not wp.is_cuda_available():
+            raise BackendError(f"--device {cfg.device}: Warp finds no CUDA GPU here "
+                               f"(--device cpu runs Warp on the CPU)")
+    if cfg.device != "cpu":
+        import torch
+        if not torch.cuda.is_available():
+            raise BackendError(f"--device {cfg.device}: this torch has no CUDA GPU "
+                               f"(torch {torch.__version__}; the networks need torch's CUDA "
+                               f"build: requirements-warp.txt says how)")
 
 
 # --- training that cannot go on
@@ -3444,6 +2917,17 @@ class CheckpointError(ValueError):
     """A checkpoint that cannot be used; the message names the file and the problem."""
 
 
+# Settings that left Config, at the values that mean "off": a checkpoint that holds one at
+# another value was trained with what this file no longer does (experiments.RobustConfig's
+# perturbations; the experiments in docs/removed_experiments.md).
+FORMER_SETTINGS = {"k_f": 0.0, "k_u": 0.0, "fb_gate": 0.0, "observe_ff": False,
+                   "hold_feet": False, "planted_tol": 0.05, "anchor_feet": True,
+                   "start_noise_deg": 0.0, "ff_noise_deg": 0.0, "ff_shift": 0.0,
+                   "ff_leg_deg": 0.0, "ff_posture_deg": 0.0, "ff_yaw_deg": 0.0,
+                   "ff_arms_deg": 0.0, "push_impulse": 0.0, "push_interval": 2.0,
+                   "mass_scale_min": 1.0, "mass_scale_max": 1.0, "friction_scale_min": 1.0,
+                   "friction_scale_max": 1.0}
+
 POLICY_KEYS = ("format", "config", "agent", "obs_mean", "obs_var", "obs_count", "step",
                "wall_seconds")
 TRAINING_KEYS = POLICY_KEYS + ("optimizer", "iteration", "numpy_rng", "torch_rng")
@@ -3508,6 +2992,15 @@ def load_checkpoint(path: str | os.PathLike, for_training: bool = False,
         cfg = config_from_checkpoint(state, config_class)
     except (TypeError, ValueError) as error:
         raise fail(f"its config is invalid: {error}") from None
+    known = {f.name for f in dataclasses.fields(config_class)}
+    foreign = {k: v for k, v in state["config"].items()
+               if k not in known and FORMER_SETTINGS.get(k, not v) != v}
+    if for_training and foreign:     # resumed without them, the run would change unseen
+        raise fail(f"it was trained with settings this program does not have ("
+                   f"{', '.join(f'{k} {v!r}' for k, v in foreign.items())}): a run of the "
+                   f"robustness variant resumes with `python experiments.py train --resume "
+                   f"RUN_DIR`; removed experiments are at commit 047cf1b "
+                   f"(docs/removed_experiments.md)")
     if not isinstance(state["agent"], dict):
         raise fail("its 'agent' is not a table of network weights")
     shape = lambda x: tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__  # noqa
@@ -3559,6 +3052,177 @@ def config_from_checkpoint(state: dict, config_class=Config, **overrides) -> Con
     values = {k: v for k, v in state["config"].items() if k in known}
     values.update(overrides)
     return config_class(**values)
+
+
+# =============================================================================================
+# 14. Command line
+# =============================================================================================
+
+# Exit codes: 0 done; 2 bad input, or a place that cannot be written (one line, nothing
+# written); 3 training failed (an update crashed or made NaN; its last good checkpoint is
+# kept); 128 + the signal's number when interrupted: 130 Ctrl-C (SIGINT), 143 SIGTERM
+# (training saves its checkpoint first).
+EXIT_BAD_INPUT, EXIT_TRAINING_FAILED, EXIT_INTERRUPTED = 2, 3, 130
+
+
+def exit_code(row: dict) -> int:
+    """A training's exit code from its last metrics row: 0, or 128 + the signal's number."""
+    import signal
+    return 128 + signal.Signals[row["interrupted"]] if row.get("interrupted") else 0
+
+
+def _convert_command(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    """An AMASS file or an H2O folder as a .clip.npz."""
+    if not args.output.endswith(".clip.npz"):
+        parser.error(f"the output must end in .clip.npz, got {args.output}")
+    check_output(args.output, "output", inputs=[args.input])
+    clip, rep = load_motion(args.input, load_model())
+    check_clip_length(clip, Config.control_dt, args.input)
+    save_clip(clip, args.output, source=str(args.input))
+    print(f"wrote {args.output}: {len(clip.time)} frames, {clip.duration:.2f} s")
+    if rep is not None:
+        print(f"retargeting: mean keypoint error {rep.mean_keypoint_error:.3f} m, "
+              f"{rep.clamped_fraction:.1%} of joint values clamped, stance-foot slide "
+              f"{rep.foot_slide:.3f} m")
+    return 0
+
+
+def _learning_command(args: argparse.Namespace, argv: list[str],
+                      parser: argparse.ArgumentParser) -> int:
+    """Train (default), resume or evaluate."""
+    if args.eval and args.resume:
+        parser.error("give only one of --eval and --resume")
+    # the options of one mode only: refused elsewhere rather than silently ignored
+    mode = "--eval" if args.eval else "--resume" if args.resume else "training"
+    flags = {a.split("=")[0] for a in argv if a.startswith("--")}
+    for flag, used_by in (("--json", "--eval"), ("--episodes", "--eval")):
+        if flag in flags and used_by != mode:
+            parser.error(f"{flag} is an option of {used_by} only; {mode} does not use it")
+    given = given_settings(argv)
+    overrides = {k: getattr(args, k) for k in given - {"motions", "clips"}}
+    try:
+        check_device(Config(**overrides))    # validate the flags given before any work
+    except ValueError as error:
+        parser.error(str(error))
+    if args.eval:
+        if args.episodes < 1:
+            parser.error(f"--episodes must be at least 1, got {args.episodes}")
+        if args.json:
+            check_output(args.json, "--json", inputs=[args.eval])
+        motion_paths(args.motions, args.clips)      # a clear error before loading anything
+        checkpoint = None if args.eval.lower() == "none" else args.eval
+        evaluate(checkpoint, args.motions, args.clips, args.episodes, overrides, args.json)
+        return 0
+    if args.resume:
+        other = sorted(given - set(RESUME_OVERRIDES)) + \
+            (["run_dir"] if args.run_dir else [])
+        if other:
+            flags = lambda names: ", ".join("--" + k.replace("_", "-") for k in names)  # noqa
+            parser.error(f"--resume continues the run with its own config; only "
+                         f"{flags(RESUME_OVERRIDES)} may be given with it, not {flags(other)}")
+        return exit_code(train(Config(), args.resume, resume=True, resume_overrides=overrides))
+    try:
+        cfg = config_from_args(args, Config, argv)
+    except ValueError as error:
+        parser.error(str(error))
+    names = list(motion_paths(cfg.motions, cfg.clips))   # a clear error before training
+    if cfg.init_from:
+        load_checkpoint(_resolve_file(cfg.init_from))
+    unknown = sorted(set(cfg.curriculum.split(",")) - set(names)) if cfg.curriculum else []
+    if unknown:
+        parser.error(f"--curriculum: {unknown} are not among the motions {names}")
+    label = "all" if cfg.motions == "all" else "+".join(names[:3]) + \
+        (f"+{len(names) - 3}" if len(names) > 3 else "")
+    run_dir = args.run_dir or str(HERE / "runs" / (label + "-" + time.strftime("%Y%m%d-%H%M%S")))
+    print(f"training {cfg.motions} for {cfg.steps:,} steps with {cfg.num_envs} copies; "
+          f"run folder {run_dir}")
+    if cfg.preset != "paper":
+        print(f"preset {cfg.preset} (this project's recipe, not the paper's): "
+              f"{describe_preset(cfg.preset)}")
+    return exit_code(train(cfg, run_dir))
+
+
+# The tools around the method are experiments.py's commands (python experiments.py COMMAND).
+EXPERIMENT_COMMANDS = ("clips", "bench", "backends", "drives", "show", "play", "figures",
+                       "ablation", "leaveout", "robustness", "progress", "bar", "export")
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:    # Ctrl-C outside training (which stops by itself, saved)
+        print("interrupted (Ctrl-C); nothing was written", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+def _unknown_flag(parser: argparse.ArgumentParser, argv: list[str]) -> str | None:
+    """The first --flag the parser does not know (argparse would blame the value after it,
+    taken for a COMMAND)."""
+    known = {option for action in parser._actions for option in action.option_strings}
+    return next((a.split("=")[0] for a in argv
+                 if a.startswith("--") and a.split("=")[0] not in known), None)
+
+
+def _lab_command(argv: list[str]) -> str | None:
+    """What to type instead when argv asks this file for one of experiments.py's tools."""
+    if argv and argv[0] in EXPERIMENT_COMMANDS:
+        return f"{argv[0]} is a command of experiments.py: python experiments.py {argv[0]} ..."
+    if "--play" in argv or any(a.startswith("--play=") for a in argv):
+        return ("watching a policy is experiments.py's: python experiments.py play "
+                "CHECKPOINT --motion NAME [--video PATH.gif]")
+    return None
+
+
+def _main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    parser = argparse.ArgumentParser(
+        prog="instruction_learning.py", allow_abbrev=False,   # --step is not --steps
+        description="Instruction learning for Unitree H1 whole-body motion (Xu et al.).")
+    parser.epilog = ("Train: instruction_learning.py --motions all [--steps N] [--run-dir DIR]; "
+                     "resume: --resume RUN_DIR; evaluate: --eval CHECKPOINT [--motions ...] "
+                     "[--episodes E] [--json PATH]. Every constant of the method is a flag "
+                     "(below). The tools (" + ", ".join(EXPERIMENT_COMMANDS) + ") are "
+                     "experiments.py's: python experiments.py COMMAND --help.")
+    mode = parser.add_argument_group("what to do (default: train)")
+    mode.add_argument("--run-dir", metavar="DIR", help="training: where the config, metrics and "
+                      "checkpoints go (default: runs/<motions>-<date-time>)")
+    mode.add_argument("--resume", metavar="RUN_DIR", help="continue the training run in RUN_DIR "
+                      "from its checkpoint (its config is used)")
+    mode.add_argument("--eval", metavar="CHECKPOINT", help="evaluate a checkpoint (a .pt file or "
+                      "a run folder; 'none' for no policy, u_nn = 0) on --motions, which may "
+                      "also be paths of clips")
+    mode.add_argument("--episodes", type=int, default=10, help="evaluation episodes per motion")
+    mode.add_argument("--json", metavar="PATH", help="evaluation: also write the table as JSON")
+    add_config_flags(parser)
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    p = sub.add_parser("convert", allow_abbrev=False,
+                       help="convert an AMASS file or an H2O folder into the "
+                       "project's clip format (.clip.npz, H1 joint angles and pelvis pose)")
+    p.add_argument("input", help="AMASS *_poses.npz / *_stageii.npz, or an H2O clip folder")
+    p.add_argument("output", help="output path, ending in .clip.npz")
+
+    if _lab_command(argv):
+        parser.error(_lab_command(argv))
+    unknown = _unknown_flag(parser, argv if "convert" not in argv else
+                            argv[:argv.index("convert")])
+    if unknown:
+        parser.error(f"unknown option {unknown} (the options: --help)")
+    args = parser.parse_args(argv)
+    if args.command is None and not argv:
+        parser.print_help()
+        return 0
+    try:
+        if args.command == "convert":
+            return _convert_command(args, parser)
+        if args.command is None:
+            return _learning_command(args, argv, parser)
+    except (MotionFileError, CheckpointError, OutputError, BackendError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except TrainingError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return EXIT_TRAINING_FAILED
 
 
 if __name__ == "__main__":

@@ -241,27 +241,6 @@ def test_environment_applies_the_filter_and_gain():
     np.testing.assert_allclose(np.clip(env.ctrl, *env.model.actuator_ctrlrange.T), expected)
 
 
-def test_feedback_gate_lets_the_feedback_in_as_the_pelvis_drifts():
-    """fb_gate (ours): Eq. (4) applies min(1, e / fb_gate) of the feedback, e the last step's
-    pelvis error: none right after a reset, all of it from fb_gate on."""
-    np.testing.assert_allclose(il.feedback_gate(np.array([0.0, 0.05, 0.1, 0.3]), 0.1),
-                               [0.0, 0.5, 1.0, 1.0])
-    env = small_env(num_envs=2, fb_gate=0.1)
-    u_nn = np.full((2, 19), 1.0)
-    env.step(u_nn)                       # after the reset: e = 0, the feedforward alone
-    u_ff, _, _ = env.reference(env.step_count)
-    np.testing.assert_array_equal(env.ctrl, u_ff)
-    env.pos_err[:] = [0.02, 0.5]         # as the last step would have left them
-    env.step(u_nn)
-    u_ff, _, _ = env.reference(env.step_count)
-    np.testing.assert_allclose(env.ctrl, u_ff + np.radians(30.0) * env.u_fb * [[0.2], [1.0]])
-    # the filter's state (Eq. 3) is the policy's, ungated
-    np.testing.assert_allclose(env.u_fb, 1 - 0.9 ** 2)
-    assert np.all(env.pos_err != [0.02, 0.5])               # set again by the step
-    with pytest.raises(ValueError, match="fb_gate"):
-        il.Config(fb_gate=-0.1)
-
-
 def _waving_clip(seconds=1.0):
     """A clip whose arm joints move: to see that k_b = 0 replays it."""
     model = il.load_model()
@@ -317,56 +296,6 @@ def test_environment_reward_is_eq5_of_the_pelvis_error_after_the_step():
         np.testing.assert_allclose(info["angle_deg"], angle, atol=1e-9)
         np.testing.assert_allclose(rew, 1.0 - 0.02 * angle - 2.0 * pos_err, atol=1e-12)
     assert (pos_err > 1e-4).all() and (rew < 1.0).all()     # the robot moved: not a trivial 1
-
-
-def test_feedback_cost_ours_is_off_by_default_and_charges_k_u_per_mean_squared_u_fb():
-    assert il.Config().k_u == 0.0                       # Eq. (5) as published
-    # mean(u_fb^2) = 0.25 at k_u = 2: 0.5 off; in the switching window only the alive term
-    assert il.reward(np.array([0.0]), np.array([0.0]), 0.01, 1.0, False, 0.0, 0.0,
-                     np.array([0.25]), 2.0)[0] == pytest.approx(0.5)
-    assert il.reward(np.array([0.0]), np.array([0.0]), 0.01, 1.0, np.array([True]), 0.0, 0.0,
-                     np.array([0.25]), 2.0)[0] == 1.0
-    env = small_env(num_envs=3, switch_window=0, hold_pelvis=False, k_u=2.0)
-    plain = small_env(num_envs=3, switch_window=0, hold_pelvis=False)
-    u = np.random.default_rng(0).uniform(-1, 1, (3, 19))
-    for _ in range(3):
-        _, rew, *_ = env.step(u)
-        _, rew_plain, *_ = plain.step(u)
-        np.testing.assert_allclose(rew, rew_plain - 2.0 * np.mean(env.u_fb ** 2, axis=1),
-                                   atol=1e-12)
-
-
-def test_feet_term_ours_is_off_by_default_and_charges_k_f_per_metre_of_both_feet():
-    assert il.Config().k_f == 0.0                       # Eq. (5) as published
-    # 0.1 m of feet away at k_f = 2: 0.2 off; in the switching window only the alive term
-    assert il.reward(np.array([0.0]), np.array([0.0]), 0.01, 1.0, False, np.array([0.1]),
-                     2.0)[0] == pytest.approx(0.8)
-    assert il.reward(np.array([0.0]), np.array([0.0]), 0.01, 1.0, np.array([True]),
-                     np.array([0.1]), 2.0)[0] == 1.0
-    env = small_env(num_envs=2, switch_window=0, hold_pelvis=False, k_f=2.0)
-    rng = np.random.default_rng(0)
-    env.step(np.zeros((2, 19)))                          # (MuJoCo's positions after a step)
-    for _ in range(5):
-        k = env.step_count + 1
-        _, rew, term, trunc, info = env.step(rng.uniform(-1, 1, (2, 19)))
-        assert not (term | trunc).any()
-        data = mujoco.MjData(env.model)                  # the ankles, from the state reached
-        for i in range(2):
-            data.qpos[:] = env.qpos[i]
-            mujoco.mj_kinematics(env.model, data)
-            away = data.xpos[env.feet, :2] - env.ref_feet[env.clip_id[i]][k[i]]
-            # (MuJoCo keeps the positions of the last substep's start: 5 ms of motion off,
-            # a few mm at these random actions)
-            assert info["feet_err"][i] == pytest.approx(np.linalg.norm(away, axis=1).sum(),
-                                                        abs=0.01)
-        np.testing.assert_allclose(rew, il.reward(info["angle_deg"], info["pos_err"], 0.01,
-                                                  1.0) - 2.0 * info["feet_err"], atol=1e-12)
-    assert (info["feet_err"] > 1e-4).all()
-    replay = small_env(num_envs=1, k_f=2.0, k_b=0.0)     # replay stands where the clip does
-    replay.reset()
-    for _ in range(20):
-        _, _, _, _, info = replay.step(np.zeros((1, 19)))
-    assert 0 < info["feet_err"][0] < 0.005
 
 
 # ------------------------------------------------------------------------------ Eq. (6)
@@ -540,8 +469,24 @@ def test_every_config_field_is_a_command_line_flag():
 
 
 def run_cli(*args, timeout=300 * HANG):
-    return subprocess.run([sys.executable, "instruction_learning.py", *args],
+    """The command line: the method's, or the lab's for one of its commands (bench, bar...)."""
+    program = "experiments.py" if args and args[0] in il.EXPERIMENT_COMMANDS + ("train",) \
+        else "instruction_learning.py"
+    return subprocess.run([sys.executable, program, *args],
                           capture_output=True, text=True, timeout=timeout)
+
+
+def test_the_method_points_to_the_lab_for_its_commands(capsys):
+    """instruction_learning.py never imports experiments.py: asked for one of the lab's
+    commands (or the old --play), it names the command to type, in one line."""
+    for argv, expected in ((["bench"], "python experiments.py bench"),
+                           (["--play", "x.pt", "--motion", "golf"], "python experiments.py play")):
+        with pytest.raises(SystemExit) as stop:
+            il.main(argv)
+        assert stop.value.code == 2
+        assert expected in capsys.readouterr().err
+    source = Path(il.__file__).read_text()
+    assert not re.search(r"^\s*(import|from)\s+experiments\b", source, re.M)
 
 
 @pytest.mark.slow
@@ -1095,14 +1040,14 @@ def test_a_prepared_clip_is_kept_on_disk_and_read_back_the_same(tmp_path, monkey
     with np.load(cached[0]) as data:
         np.testing.assert_array_equal(data["joints"], first.joints)
     # other settings, other bytes, edited retargeting code: another cache file
-    settings = (0.02, False, 0.05, True, False)
+    settings = (0.02, False)
     other = tmp_path / "other" / "punches.npz"
     other.parent.mkdir()
     other.write_bytes((LIBRARY / "reach_forward.npz").read_bytes())
     assert il._cache_file(path, settings) == cached[0]
     assert il._cache_file(path, (None,) + settings[1:]) != cached[0]
     assert il._cache_file(other, settings) != cached[0]
-    monkeypatch.setattr(il, "_code_version", lambda: "an edited section 12")
+    monkeypatch.setattr(il, "_code_version", lambda: "an edited section 11")
     assert il._cache_file(path, settings) != cached[0]
 
 
@@ -1517,7 +1462,7 @@ def test_clips_command_reports_every_motion(tmp_path):
 @pytest.mark.slow
 def test_show_command_writes_a_gif_and_a_plot(tmp_path):
     env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
-    result = subprocess.run([sys.executable, "instruction_learning.py", "show", "wave_left",
+    result = subprocess.run([sys.executable, "experiments.py", "show", "wave_left",
                              "--video", str(tmp_path / "w.gif"), "--plot", str(tmp_path / "w.png"),
                              "--seconds", "0.3", "--fps", "10", "--width", "96", "--height", "72"],
                             capture_output=True, text=True, timeout=300 * HANG, env=env)
@@ -1892,11 +1837,11 @@ def test_warp_steps_per_copy_masses_frictions_and_pushes_as_batch_does():
     """Random dynamics (per-copy masses, inertias, frictions: expand + set_const) and pushes
     (xfrc_applied): one control step from the same state on both backends agrees to float32,
     and the copies' differences (heavy against light) are far larger than that."""
-    cfg = il.Config(num_envs=4, threads=1, motions="wave_left", mass_scale_min=0.6,
-                    mass_scale_max=1.4, friction_scale_min=0.3, friction_scale_max=1.5,
-                    push_impulse=30.0, push_interval=0.1, k_b=0.0, switch_window=0)
+    cfg = ex.RobustConfig(num_envs=4, threads=1, motions="wave_left", mass_scale_min=0.6,
+                          mass_scale_max=1.4, friction_scale_min=0.3, friction_scale_max=1.5,
+                          push_impulse=30.0, push_interval=0.1, k_b=0.0, switch_window=0)
     clip = il.load_motions(cfg)["wave_left"]
-    b, w = (il.InstructionEnv(dataclasses.replace(cfg, backend=x), clip)
+    b, w = (ex.RobustEnv(dataclasses.replace(cfg, backend=x), clip)
             for x in ("batch", "warp"))
     np.testing.assert_array_equal(b.mass_scale, w.mass_scale)     # the same draws
     np.testing.assert_allclose(w.batch.expanded("body_mass").sum(axis=1),
@@ -1909,6 +1854,7 @@ def test_warp_steps_per_copy_masses_frictions_and_pushes_as_batch_does():
     for _ in range(8):                # 0.16 s: pushes every 0.1 s
         w.batch.state[:] = b.batch.state
         w.step_count[:], w.push_step[:], w.u_fb[:] = b.step_count, b.push_step, b.u_fb
+        w.steps_taken = b.steps_taken                            # (masses drawn anew alike)
         w.rng.bit_generator.state = b.rng.bit_generator.state    # the same push directions
         b.step(zero), w.step(zero)
         assert np.abs(b.qvel - w.qvel).max() < 1e-3
@@ -1924,7 +1870,8 @@ def test_a_world_whose_constraints_overflow_counts_as_a_warning():
     in `warning` (as MuJoCo counts mjWARN_CNSTRFULL), so the environment resets it as a
     fault instead of stepping on with forces left out."""
     model = il.load_model()
-    few, enough = il.WarpBatch(model, 2, njmax=2), il.WarpBatch(model, 2)
+    from warp_backend import WarpBatch
+    few, enough = WarpBatch(model, 2, njmax=2), WarpBatch(model, 2)
     for batch in (few, enough):
         batch.state[:, batch._views["qpos"]] = model.qpos0      # a robot in the floor
         batch.state[:, batch._views["qpos"].start + 2] = 0.5
@@ -2017,7 +1964,7 @@ def test_pelvis_error_parts_splits_the_error_and_sees_the_policy_re_place_its_fe
 def test_shipped_generalist_plays_golf_and_tennis_by_path_within_the_papers_bars(tmp_path):
     """The generalist (shipped/generalist/) evaluated on clips given by path: golf and tennis
     10/10 within 0.10 m and 10 degrees mean error, as its eval.json says (to 1 cm: other
-    CPUs round differently and ten seconds of physics amplify it), and --play by path."""
+    CPUs round differently and ten seconds of physics amplify it), and `play` by path."""
     path = tmp_path / "eval.json"
     result = run_cli("--eval", "shipped/generalist/policy.pt", "--motions",
                      "clips/golf_drive01_poses.npz,clips/tennis_forehand_left01_poses.npz",
@@ -2032,7 +1979,7 @@ def test_shipped_generalist_plays_golf_and_tennis_by_path_within_the_papers_bars
         assert abs(row["pos_err_mean"] - shipped[name]["pos_err_mean"]) < 0.01
     env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
     video = tmp_path / "reach.gif"
-    result = subprocess.run([sys.executable, "instruction_learning.py", "--play",
+    result = subprocess.run([sys.executable, "experiments.py", "play",
                              "shipped/generalist/policy.pt", "--motion",
                              "clips/library/reach_high.npz", "--video", str(video),
                              "--max-episode-steps", "10"],
@@ -2069,7 +2016,7 @@ def test_replay_beside_the_policy_same_start_one_gif(tmp_path):
 def test_play_writes_a_video_of_the_policy(tmp_path, tiny_run):
     env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
     video = tmp_path / "play.gif"
-    result = subprocess.run([sys.executable, "instruction_learning.py", "--play",
+    result = subprocess.run([sys.executable, "experiments.py", "play",
                              str(tiny_run / "checkpoint.pt"), "--motion", "wave_left",
                              "--video", str(video), "--max-episode-steps", "10",
                              "--threads", "1", "--num-envs", "4"],   # (play uses one copy)
@@ -2078,14 +2025,16 @@ def test_play_writes_a_video_of_the_policy(tmp_path, tiny_run):
     import imageio.v3 as iio
     frames = iio.imread(video, index=None)
     assert 1 <= len(frames) <= 10 and frames.std() > 5
+    # the method's command line points to the lab's command, in one line
     result = run_cli("--play", str(tiny_run / "checkpoint.pt"))
-    assert result.returncode == 2 and "--play needs --motion" in result.stderr
+    assert result.returncode == 2 and "python experiments.py play" in result.stderr
+    assert len(result.stderr.strip().splitlines()) <= 2        # (argparse's usage + error)
 
 
 @pytest.mark.slow
 def test_figures_command_draws_figs_3_5_and_6(tmp_path, tiny_run):
     env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
-    result = subprocess.run([sys.executable, "instruction_learning.py", "figures", str(tiny_run),
+    result = subprocess.run([sys.executable, "experiments.py", "figures", str(tiny_run),
                              "--out", str(tmp_path / "fig"), "--episodes", "1"],
                             capture_output=True, text=True, timeout=600 * HANG, env=env)
     assert result.returncode == 0, result.stderr
@@ -2129,12 +2078,13 @@ def test_curriculum_plan_judges_the_motions_by_unperturbed_replay():
     """Which motions count as hard comes from plain replay, whatever the run trains with:
     a stand is easy even for a run that pushes every 0.2 s with 1000 N s."""
     clips = {"stand": _prepared_stand(seconds=1.0)}
-    cfg = il.Config(push_impulse=1000.0, push_interval=0.2, ff_posture_deg=15.0, threads=1)
+    cfg = ex.RobustConfig(push_impulse=1000.0, push_interval=0.2, ff_posture_deg=15.0,
+                          threads=1)
     lines = []
     assert il.plan_curriculum(cfg, clips, log=lines.append) == ("stand",)
     assert "cannot play none" in lines[0]
-    assert not il.evaluate_clip(dataclasses.replace(cfg, k_b=0.0), clips["stand"],
-                                episodes=1)["completed"]        # the pushes alone would fell it
+    assert not il.evaluate_clip(dataclasses.replace(cfg, k_b=0.0), clips["stand"], episodes=1,
+                                env_class=ex.RobustEnv)["completed"]   # pushed, it falls
 
 
 @pytest.mark.slow
@@ -2278,32 +2228,6 @@ def test_one_foot_support_measures_the_weight_beside_the_standing_foot():
     assert ex.one_foot_support(stand, model) == (0.0, 0.0)
 
 
-def test_hold_feet_keeps_each_standing_foot_where_it_was_put_down():
-    """The left leg swings its foot 6 cm sideways and turns it 15 degrees while both feet
-    stand (as the H2O data lets H1's feet slide and swivel); held, it stays put."""
-    model = il.load_model()
-    stand = il.standing_clip()
-    T = 45
-    col = {n: i for i, n in enumerate(il.JOINT_NAMES)}
-    joints = np.tile(stand.joints[0], (T, 1))
-    wobble = np.sin(np.linspace(0, np.pi, T))
-    joints[:, col["left_hip_roll"]] += 0.08 * wobble
-    joints[:, col["left_hip_yaw"]] += np.radians(15) * wobble
-    clip = il.Clip("slide", np.arange(T) / 30.0, joints, np.tile(stand.pelvis_pos[0], (T, 1)),
-                   np.tile(stand.pelvis_quat[0], (T, 1)))
-    planted = np.ones((T, 2), bool)
-    moved = {}
-    for hold in (False, True):
-        j, pos, _ = il.balance_over_feet(clip.joints, clip.pelvis_pos, clip.pelvis_quat,
-                                         planted, model, smooth=9, hold_feet=hold)
-        yaw, xy = il.feet_yaw_and_position(il.Clip("x", clip.time, j, pos, clip.pelvis_quat),
-                                           model)
-        moved[hold] = (np.linalg.norm(xy[:, 0] - xy[0, 0], axis=-1).max(),
-                       np.degrees(np.ptp(yaw[:, 0])))
-    assert moved[False][0] > 0.05 and moved[False][1] > 12          # it slides and swivels
-    assert moved[True][0] < 0.2 * moved[False][0] and moved[True][1] < 0.2 * moved[False][1]
-
-
 @pytest.mark.skipif(not REAL_CLIPS.is_dir(), reason="../shared/real_clips is not here")
 def test_prepared_real_clips_stand_on_the_floor():
     model = il.load_model()
@@ -2366,7 +2290,7 @@ def test_training_on_a_mixed_motion_set_end_to_end(tmp_path):
     assert list(json.loads(path.read_text())["motions"]) == \
         ["golf", "dance01", "wave_mine", "guitar_right15_poses"]
     env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
-    result = subprocess.run([sys.executable, "instruction_learning.py", "figures", str(run),
+    result = subprocess.run([sys.executable, "experiments.py", "figures", str(run),
                              "--out", str(tmp_path / "fig"), "--episodes", "1"],
                             capture_output=True, text=True, timeout=600 * HANG, env=env)
     assert result.returncode == 0, result.stderr
@@ -2379,9 +2303,25 @@ def _prepared_stand(seconds=2.0):
     return il.prepare_clip(il.standing_clip(duration=seconds))[0]
 
 
+def robust_env(clips=None, num_envs=4, **overrides) -> ex.RobustEnv:
+    """experiments.py's robustness variant of the environment (its perturbations as given)."""
+    return ex.RobustEnv(ex.RobustConfig(num_envs=num_envs, threads=1, **overrides), clips)
+
+
+def test_the_method_has_no_training_perturbations():
+    """The robustness settings are the variant's (experiments.RobustConfig), not the method's:
+    a plain Config, and so every evaluation (InstructionEnv), knows none of them."""
+    names = {f.name for f in dataclasses.fields(il.Config)}
+    variant = {f.name for f in dataclasses.fields(ex.RobustConfig)} - names
+    assert variant == {"ff_posture_deg", "ff_yaw_deg", "ff_arms_deg", "push_impulse",
+                       "push_interval", "mass_scale_min", "mass_scale_max",
+                       "friction_scale_min", "friction_scale_max"}
+    assert not hasattr(small_env(num_envs=1), "push_step")
+
+
 def test_a_push_changes_the_pelvis_velocity_by_impulse_over_mass():
-    env = small_env(num_envs=1, clips=_prepared_stand(), k_b=0.0, push_impulse=10.0,
-                    push_interval=0.5)
+    env = robust_env(num_envs=1, clips=_prepared_stand(), k_b=0.0, push_impulse=10.0,
+                     push_interval=0.5)
     at = int(env.push_step[0])
     assert 4 <= at <= 4 + 25                        # after the window, within the interval
     velocity = []
@@ -2395,39 +2335,23 @@ def test_a_push_changes_the_pelvis_velocity_by_impulse_over_mass():
 
 
 def test_mass_and_friction_scales_are_per_copy():
-    env = small_env(num_envs=6, clips=_prepared_stand(), mass_scale_min=0.8,
-                    mass_scale_max=1.2, friction_scale_min=0.5, friction_scale_max=0.5)
+    env = robust_env(num_envs=6, clips=_prepared_stand(), mass_scale_min=0.8,
+                     mass_scale_max=1.2, friction_scale_min=0.5, friction_scale_max=0.5)
     masses = env.batch.expanded("body_mass").sum(axis=1)
     np.testing.assert_allclose(masses, env.mass_scale * env.model.body_mass.sum())
     assert 0.8 <= env.mass_scale.min() < env.mass_scale.max() <= 1.2
     np.testing.assert_allclose(env.batch.expanded("geom_friction")[:, :, 0],
                                0.5 * np.tile(env.model.geom_friction[:, 0], (6, 1)))
     with pytest.raises(ValueError, match="0 < min <= max"):
-        il.Config(mass_scale_min=1.2, mass_scale_max=1.0)
-
-
-def test_feedforward_shift_noise_and_start_noise():
-    clip = _waving_clip(seconds=1.0)
-    env = small_env(num_envs=8, clips=clip, k_b=0.0, ff_shift=0.1, start_noise_deg=2.0)
-    offset = env.ff_offset.copy()
-    assert np.abs(offset).max() <= 5 and len(set(offset)) > 1     # up to 0.1 s = 5 steps
-    deviation = np.degrees(np.abs(env.qpos[:, 7:] - env.refs[0][0, :19]))
-    assert 0 < deviation.max() <= 2.0
-    env.step(np.zeros((8, 19)))
-    expected = env.refs[0][np.clip(1 + offset, 0, 50), :19]      # u_ff early or late
-    np.testing.assert_allclose(env.ctrl, np.clip(expected, *env.model.jnt_range[1:].T))
-    noisy = small_env(num_envs=8, clips=clip, k_b=0.0, ff_noise_deg=2.0)
-    noisy.step(np.zeros((8, 19)))
-    residual = np.degrees(noisy.ctrl - noisy.refs[0][1, :19])
-    assert 1.5 < residual[:, 11:].std() < 2.5                    # arm joints: not clamped
+        ex.RobustConfig(mass_scale_min=1.2, mass_scale_max=1.0)
 
 
 def test_feedforward_posture_offset_bends_knees_hips_and_ankles_together():
     """ff_posture_deg: per episode, d on both knees and -d/2 on hip and ankle pitches, the same
     at every step of the episode; the feet stay flat (H1's pitch axes are parallel)."""
     clip = _waving_clip(seconds=1.0)
-    env = small_env(num_envs=8, clips=clip, k_b=0.0, ff_posture_deg=20.0)
-    d = np.degrees(env.ff_posture[:, il.JOINT_NAMES.index("left_knee")])
+    env = robust_env(num_envs=8, clips=clip, k_b=0.0, ff_posture_deg=20.0)
+    d = np.degrees(env.ff_offset[:, il.JOINT_NAMES.index("left_knee")])
     assert np.abs(d).max() <= 20 and d.std() > 3                  # drawn per copy
     for _ in range(2):
         env.step(np.zeros((8, 19)))
@@ -2441,19 +2365,18 @@ def test_feedforward_posture_offset_bends_knees_hips_and_ankles_together():
     model, data = env.model, mujoco.MjData(env.model)
     pitch = []
     for deg in (0.0, 15.0, -15.0):
-        data.qpos[3:7], data.qpos[7:] = [1, 0, 0, 0], np.radians(deg) * il.POSTURE_DIRECTION
+        data.qpos[3:7], data.qpos[7:] = [1, 0, 0, 0], np.radians(deg) * ex.POSTURE_DIRECTION
         mujoco.mj_kinematics(model, data)
         R = data.body("left_ankle_link").xmat.reshape(3, 3)
         pitch.append(np.degrees(np.arctan2(-R[2, 0], R[2, 2])))
     np.testing.assert_allclose(pitch, 0.0, atol=1e-6)
-    assert il.TRAINING_PERTURBATIONS["ff_posture_deg"] == 0.0     # evaluation turns it off
 
 
 def test_feedforward_arm_motion_moves_the_upper_body_smoothly_from_zero():
     """ff_arms_deg: per episode, a random motion (the mean of two sines per joint, 0.1-1 Hz) of
     up to the amplitude on the torso and arms, 0 at the episode start; the legs untouched."""
     clip = _waving_clip(seconds=3.0)
-    env = small_env(num_envs=8, clips=clip, k_b=0.0, ff_arms_deg=30.0)
+    env = robust_env(num_envs=8, clips=clip, k_b=0.0, ff_arms_deg=30.0)
     offsets, steps = [], []
     for _ in range(100):
         k = env.step_count + 1
@@ -2462,15 +2385,14 @@ def test_feedforward_arm_motion_moves_the_upper_body_smoothly_from_zero():
         env.step(np.zeros((8, 19)))
     offsets = np.array(offsets)                                # (steps, copies, joints)
     same_episode = (np.diff(steps, axis=0) == 1)[:, :, None]   # (a copy that fell restarts)
-    legs = [i for i in range(19) if i not in il.UPPER_BODY]
+    legs = [i for i in range(19) if i not in ex.UPPER_BODY]
     assert np.abs(offsets[:, :, legs]).max() < 1e-9
-    upper = offsets[:, :, il.UPPER_BODY]
+    upper = offsets[:, :, ex.UPPER_BODY]
     assert np.abs(upper).max() <= 30 and upper.std() > 3         # moves, within the bound
     assert np.abs(upper[0]).max() < 30 * 2 * np.pi * 1.0 * 0.02 + 1e-9   # starts near 0
     assert same_episode.mean() > 0.9
     assert np.abs(np.diff(upper, axis=0) * same_episode).max() < 30 * 2 * np.pi * 0.02  # smooth
     assert upper[:, 0].std(0).std() > 0.5                        # each copy its own motion
-    assert il.TRAINING_PERTURBATIONS["ff_arms_deg"] == 0.0        # evaluation turns it off
 
 
 def test_leg_posture_reads_how_a_clip_stands():
@@ -2491,70 +2413,19 @@ def test_real_clips_stand_toes_in_where_ours_stand_toes_out():
 def test_feedforward_hip_yaw_offset_turns_each_foot_by_its_own_constant():
     """ff_yaw_deg: per episode, each hip yaw of u_ff offset by its own constant in [-x, x]
     (the real clips' hip yaws stand 10-20 deg from ours); nothing else moves."""
-    env = small_env(num_envs=16, k_b=0.0, ff_yaw_deg=15.0)
+    env = robust_env(num_envs=16, k_b=0.0, ff_yaw_deg=15.0)
     env.reset()
     k = env.step_count + 1
     offsets = np.degrees(env.feedforward(k) - env.reference(k)[0])      # (copies, joints)
-    others = [i for i in range(19) if i not in il.HIP_YAWS]
+    others = [i for i in range(19) if i not in ex.HIP_YAWS]
     assert np.abs(offsets[:, others]).max() < 1e-9
-    yaws = offsets[:, il.HIP_YAWS]
+    yaws = offsets[:, ex.HIP_YAWS]
     assert np.abs(yaws).max() <= 15 and yaws.std() > 3
     assert np.corrcoef(yaws.T)[0, 1] < 0.9                    # left and right their own
     env.step(np.zeros((16, 19)))
     k = env.step_count + 1
     np.testing.assert_allclose(np.degrees(env.feedforward(k) - env.reference(k)[0])[
-        :, il.HIP_YAWS], yaws, atol=1e-9)                     # constant over the episode
-    assert il.TRAINING_PERTURBATIONS["ff_yaw_deg"] == 0.0      # evaluation turns it off
-
-
-def test_feedforward_leg_shortening_lifts_one_leg_at_a_time():
-    """ff_leg_deg: u_ff of one leg at a time shortened along POSTURE_DIRECTION (knee bent by
-    up to x, hip and ankle pitch back by half: the foot stays flat), left then right, smooth
-    and 0 at the episode start; nothing else moves."""
-    env = small_env(num_envs=16, k_b=0.0, ff_leg_deg=30.0)
-    env.reset()
-    left = [il.JOINT[f"left_{j}"] for j in ("hip_pitch", "knee", "ankle")]
-    right = [il.JOINT[f"right_{j}"] for j in ("hip_pitch", "knee", "ankle")]
-    others = [i for i in range(19) if i not in left + right]
-    offsets = []
-    for step in range(1, 500):           # the 10 s clip: each leg's turn at least once (>= 0.1 Hz)
-        k = np.full(16, step)
-        offsets.append(np.degrees(env.feedforward(k) - env.reference(k)[0]))
-    d = np.array(offsets)                                  # (steps, copies, joints)
-    assert np.abs(d[0]).max() < 2.0                        # the first step: barely moved
-    assert np.abs(d[..., others]).max() < 1e-9
-    assert np.abs(d[..., left]).max() <= 30 + 1e-9 and d[..., il.JOINT["left_knee"]].min() >= 0
-    np.testing.assert_allclose(d[..., left[0]], -0.5 * d[..., left[1]], atol=1e-9)
-    np.testing.assert_allclose(d[..., left[2]], -0.5 * d[..., left[1]], atol=1e-9)
-    both = (d[..., left[1]] > 1e-9) & (d[..., right[1]] > 1e-9)
-    assert not both.any()                                  # never both legs at once
-    assert (d[..., left[1]] > 5).any() and (d[..., right[1]] > 5).any()
-    assert np.abs(np.diff(d, axis=0)).max() < 1.0          # smooth: under 1 deg per step
-    assert il.TRAINING_PERTURBATIONS["ff_leg_deg"] == 0.0   # evaluation turns it off
-
-
-def test_observe_ff_appends_the_feedforward_target_minus_the_joints():
-    """observe_ff (ours): Eq. (2) + u_ff - Theta, u_ff the target last given (with its
-    perturbations), so an unfamiliar posture is seen as a distance from its target."""
-    clip = il.load_motions(il.Config(), "golf")["golf"]
-    env = small_env([clip], num_envs=3, observe_ff=True, ff_yaw_deg=15.0, switch_window=0)
-    obs = env.reset()
-    assert obs.shape == (3, 65) == (3, env.cfg.obs_size)
-    plain = il.observe(env.qpos, env.qvel)
-    np.testing.assert_array_equal(obs[:, :46], plain)
-    # at the start the joints stand at the clip's frame, the target is it + the yaw offset
-    np.testing.assert_allclose(obs[:, 46:], env.ff_posture, atol=1e-12)
-    assert np.abs(np.degrees(obs[:, 46:][:, il.HIP_YAWS])).max() > 1
-    u_nn = np.random.default_rng(0).uniform(-1, 1, (3, 19))
-    u_ff = env.feedforward(env.step_count + 1)
-    obs, _, term, trunc, info = env.step(u_nn)
-    live = ~(term | trunc)
-    np.testing.assert_allclose(obs[live, 46:], (u_ff - env.qpos[:, 7:])[live], atol=1e-12)
-    np.testing.assert_allclose(info["final_obs"][:, 46:], u_ff - info["final_obs"][:, 8:27],
-                               atol=1e-12)
-    agent = il.make_agent(env.cfg)
-    assert agent["actor"][0].in_features == agent["critic"][0].in_features == 65
-    assert not il.Config().observe_ff and il.Config().obs_size == 46 == plain.shape[1]
+        :, ex.HIP_YAWS], yaws, atol=1e-9)                     # constant over the episode
 
 
 @pytest.mark.slow
@@ -2581,9 +2452,18 @@ def test_evaluation_turns_the_training_perturbations_off(tiny_run, tmp_path):
                            mass_scale_min=0.5, mass_scale_max=0.5)
     il.save_checkpoint(tmp_path / "perturbed.pt", state)
     _, _, cfg = il.load_policy(tmp_path / "perturbed.pt")
-    assert (cfg.push_impulse, cfg.ff_noise_deg, cfg.random_start, cfg.mass_scale_min) == \
-        (0.0, 0.0, 0.0, 1.0)
+    assert type(cfg) is il.Config and cfg.random_start == 0.0     # the variant's are left out
     assert cfg.k_b == state["config"]["k_b"]                     # the method's own settings stay
+    # resuming it as a plain run would drop them unseen: refused, saying where it resumes
+    state = il.load_checkpoint(tiny_run / "checkpoint.pt", for_training=True)
+    state["config"].update(push_impulse=50.0)
+    il.save_checkpoint(tmp_path / "robust.pt", state)
+    with pytest.raises(il.CheckpointError, match="experiments.py train --resume"):
+        il.load_checkpoint(tmp_path / "robust.pt", for_training=True)
+    assert ex.RobustConfig(**state["config"]).push_impulse == 50.0   # the variant reads it
+    state["config"].update(push_impulse=0.0, k_f=0.0, hold_feet=False)   # an old run: "off"
+    il.save_checkpoint(tmp_path / "old.pt", state)
+    il.load_checkpoint(tmp_path / "old.pt", for_training=True)
 
 
 def test_leaveout_folds_by_family_hold_out_whole_kinds_of_motion(tmp_path):
@@ -2684,8 +2564,9 @@ def test_anchor_planted_feet_takes_the_swivel_and_slide_out_of_standing_feet():
 
 def run_main(capsys, *args):
     """The command line in this process (no interpreter start-up): (exit code, stdout, stderr)."""
+    lab = args and args[0] in il.EXPERIMENT_COMMANDS + ("train",)      # (as run_cli)
     try:
-        rc = il.main([str(a) for a in args])
+        rc = (ex.main if lab else il.main)([str(a) for a in args])
     except SystemExit as exit_:        # argparse's parser.error
         rc = exit_.code
     out, err = capsys.readouterr()
@@ -2906,7 +2787,7 @@ def test_a_damaged_checkpoint_gets_one_line_naming_the_file_and_the_problem(caps
         assert rc == 2 and str(path) in err and re.search(message, err), (kind, err)
         assert len(err.strip().splitlines()) == 1
     for args in (["export", tmp_path / "NaN weights.pt", tmp_path / "out.pt"],
-                 ["--play", tmp_path / "layer sizes.pt", "--motion", "wave_left", "--video",
+                 ["play", tmp_path / "layer sizes.pt", "--motion", "wave_left", "--video",
                   tmp_path / "v.gif"]):
         rc, _, err = run_main(capsys, *args)
         assert rc == 2 and "network weight 'actor.0.weight'" in err, err
@@ -3183,7 +3064,7 @@ def test_2_outputs_that_are_not_regular_files_are_refused_before_any_work(capsys
              "--json .*pipe.json: is not a regular file"),
             (["--eval", "none", "--motions", "wave_left", "--json", link],
              "--json .*link.json: is a symbolic link"),
-            (["--play", "shipped/policy.pt", "--motion", "wave_left", "--video", gif],
+            (["play", "shipped/policy.pt", "--motion", "wave_left", "--video", gif],
              "--video .*link.gif: is a symbolic link"),
             (["export", "shipped/policy.pt", pt], "output .*link.pt: is a symbolic link"),
             (["convert", clip, npz], "output .*link.clip.npz: is a symbolic link"),
@@ -3284,8 +3165,8 @@ def test_5_ctrl_c_outside_training_is_one_line_and_interrupted_training_is_not_e
             os.kill(os.getpid(), signal_.SIGINT)
     row = il.train(tiny_config(steps=4000), tmp_path / "run", log=log)
     assert row["interrupted"] == "SIGINT" and row["step"] == 960
-    assert il._exit_code(row) == 130 and il._exit_code({"step": 4000}) == 0
-    assert il._exit_code({"interrupted": "SIGTERM"}) == 143
+    assert il.exit_code(row) == 130 and il.exit_code({"step": 4000}) == 0
+    assert il.exit_code({"interrupted": "SIGTERM"}) == 143
 
 
 def test_6_unreadable_checkpoints_get_our_message_never_torchs_advice(tmp_path):
@@ -3403,13 +3284,15 @@ def test_8_a_header_less_h2o_csv_keeps_its_first_row(tmp_path):
 
 @pytest.mark.parametrize("args, message", [
     (["--k-p", "1e30"], r"k_p \(--k-p\) must be in \[0, 1000\]"),
-    (["--mass-scale-max", "1e30"], r"mass_scale_max \(--mass-scale-max\) must be in \(0, 10\]"),
-    (["--push-impulse", "1e30"], r"push_impulse \(--push-impulse\) must be in \[0, 1000\]"),
+    (["train", "--mass-scale-max", "1e30"],
+     r"mass_scale_max \(--mass-scale-max\) must be in \(0, 10\]"),
+    (["train", "--push-impulse", "1e30"],
+     r"push_impulse \(--push-impulse\) must be in \[0, 1000\]"),
     (["--entropy-beta", "1e30"], r"entropy_beta \(--entropy-beta\) must be in \[0, 1\]"),
     (["--learning-rate", "1e30"], r"learning_rate \(--learning-rate\) must be in \(0, 1\]"),
-    (["--eval", "none", "--push-impulse", "1e30"], "push_impulse"),
-    (["clips", "--planted-tol", "nan"], r"planted_tol \(--planted-tol\) must be a finite"),
-    (["clips", "--planted-tol", "-1"], r"planted_tol \(--planted-tol\) must be in \(0, 1\]"),
+    (["robustness", "none", "--pushes", "1e30"], r"--pushes must be finite numbers in \[0, 1000\]"),
+    (["clips", "--planted-tol", "nan"], r"--planted-tol must be a finite number in \(0, 1\]"),
+    (["clips", "--planted-tol", "-1"], r"--planted-tol must be a finite number in \(0, 1\]"),
     (["drives", "--frequency", "nan"], r"--frequency must be a finite number in \(0, 25\]"),
 ])
 def test_9_settings_have_upper_bounds(capsys, tmp_path, args, message):
@@ -3441,12 +3324,8 @@ def test_11_options_of_another_mode_are_refused_not_ignored(capsys, tmp_path):
             (["--resume", "shipped", "--json", tmp_path / "x.json"],
              "--json is an option of --eval only; --resume does not use it"),
             (["--resume", "shipped", "--episodes", "3"], "--episodes is an option of --eval"),
-            (["--resume", "shipped", "--video", tmp_path / "x.gif"],
-             "--video is an option of --play only; --resume"),
             (["--motions", "wave_left", "--json", tmp_path / "x.json"],
-             "--json is an option of --eval only; training does not use it"),
-            (["--eval", "none", "--video", tmp_path / "x.gif"], "--video is an option of "
-             "--play only; --eval")):
+             "--json is an option of --eval only; training does not use it")):
         rc, _, err = run_main(capsys, *args)
         assert rc == 2 and message in err, (args, err)
     assert not list(tmp_path.iterdir())
