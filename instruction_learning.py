@@ -235,13 +235,6 @@ class Config:
 # A clip is what the robot should do: per frame, the 19 joint angles (this is the feedforward
 # u_ff of Eq. 4) and the pelvis pose (the reference p_ref, q_ref of Eqs. 5-6).
 
-# What a clip may hold: beyond these a value is a unit mistake or a damaged file, not a
-# motion (H1's joints turn less than 4.5 rad from zero; a quaternion is normalised when read,
-# so only its direction counts, but a huge one overflows).
-CLIP_LIMITS = {"joints": 2 * np.pi, "pelvis_pos": 1000.0, "pelvis_quat": 1e6}
-MAX_CLIP_SECONDS = 3600.0
-
-
 @dataclass
 class Clip:
     name: str
@@ -255,38 +248,7 @@ class Clip:
         return float(self.time[-1])
 
     def __post_init__(self):
-        T = len(self.time) if np.ndim(self.time) == 1 else -1     # (-1: time is not a list)
-        shapes = {"time": (T,), "joints": (T, NUM_JOINTS), "pelvis_pos": (T, 3),
-                  "pelvis_quat": (T, 4)}
-        for key, shape in shapes.items():
-            value = np.asarray(getattr(self, key))
-            if np.iscomplexobj(value) or not np.issubdtype(value.dtype, np.number):
-                raise ValueError(f"clip {self.name!r}: {key} must hold real numbers, got "
-                                 f"dtype {value.dtype}")
-            value = value.astype(np.float64)
-            if value.shape != shape:
-                raise ValueError(f"clip {self.name!r}: {key} has shape {value.shape}, "
-                                 f"expected {shape if T >= 0 else '(T,) seconds'}")
-            if not np.all(np.isfinite(value)):
-                raise ValueError(f"clip {self.name!r}: {key} contains NaN or infinite values")
-            if key in CLIP_LIMITS and np.abs(value).max() > CLIP_LIMITS[key]:
-                row = int(np.abs(value).max(axis=1).argmax())
-                raise ValueError(f"clip {self.name!r}: {key} row {row} holds "
-                                 f"{value[row][np.abs(value[row]).argmax()]:g}; expected "
-                                 f"values within +-{CLIP_LIMITS[key]:g}")
-            setattr(self, key, value)
-        if T < 2:
-            raise ValueError(f"clip {self.name!r}: needs at least 2 frames, got {T}")
-        if abs(self.time[0]) > 1e-9 or np.any(np.diff(self.time) <= 0):
-            raise ValueError(f"clip {self.name!r}: time must start at 0 and increase")
-        if self.time[-1] > MAX_CLIP_SECONDS:   # (resampled to the control step it would
-            raise ValueError(f"clip {self.name!r}: lasts {self.time[-1]:g} s; expected at "
-                             f"most {MAX_CLIP_SECONDS:g} s")      # fill gigabytes)
-        norms = np.linalg.norm(self.pelvis_quat, axis=1, keepdims=True)
-        if norms.min() < 1e-6:    # not a rotation: normalising would give NaN
-            raise ValueError(f"clip {self.name!r}: pelvis_quat row {int(norms.argmin())} is "
-                             f"zero; a quaternion needs a length > 0")
-        self.pelvis_quat = self.pelvis_quat / norms
+        check_clip(self)        # shapes, finite values, increasing time (section 13)
 
 
 def standing_clip(duration: float = 10.0, name: str = "stand") -> Clip:
@@ -2638,6 +2600,50 @@ def _parse_bool(text: str) -> bool:
     if text.lower() in ("0", "false", "no", "off"):
         return False
     raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
+
+
+# --- clips: what a Clip may hold. Beyond these a value is a unit mistake or a damaged file, not a
+# motion (H1's joints turn less than 4.5 rad from zero; a quaternion is normalised when read,
+# so only its direction counts, but a huge one overflows).
+CLIP_LIMITS = {"joints": 2 * np.pi, "pelvis_pos": 1000.0, "pelvis_quat": 1e6}
+MAX_CLIP_SECONDS = 3600.0
+
+
+def check_clip(clip: "Clip") -> None:
+    """A Clip's arrays as float64, or a ValueError naming the clip, the array and what was
+    expected; the quaternions normalised."""
+    T = len(clip.time) if np.ndim(clip.time) == 1 else -1     # (-1: time is not a list)
+    shapes = {"time": (T,), "joints": (T, NUM_JOINTS), "pelvis_pos": (T, 3),
+              "pelvis_quat": (T, 4)}
+    for key, shape in shapes.items():
+        value = np.asarray(getattr(clip, key))
+        if np.iscomplexobj(value) or not np.issubdtype(value.dtype, np.number):
+            raise ValueError(f"clip {clip.name!r}: {key} must hold real numbers, got "
+                             f"dtype {value.dtype}")
+        value = value.astype(np.float64)
+        if value.shape != shape:
+            raise ValueError(f"clip {clip.name!r}: {key} has shape {value.shape}, "
+                             f"expected {shape if T >= 0 else '(T,) seconds'}")
+        if not np.all(np.isfinite(value)):
+            raise ValueError(f"clip {clip.name!r}: {key} contains NaN or infinite values")
+        if key in CLIP_LIMITS and np.abs(value).max() > CLIP_LIMITS[key]:
+            row = int(np.abs(value).max(axis=1).argmax())
+            raise ValueError(f"clip {clip.name!r}: {key} row {row} holds "
+                             f"{value[row][np.abs(value[row]).argmax()]:g}; expected "
+                             f"values within +-{CLIP_LIMITS[key]:g}")
+        setattr(clip, key, value)
+    if T < 2:
+        raise ValueError(f"clip {clip.name!r}: needs at least 2 frames, got {T}")
+    if abs(clip.time[0]) > 1e-9 or np.any(np.diff(clip.time) <= 0):
+        raise ValueError(f"clip {clip.name!r}: time must start at 0 and increase")
+    if clip.time[-1] > MAX_CLIP_SECONDS:   # (resampled to the control step it would
+        raise ValueError(f"clip {clip.name!r}: lasts {clip.time[-1]:g} s; expected at "
+                         f"most {MAX_CLIP_SECONDS:g} s")      # fill gigabytes)
+    norms = np.linalg.norm(clip.pelvis_quat, axis=1, keepdims=True)
+    if norms.min() < 1e-6:    # not a rotation: normalising would give NaN
+        raise ValueError(f"clip {clip.name!r}: pelvis_quat row {int(norms.argmin())} is "
+                         f"zero; a quaternion needs a length > 0")
+    clip.pelvis_quat = clip.pelvis_quat / norms
 
 
 # --- the physics backend asked for (--backend, --device): there, or one line saying what is not
