@@ -1923,7 +1923,7 @@ def main(argv: list[str] | None = None) -> int:
 
     p = sub.add_parser("bar", allow_abbrev=False,
                        help="time to result: when each run evaluated during training "
-                       "(--eval-every) first met the paper's bar, with that evaluation per "
+                       "(--eval-every) first met the bar (ours), with that evaluation per "
                        "motion; a Markdown table, a row per run (e.g. per seed)")
     p.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="run folders")
     p.add_argument("--last", action="store_true", help="show every run's last evaluation "

@@ -229,7 +229,7 @@ class Config:
 # 2. A motion clip: the feedforward u_ff and the reference p_ref, q_ref
 # =============================================================================================
 # Where clips come from (AMASS motion capture retargeted to H1, Sec. 2.1, with Eq. (1);
-# already-retargeted H1 clips) is the second half of this file, section 12.
+# already-retargeted H1 clips) is the second half of this file, section 11.
 
 # --- motion clips
 # A clip is what the robot should do: per frame, the 19 joint angles (this is the feedforward
@@ -2005,7 +2005,7 @@ _LOADED: dict = {}     # (file stats, settings) -> (clip, report), filled by loa
 
 # --- the clip cache: a prepared clip kept on disk, so the next process reads it in milliseconds
 # (a fine-tune rehearses 66 clips; retargeting them again took 2.4 min on the 2-core machine).
-# The key is the file's bytes, the settings, the source of sections 2 and 12 (clips,
+# The key is the file's bytes, the settings, the source of sections 2 and 11 (clips,
 # retargeting) and the robot model: an edit to any of them prepares the clip afresh.
 # INSTRUCTION_LEARNING_CACHE names the folder; set to "" it turns the cache off.
 CLIP_CACHE = os.environ.get("INSTRUCTION_LEARNING_CACHE",
