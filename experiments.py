@@ -161,8 +161,9 @@ class RobustEnv(InstructionEnv):
         per_update = cfg.buffer_size // cfg.num_envs
         ranged = cfg.mass_scale_min < cfg.mass_scale_max or \
             cfg.friction_scale_min < cfg.friction_scale_max
-        if ranged and self.steps_taken % per_update == 0:
-            self.sample_dynamics()      # new masses and frictions for each PPO update
+        if ranged and self.steps_taken and self.steps_taken % per_update == 0:
+            self.sample_dynamics()      # new masses and frictions for each PPO update after
+            # the first (whose are drawn with the first episodes)
         self.steps_taken += 1
         if cfg.push_impulse:  # F = J / control_dt over this step, horizontal
             xfrc, pelvis = self.batch.bind("xfrc_applied"), self.model.body("pelvis").id
