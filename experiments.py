@@ -36,7 +36,7 @@ from instruction_learning import (  # noqa: F401  (the method's public functions
     MotionFileError, NUM_JOINTS, OBS_JOINT_POS, OBS_SIZE, OutputError, PAPER_FAMILY,
     PLANTED_TOL, POLICY_KEYS, RESUME_OVERRIDES, SCENE_XML, add_config_flags, anchor_planted_feet,
     EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_TRAINING_FAILED, TrainingError,
-    in_interval, BackendError, check_device, exit_code,
+    in_interval, BackendError, check_device, exit_code, read_evals,
     append_jsonl, atomic_path, check_output, collect_rollout, config_from_args, evaluate,
     evaluate_clip, find_motion, given_settings, h1_kinematics, load_checkpoint, load_model,
     load_motion, load_motions, load_policy, mean_action, motion_paths, pose_h1, ppo_update,
@@ -479,34 +479,53 @@ def time_to_bar(run_dirs: list[str], log=print, last: bool = False) -> list[dict
         if not path.is_file():
             raise FileNotFoundError(f"{run_dir}: no evals.jsonl there (expected a run trained "
                                     f"with --eval-every)")
-        evals = read_jsonl(path)
+        evals = read_evals(run_dir)       # (rows of another kind, torn or edited: skipped)
         if not evals:
-            raise FileNotFoundError(f"{path}: holds no evaluation yet")
-        config = json.loads((Path(run_dir) / "config.json").read_text())
+            raise FileNotFoundError(f"{path}: holds no evaluation of a training run yet (the "
+                                    f"rows --eval-every writes)")
+        try:
+            config = json.loads((Path(run_dir) / "config.json").read_text())
+        except (OSError, ValueError):
+            config = None
+        if not isinstance(config, dict):
+            raise FileNotFoundError(f"{Path(run_dir) / 'config.json'}: missing or not a "
+                                    f"table of settings; the bar a run was judged by is there")
         at_bar = next((e for e in evals if e["at_bar"]), None)
         shown = evals[-1] if last else at_bar or evals[-1]
         rows.append({"run": str(run_dir), "seed": config.get("seed"),
                      "preset": config.get("preset", "paper"), "at_bar": at_bar is not None,
                      "first_at_bar_step": at_bar["step"] if at_bar else None,
+                     "bar_pos_err": config.get("bar_pos_err", Config.bar_pos_err),
+                     "bar_rot_err_deg": config.get("bar_rot_err_deg", Config.bar_rot_err_deg),
                      "step": shown["step"], "wall_seconds": shown["wall_seconds"],
                      "episodes": shown["episodes"], "motions": shown["motions"]})
-    names = list(rows[0]["motions"])
-    log(f"| run | seed | {'ever ' * last}at the bar | steps | wall time (min) | " +
-        " | ".join(names) + " |")
-    log("|---|---|---|---|---|" + "---|" * len(names))
+    names = list(dict.fromkeys(n for row in rows for n in row["motions"]))   # every run's
+    log(f"| run | seed | {'ever ' * last}at the bar | bar (m, deg) | steps | wall time (min) | "
+        + " | ".join(names) + " |")
+    log("|---|---|---|---|---|---|" + "---|" * len(names))
     for row in rows:
-        cells = [f"{m['completed']}/{row['episodes']}, {m['pos_err_mean']:.3f} m, "
-                 f"{m['rot_err_mean_deg']:.1f} deg" if m else "-"
-                 for m in (row["motions"].get(n) for n in names)]
+        cells = [_motion_cell(row["motions"].get(n), row["episodes"]) for n in names]
         ever = f"yes, {row['first_at_bar_step']:,}" if last and row["at_bar"] else \
             "yes" if row["at_bar"] else "no" if last else "not yet"
-        log(f"| {row['run']} | {row['seed']} | {ever} | "
-            f"{row['step']:,} | {row['wall_seconds'] / 60:.1f} | " + " | ".join(cells) + " |")
+        log(f"| {row['run']} | {row['seed']} | {ever} | {row['bar_pos_err']:g}, "
+            f"{row['bar_rot_err_deg']:g} | {row['step']:,} | {row['wall_seconds'] / 60:.1f} | "
+            + " | ".join(cells) + " |")
     log("(per motion: completed, mean position and orientation error, " +
         ("at the last evaluation; 'ever at the bar': at the step of the first evaluation "
          "where every motion met it)" if last else
          "at the first evaluation at the bar, else at the last one)"))
     return rows
+
+
+def _motion_cell(m, episodes: int) -> str:
+    """One motion of an evals.jsonl row as `bar` shows it ('-': not evaluated; '?': damaged)."""
+    if m is None:
+        return "-"
+    try:
+        return (f"{int(m['completed'])}/{episodes}, {float(m['pos_err_mean']):.3f} m, "
+                f"{float(m['rot_err_mean_deg']):.1f} deg")
+    except (KeyError, TypeError, ValueError):
+        return "?"
 
 
 def _label(frame: np.ndarray, labels: dict[int, str]) -> np.ndarray:

@@ -930,21 +930,14 @@ def train(cfg: Config, run_dir: str | os.PathLike, resume: bool = False, log=pri
     lab's). Returns the last metrics row. The run's bookkeeping: section 12."""
     with training_run(cfg, run_dir, resume, log, resume_overrides,
                       env_class or InstructionEnv) as run:
-        if run.cfg.eval_every and run.cfg.init_from and run.step == 0:
+        if run.cfg.eval_every and run.cfg.init_from and run.step == 0 and not run.evals:
             evaluate_run(run, log)   # the policy fine-tuning starts from may play it already
         while run.step < run.cfg.steps and not run.stop and not reached_bar(run):
             train_one_update(run, log)
             if evaluation_due(run):     # ours: time to result (Config "time to result")
                 evaluate_run(run, log)
-        if reached_bar(run):
-            bar = run.at_bar
-            log(f"at the bar at step {bar['step']:,} after {bar['wall_seconds'] / 60:.1f} min: "
-                f"every motion {bar['episodes']}/{bar['episodes']}, mean error <= "
-                f"{run.cfg.bar_pos_err} m and {run.cfg.bar_rot_err_deg} deg; the checkpoint "
-                f"is that policy")
-        elif run.cfg.eval_every and not run.stop:
-            minutes = (run.wall_before + time.perf_counter() - run.started) / 60
-            log(f"not at the bar after {run.step:,} steps ({minutes:.1f} min)")
+        if run.cfg.eval_every and not run.stop:
+            log(closing_line(run))   # what its evaluations say, at the bar or not
     return run.row
 
 
@@ -1059,9 +1052,9 @@ def meets_bar(result: dict, cfg: Config) -> bool:
 def evaluate_run(run, log=print) -> dict:
     """Evaluation during training (ours, eval_every): the current policy on every motion of
     the run, eval_episodes each, exactly as --eval plays a checkpoint (mean action, no
-    perturbations, Eq. (6) as published). A row in evals.jsonl, its evaluation_lines printed,
-    and run.at_bar set the first time every motion meets the bar. It draws no random numbers
-    of the run's, so training goes on as if it had not happened."""
+    perturbations, Eq. (6) as published). A row in evals.jsonl and run.evals, its
+    evaluation_lines printed. It draws no random numbers of the run's, so training goes on as
+    if it had not happened."""
     started = time.perf_counter()
     cfg = evaluation_config(run.cfg)
     results = {name: evaluate_clip(cfg, clip, run.agent, run.norm, run.cfg.eval_episodes)
@@ -1081,10 +1074,9 @@ def evaluate_run(run, log=print) -> dict:
     except OSError as error:
         raise OutputError(f"{run.run_dir / 'evals.jsonl'}: could not append "
                           f"({error.strerror or error})") from None
+    run.evals.append(row)
     for line in evaluation_lines(row, cfg):
         log(line)
-    if row["at_bar"] and run.at_bar is None:
-        run.at_bar = {k: row[k] for k in ("step", "wall_seconds", "episodes")}
     return row
 
 
@@ -2251,7 +2243,7 @@ class Run:
     ep_length: np.ndarray = None
     stop: str = ""                 # the name of the signal that asked the run to stop
     clips: dict = field(default_factory=dict)       # name -> Clip, as loaded (for evaluation)
-    at_bar: dict | None = None     # the first evaluation at which every motion met the bar
+    evals: list = field(default_factory=list)       # this run's evaluations, its evals.jsonl
 
     @property
     def end(self) -> int:
@@ -2348,9 +2340,9 @@ def start_run(cfg: Config, run_dir: Path, resume: bool = False, log=print,
             f"{cfg.buffer_size // cfg.num_envs * cfg.num_envs:,} steps; it ends at step "
             f"{run.end:,}")
     run.clips = clips
-    if state is not None:
-        run.at_bar = state.get("at_bar")
+    if state is not None:     # the evaluations of the policies up to the checkpoint's
         repair_jsonl(run_dir / "evals.jsonl", run.step, log)
+        run.evals = read_evals(run_dir)
     run.started = run.last_print = time.perf_counter()
     if state is None:
         save_run(run)       # a run killed at any time can be resumed, even before update 1
@@ -2369,8 +2361,7 @@ def save_run(run: Run, tag: str = "", log=print) -> None:
         "obs_mean": torch.tensor(run.norm.mean), "obs_var": torch.tensor(run.norm.var),
         "obs_count": float(run.norm.count), "step": run.step, "iteration": run.iteration,
         "wall_seconds": run.wall_before + time.perf_counter() - run.started,
-        "numpy_rng": run.rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
-        "at_bar": run.at_bar})
+        "numpy_rng": run.rng.bit_generator.state, "torch_rng": torch.get_rng_state()})
     run.last_checkpoint = run.step
     if tag:
         log(f"checkpoint saved ({tag}) at step {run.step:,}: {run.run_dir / 'checkpoint.pt'}")
@@ -2488,8 +2479,25 @@ def training_run(cfg: Config, run_dir: str | os.PathLike, resume: bool = False, 
 
 
 def reached_bar(run: Run) -> bool:
-    """Whether a run that stops at the bar (stop_at_bar) has met it."""
-    return bool(run.cfg.stop_at_bar and run.at_bar)
+    """Whether a run that stops at the bar (stop_at_bar) has met it with the policy it has:
+    its last evaluation, of this very step, says every motion is at the bar."""
+    last = run.evals[-1] if run.evals else None
+    return bool(run.cfg.stop_at_bar and last and last["at_bar"] and last["step"] == run.step)
+
+
+def closing_line(run: Run) -> str:
+    """A run's last word, read from its evaluation rows as `experiments.py bar` reads them."""
+    cfg, last = run.cfg, run.evals[-1] if run.evals else None
+    first = next((row for row in run.evals if row["at_bar"]), None)
+    when = lambda row: f"step {row['step']:,} after {row['wall_seconds'] / 60:.1f} min"  # noqa
+    if last and last["at_bar"] and last["step"] == run.step:
+        return (f"at the bar at {when(last)}: every motion {last['episodes']}/"
+                f"{last['episodes']}, mean error <= {cfg.bar_pos_err} m and "
+                f"{cfg.bar_rot_err_deg} deg; the checkpoint is that policy" +
+                (f" (first at the bar at {when(first)})" if first is not last else ""))
+    minutes = (run.wall_before + time.perf_counter() - run.started) / 60
+    return f"not at the bar after {run.step:,} steps ({minutes:.1f} min)" + (
+        f"; it was at {when(first)}" if first else "")
 
 
 def evaluation_due(run: Run) -> bool:
@@ -2791,6 +2799,15 @@ def read_metrics(run_dir: str | os.PathLike, name: str = "metrics.jsonl") -> lis
     return [row for row in read_jsonl(Path(run_dir) / name) if is_row(row)]
 
 
+def read_evals(run_dir: str | os.PathLike) -> list[dict]:
+    """The evaluation rows of a run (evals.jsonl), the ones evaluate_run writes; a line that
+    is not such a row (torn, edited) is skipped."""
+    return [row for row in read_metrics(run_dir, "evals.jsonl")
+            if isinstance(row.get("at_bar"), bool) and isinstance(row.get("motions"), dict)
+            and isinstance(row.get("episodes"), int)
+            and isinstance(row.get("wall_seconds"), (int, float))]
+
+
 def repair_jsonl(path: Path, step: int, log=print) -> None:
     """Before a resumed run appends to a JSON-lines log: drop torn lines (saying so) and the
     rows past `step` (updates after the checkpoint, about to be redone), atomically."""
@@ -2824,6 +2841,9 @@ def check_output(path: str | os.PathLike, flag: str, inputs=()) -> Path:
     if path.is_dir():
         raise OutputError(f"{flag} {path}: is a folder; expected a file path")
     refuse_special(path, flag)
+    if path.name in RUN_FILES and any((path.parent / name).exists() for name in RUN_FILES):
+        raise OutputError(f"{flag} {path}: is a file of the training run in {path.parent}; "
+                          f"writing there would replace the run's own: give another path")
     for source in inputs:
         source = Path(source)
         source = source / "checkpoint.pt" if source.is_dir() else source
@@ -2842,6 +2862,7 @@ def check_output(path: str | os.PathLike, flag: str, inputs=()) -> Path:
 
 # --- run folders: one training at a time, never over another run
 RUN_LOCK = "run.lock"
+RUN_FILES = ("config.json", "metrics.jsonl", "evals.jsonl", "checkpoint.pt", RUN_LOCK)
 
 
 # The lock is an flock on run.lock, held by the open file for the run's whole life: the
@@ -2868,8 +2889,14 @@ def claim_run_dir(run_dir: Path, resume: bool, log=print) -> tuple[Path, bool]:
     if resume and not (run_dir / "checkpoint.pt").is_file():
         raise CheckpointError(f"{run_dir / 'checkpoint.pt'}: no such checkpoint file "
                               f"(--resume takes a run folder that holds one)")
+    for name in RUN_FILES:      # the run's own files: plain files or nothing
+        file = run_dir / name
+        if file.is_symlink() or (file.exists() and not file.is_file()):
+            what = "a symbolic link" if file.is_symlink() else "not a regular file"
+            raise OutputError(f"{file}: is {what}; a run folder's files are its own: remove "
+                              f"it or give another --run-dir")
     if not resume:
-        held = [n for n in ("checkpoint.pt", "metrics.jsonl") if (run_dir / n).exists()]
+        held = [n for n in RUN_FILES[:4] if (run_dir / n).exists()]
         if held:
             raise OutputError(f"{run_dir}: already holds a training run ({', '.join(held)}); "
                               f"continue it with --resume {run_dir}, or give another --run-dir")

@@ -2303,7 +2303,7 @@ def _prepared_stand(seconds=2.0):
     return il.prepare_clip(il.standing_clip(duration=seconds))[0]
 
 
-def robust_env(clips=None, num_envs=4, **overrides) -> ex.RobustEnv:
+def robust_env(clips=None, num_envs=4, **overrides) -> "ex.RobustEnv":
     """experiments.py's robustness variant of the environment (its perturbations as given)."""
     return ex.RobustEnv(ex.RobustConfig(num_envs=num_envs, threads=1, **overrides), clips)
 
@@ -2930,7 +2930,7 @@ def test_a_run_stops_at_the_bar_and_its_checkpoint_is_that_policy(tmp_path):
     evals = il.read_jsonl(run / "evals.jsonl")
     assert len(evals) == 1 and evals[0]["at_bar"] and evals[0]["motions"]["wave_left"]["at_bar"]
     state = il.load_checkpoint(run)
-    assert state["step"] == 960 and state["at_bar"]["step"] == 960
+    assert state["step"] == 960 and il.read_evals(run)[-1]["step"] == 960
     # the evaluation during training is --eval of that checkpoint, number for number
     report = il.evaluate(str(run / "checkpoint.pt"), "wave_left", "clips", 3, {},
                          log=lambda *a: None)["motions"]["wave_left"]
@@ -2965,15 +2965,18 @@ def test_bar_command_tabulates_the_first_evaluation_at_the_bar(capsys, tmp_path)
                   str(tmp_path / "bar.json")])
     out = capsys.readouterr().out
     assert rc == 0
-    assert f"| {tmp_path / 's1'} | 1 | yes | 1,000 | 10.0 | 10/10, 0.050 m, 4.0 deg |" in out
-    assert f"| {tmp_path / 's2'} | 2 | not yet | 500 | 5.0 | 3/10, 0.050 m, 4.0 deg |" in out
+    assert f"| {tmp_path / 's1'} | 1 | yes | 0.1, 10 | 1,000 | 10.0 | 10/10, 0.050 m, 4.0 deg |" \
+        in out
+    assert f"| {tmp_path / 's2'} | 2 | not yet | 0.1, 10 | 500 | 5.0 | 3/10, 0.050 m, 4.0 deg |" \
+        in out
     rows = json.loads((tmp_path / "bar.json").read_text())
     assert [r["step"] for r in rows] == [1000, 500] and rows[0]["at_bar"]
     # --last: where each run ended, and when it first met the bar
     assert ex.main(["bar", str(tmp_path / "s1"), str(tmp_path / "s2"), "--last"]) == 0
     out = capsys.readouterr().out
-    assert f"| {tmp_path / 's1'} | 1 | yes, 1,000 | 1,500 | 15.0 | 10/10, 0.050 m, 4.0 deg |" in out
-    assert f"| {tmp_path / 's2'} | 2 | no | 500 | 5.0 | 3/10, 0.050 m, 4.0 deg |" in out
+    assert f"| {tmp_path / 's1'} | 1 | yes, 1,000 | 0.1, 10 | 1,500 | 15.0 | 10/10, 0.050 m, " \
+        "4.0 deg |" in out
+    assert f"| {tmp_path / 's2'} | 2 | no | 0.1, 10 | 500 | 5.0 | 3/10, 0.050 m, 4.0 deg |" in out
     with pytest.raises(SystemExit) as stop:
         ex.main(["bar", str(tmp_path)])
     assert stop.value.code == 2
@@ -3470,3 +3473,70 @@ def test_a_fine_tune_evaluates_its_starting_policy_and_stops_there_if_it_plays_a
     il.train(tiny_config(motions="wave_right", steps=1900, eval_every=960, eval_episodes=2),
              tmp_path / "scratch", log=lambda *a: None)
     assert [e["step"] for e in il.read_jsonl(tmp_path / "scratch" / "evals.jsonl")] == [960, 1920]
+
+
+# ============================================================================== fault probe 2026-12
+# ../shared/reference/fault_probe_2026-12.md: B1-B5, the cases that lost or misreported a
+# result, each a test that failed at 047cf1b.
+
+def _evaluated_run(tmp_path, name="run", **overrides):
+    """Two updates of wave_left (replay plays it at the bar), evaluated after each."""
+    lines = []
+    cfg = tiny_config(steps=1920, eval_every=960, eval_episodes=1, **overrides)
+    il.train(cfg, tmp_path / name, log=lines.append)
+    return tmp_path / name, lines
+
+
+@pytest.mark.slow
+def test_b1_the_closing_line_says_what_the_last_evaluation_says(tmp_path):
+    run, lines = _evaluated_run(tmp_path)
+    evals = il.read_jsonl(run / "evals.jsonl")
+    assert [e["step"] for e in evals] == [960, 1920] and evals[-1]["at_bar"]
+    assert lines[-2].startswith("at the bar at step 1,920"), lines[-3:]
+    assert "the checkpoint is that policy (first at the bar at step 960" in lines[-2]
+    assert il.load_checkpoint(run)["step"] == 1920
+
+
+@pytest.mark.slow
+def test_b2_b5_no_output_flag_may_name_a_run_folder_file(capsys, tmp_path):
+    run, _ = _evaluated_run(tmp_path)
+    before = snapshot(run)
+    for args in (["bar", run, "--json", run / "evals.jsonl"],                      # B2
+                 ["--eval", run, "--motions", "wave_left", "--episodes", "1",      # B5
+                  "--json", run / "metrics.jsonl"],
+                 ["--eval", "none", "--motions", "wave_left", "--episodes", "1",
+                  "--json", run / "config.json"]):
+        rc, out, err = run_main(capsys, *args)
+        assert rc == 2 and "is a file of the training run in" in err, (args, err)
+        assert len(err.strip().splitlines()) == 1 and "wave_left" not in out
+    assert snapshot(run) == before
+    rc, out, _ = run_main(capsys, "bar", run)
+    assert rc == 0 and "1,920" not in out.splitlines()[2] and "| 0.1, 10 |" in out
+
+
+@pytest.mark.slow
+def test_b3_a_fresh_run_refuses_a_folder_holding_another_runs_evaluations(capsys, tmp_path):
+    old, _ = _evaluated_run(tmp_path, "old")
+    for name in ("evals.jsonl", "config.json"):
+        folder = tmp_path / f"with_{name}"
+        folder.mkdir()
+        (folder / name).write_bytes((old / name).read_bytes())
+        before = snapshot(folder)
+        rc, _, err = run_main(capsys, "--motions", "wave_left", "--steps", "960",
+                              "--run-dir", folder)
+        assert rc == 2 and f"already holds a training run ({name})" in err, err
+        assert snapshot(folder) == before
+
+
+@pytest.mark.slow
+def test_b4_a_resume_that_stops_at_the_bar_names_the_policy_it_saves(tmp_path):
+    run, _ = _evaluated_run(tmp_path)
+    lines = []
+    il.train(il.Config(), run, resume=True, log=lines.append,
+             resume_overrides={"stop_at_bar": True, "steps": 2880})
+    step = il.load_checkpoint(run)["step"]
+    said = [line for line in lines if "the checkpoint is that policy" in line]
+    assert len(said) == 1 and said[0].startswith(f"at the bar at step {step:,}"), lines
+    # a resume evaluates nothing twice: one row per evaluated step
+    steps = [e["step"] for e in il.read_jsonl(run / "evals.jsonl")]
+    assert len(steps) == len(set(steps))
