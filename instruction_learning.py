@@ -39,6 +39,7 @@ import contextlib
 import copy
 import dataclasses
 import errno
+import functools
 import json
 import numbers
 import os
@@ -1356,8 +1357,8 @@ def load_amass(path: str | os.PathLike) -> HumanMotion:
         bad = ~np.isfinite(value)
         if bad.any():
             row, column = np.argwhere(bad)[0]
-            raise fail(f"'{key}' holds NaN or infinite values (first at frame {row}, "
-                       f"column {column})")
+            raise fail(f"'{key}' holds NaN or infinite values (first at frame {row + 1}, "
+                       f"column {column + 1}; counted from 1)")
     source = str(data["stand_in_note"]) if "stand_in_note" in data else path.name
     name = path.name.removesuffix(".npz")
     return HumanMotion(name=name, fps=float(fps), root_orient=body[:, :3],
@@ -1997,20 +1998,24 @@ _LOADED: dict = {}     # (file stats, settings) -> (clip, report), filled by loa
 
 # --- the clip cache: a prepared clip kept on disk, so the next process reads it in milliseconds
 # (a fine-tune rehearses 66 clips; retargeting them again took 2.4 min on the 2-core machine).
-# The key is the file's bytes, the settings, the source of sections 2 and 11 (clips,
-# retargeting) and the robot model: an edit to any of them prepares the clip afresh.
-# INSTRUCTION_LEARNING_CACHE names the folder; set to "" it turns the cache off.
-CLIP_CACHE = os.environ.get("INSTRUCTION_LEARNING_CACHE",
-                            str(Path.home() / ".cache" / "instruction_learning"))
+# The key is the file's bytes, the settings, the source of the preamble (joint names) and of
+# the clip and motion-data sections (found by their titles), MuJoCo's version and the robot
+# model: an edit to any of them prepares the clip afresh. Entries end in .prepared (not .npz:
+# a cache in a folder of clips is never taken for a clip). INSTRUCTION_LEARNING_CACHE names
+# the folder ("~" allowed); set to "" it turns the cache off.
+CLIP_CACHE = os.path.expanduser(os.environ.get(
+    "INSTRUCTION_LEARNING_CACHE", str(Path.home() / ".cache" / "instruction_learning")))
+_CACHE_WARNED: list = []       # a cache that cannot be used is said once per process
 
 
+@functools.cache
 def _code_version() -> str:
     import hashlib
     source = Path(__file__).read_text()
     sections = re.split(r"\n# =+\n# (?=\d+\. )", source)   # "# N. Title" section headers
-    digest = hashlib.sha256()
+    digest = hashlib.sha256(mujoco.__version__.encode())
     for text in sections:
-        if text.startswith(("2. ", "11. ")):
+        if text is sections[0] or re.match(r"\d+\. (A motion clip|Motion data)", text):
             digest.update(text.encode())
     for model_file in sorted((HERE / "h1").glob("*.xml")):
         digest.update(model_file.read_bytes())
@@ -2023,7 +2028,15 @@ def _cache_file(path: Path, settings: tuple) -> Path:
     for file in (sorted(f for f in path.rglob("*") if f.is_file()) if path.is_dir() else [path]):
         digest.update(file.relative_to(path).as_posix().encode() if path.is_dir() else b"")
         digest.update(file.read_bytes())
-    return Path(CLIP_CACHE) / f"{path.name.split('.')[0]}-{digest.hexdigest()[:24]}.npz"
+    name = path.resolve().name.split(".")[0][:80]       # (a file name has at most 255 bytes)
+    return Path(CLIP_CACHE) / f"{name}-{digest.hexdigest()[:24]}.prepared"
+
+
+def _cache_warning(text: str) -> None:
+    if not _CACHE_WARNED:
+        _CACHE_WARNED.append(text)
+        warnings.warn(f"clip cache {CLIP_CACHE}: {text}; set INSTRUCTION_LEARNING_CACHE to a "
+                      f"folder that can be written, or to '' for none")
 
 
 def _cached_read_motion(path: Path, settings: tuple):
@@ -2032,6 +2045,9 @@ def _cached_read_motion(path: Path, settings: tuple):
     if not CLIP_CACHE:
         return _read_motion(path, None, *settings)
     cache = _cache_file(path, settings)
+    if cache.is_symlink() or (cache.exists() and not cache.is_file()):   # a folder, a FIFO
+        _cache_warning(f"{cache.name} is not a regular file; clips prepared without the cache")
+        return _read_motion(path, None, *settings)
     try:
         with np.load(cache, allow_pickle=False) as data:
             clip = Clip(str(data["name"]), data["time"], data["joints"], data["pelvis_pos"],
@@ -2042,13 +2058,12 @@ def _cached_read_motion(path: Path, settings: tuple):
         pass                                             # not there (or damaged): prepare it
     clip, report = _read_motion(path, None, *settings)
     try:
-        with atomic_path(cache, suffix=".npz") as temporary:     # whole, or not at all
-            np.savez(temporary, name=clip.name, time=clip.time, joints=clip.joints,
+        with atomic_path(cache) as temporary, open(temporary, "wb") as f:   # whole, or not
+            np.savez(f, name=clip.name, time=clip.time, joints=clip.joints,    # at all
                      pelvis_pos=clip.pelvis_pos, pelvis_quat=clip.pelvis_quat,
                      report=json.dumps(dataclasses.asdict(report) if report else None))
-    except OSError as error:
-        warnings.warn(f"clip cache {CLIP_CACHE}: not written ({error}); set "
-                      f"INSTRUCTION_LEARNING_CACHE to a folder that can be, or to '' for none")
+    except (OSError, OutputError) as error:
+        _cache_warning(f"not written ({getattr(error, 'strerror', None) or error})")
     return clip, report
 
 
@@ -2129,8 +2144,10 @@ def is_clip_path(path: Path) -> bool:
 
 
 def clip_name(path: Path) -> str:
-    """A motion's name from its file: golf_drive01_poses.npz -> golf_drive01_poses."""
-    return path.name.removesuffix(".clip.npz").removesuffix(".npz")
+    """A motion's name from its file: golf_drive01_poses.npz -> golf_drive01_poses ('.': the
+    name of the folder it is)."""
+    name = Path(path).name if Path(path).name not in ("", "..") else Path(path).resolve().name
+    return name.removesuffix(".clip.npz").removesuffix(".npz")
 
 
 def _resolve(folder: str) -> Path:
@@ -2148,22 +2165,24 @@ def _resolve_file(name: str) -> Path:
         (HERE / path).exists() else path
 
 
-def motion_paths(spec: str, clips_dir: str | os.PathLike = CLIPS_DIR) -> dict[str, Path]:
+def motion_paths(spec: str, clips_dir: str | os.PathLike = CLIPS_DIR, flag: str = "--motions"
+                 ) -> dict[str, Path]:
     """The motions of --motions, in the order given: {name: clip path}. spec mixes 'all' and
     motion names (found by name in clips_dir), clip paths (named after the file) and folders (every
     clip in them, sorted). The same clip twice is kept once; two clips of one name are an error
-    (the name identifies a motion in logs, metrics and tables)."""
+    (the name identifies a motion in logs, metrics and tables). flag: what the messages blame
+    (where spec came from)."""
     found: dict[str, Path] = {}
 
     def add(name: str, path: Path) -> None:
         if name in found and found[name].resolve() != path.resolve():
-            raise MotionFileError(f"--motions: two clips are named {name!r} ({found[name]} and "
+            raise MotionFileError(f"{flag}: two clips are named {name!r} ({found[name]} and "
                                   f"{path}); rename one")
         found.setdefault(name, path)
 
     for item in (x.strip() for x in spec.split(",")):
         if not item:
-            raise MotionFileError(f"--motions: an empty entry in {spec!r}; expected 'all', "
+            raise MotionFileError(f"{flag}: an empty entry in {spec!r}; expected 'all', "
                                   f"motion names, clip paths or folders, comma-separated")
         if item in ("all", *MOTIONS):
             for name in (MOTIONS if item == "all" else [item]):
@@ -2181,19 +2200,19 @@ def motion_paths(spec: str, clips_dir: str | os.PathLike = CLIPS_DIR) -> dict[st
                 add(clip_name(p), p)
         else:
             raise MotionFileError(
-                f"--motions: {item!r} is neither 'all', a motion name ({', '.join(MOTIONS)}), "
+                f"{flag}: {item!r} is neither 'all', a motion name ({', '.join(MOTIONS)}), "
                 f"nor an existing clip (AMASS .npz, H2O folder, .clip.npz) or folder of clips")
     if not found:
-        raise MotionFileError(f"--motions: no motions in {spec!r}")
+        raise MotionFileError(f"{flag}: no motions in {spec!r}")
     return found
 
 
-def load_motions(cfg: Config, spec: str | None = None, model: mujoco.MjModel | None = None
-                 ) -> dict[str, Clip]:
+def load_motions(cfg: Config, spec: str | None = None, model: mujoco.MjModel | None = None,
+                 flag: str = "--motions") -> dict[str, Clip]:
     """The clips of a motion set (cfg.motions by default), each named as in motion_paths and
     prepared as the config says (prepare_clips)."""
     clips = {}
-    for name, path in motion_paths(spec or cfg.motions, cfg.clips).items():
+    for name, path in motion_paths(spec or cfg.motions, cfg.clips, flag).items():
         clip, _ = load_motion(path, model, prepare=cfg.prepare_clips)
         check_clip_length(clip, cfg.control_dt, path)
         clip.name = name
@@ -2274,7 +2293,8 @@ def start_run(cfg: Config, run_dir: Path, resume: bool = False, log=print,
     check_device(cfg)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    clips = load_motions(cfg)
+    clips = load_motions(cfg, flag="--motions" if state is None else
+                         f"the motions of the run (its {run_dir / 'config.json'})")
     motions = list(clips)
     if not cfg.curriculum:
         cfg = dataclasses.replace(cfg, curriculum=",".join(plan_curriculum(cfg, clips, log)))
@@ -2282,7 +2302,9 @@ def start_run(cfg: Config, run_dir: Path, resume: bool = False, log=print,
     if unknown:
         raise MotionFileError(f"curriculum: {sorted(unknown)} are not among the motions "
                               f"{motions}")
-    rehearsed = rehearse_clips(cfg, clips)     # fine-tuning: the motions kept
+    saved = None if state is None or not (run_dir / "rehearse.json").is_file() else \
+        read_json(run_dir / "rehearse.json")
+    rehearsed, rehearse_files = rehearse_clips(cfg, clips, saved)   # fine-tuning: kept
     env = env_class(cfg, list(clips.values()) + list(rehearsed.values()))
     cur = make_curriculum(cfg)
     log(f"curriculum ({len(cur.slots)} slot{'s' * (len(cur.slots) != 1)} per cycle): "
@@ -2330,6 +2352,8 @@ def start_run(cfg: Config, run_dir: Path, resume: bool = False, log=print,
         # torn by a crash would swallow the next one: drop both
         repair_jsonl(run_dir / "metrics.jsonl", run.step, log)
     write_json_atomic(run_dir / "config.json", dataclasses.asdict(cfg))
+    if rehearse_files and saved is None:
+        write_json_atomic(run_dir / "rehearse.json", rehearse_files)
     if cur.scaled:
         log(f"note: {cfg.steps:,} steps are too few for the paper's slot lengths; slots "
             f"shortened to {cur.slot_steps[0] // cfg.num_envs * cfg.control_dt:.0f} s "
@@ -2367,27 +2391,42 @@ def save_run(run: Run, tag: str = "", log=print) -> None:
         log(f"checkpoint saved ({tag}) at step {run.step:,}: {run.run_dir / 'checkpoint.pt'}")
 
 
-def rehearse_clips(cfg: Config, clips: dict[str, Clip]) -> dict[str, Clip]:
+def rehearse_clips(cfg: Config, clips: dict[str, Clip], saved: dict | None = None
+                   ) -> tuple[dict[str, Clip], dict[str, str]]:
     """Fine-tuning (ours, cfg.rehearse): the clips trained beside the run's own so that a
     policy learning a new motion keeps the old ones, as training on a mix does ('own': the
     motions and clips folder of the --init-from checkpoint). A motion of the run's own is
     not rehearsed twice; another clip of the same name (the real golf beside our stand-in
     golf) is rehearsed as 'golf (kept)'. They take cfg.rehearse_share of the episodes
-    (start_run)."""
+    (start_run). Returns the clips and their files, {name: path}, which the run keeps in its
+    folder (rehearse.json: saved, on resume), so a resume re-reads no --init-from file."""
+    if saved is not None:
+        flag = "rehearse.json (the clips the run rehearses)"
+        return ({name: dataclasses.replace(next(iter(load_motions(cfg, path, flag=flag)
+                                                     .values())), name=name)
+                 for name, path in saved.items()}, saved)
     if not cfg.rehearse:
-        return {}
-    spec, folder = cfg.rehearse, cfg.clips
+        return {}, {}
+    spec, folder, flag = cfg.rehearse, cfg.clips, "--rehearse"
     if spec == "own":
         config = load_checkpoint(_resolve_file(cfg.init_from))["config"]
         spec, folder = config.get("motions", "all"), config.get("clips", cfg.clips)
         spec = ",".join(item if item.strip() in ("all", *MOTIONS) else str(_resolve_file(
             item.strip())) for item in spec.split(","))
-    kept = {}
-    for name, clip in load_motions(dataclasses.replace(cfg, clips=folder), spec).items():
+        flag = f"--rehearse own (the motions of --init-from {cfg.init_from})"
+    folder = str(_resolve(folder))
+    kept, files = {}, {}
+    for (name, clip), path in zip(load_motions(dataclasses.replace(cfg, clips=folder), spec,
+                                               flag=flag).items(),
+                                  motion_paths(spec, folder, flag).values()):
         if name in clips and np.array_equal(clip.joints, clips[name].joints):
             continue                               # the run's own motion
         kept[name + " (kept)" if name in clips else name] = clip
-    return kept
+        files[name + " (kept)" if name in clips else name] = str(Path(path).resolve())
+    if not kept:
+        raise MotionFileError(f"{flag}: every motion it names is one of --motions; nothing "
+                              f"is left to rehearse (give other motions, or no --rehearse)")
+    return kept, files
 
 
 # How many of the latest episodes the logged episode reward, length and completion average.
@@ -2566,6 +2605,9 @@ def check_config(cfg) -> None:
         raise ValueError(f"device (--device) must be cpu, cuda or cuda:N, got {cfg.device!r}")
     if cfg.precision not in ("auto", "bf16", "fp32"):
         raise ValueError(f"precision must be auto, bf16 or fp32, got {cfg.precision!r}")
+    if cfg.stop_at_bar and not cfg.eval_every:
+        raise ValueError("stop_at_bar (--stop-at-bar) is judged at the evaluations during "
+                         "training: it needs --eval-every N")
     if cfg.rehearse and not cfg.mix_motions:
         raise ValueError("rehearse (--rehearse) mixes motions into each update: it needs "
                          "--mix-motions true")
@@ -2636,7 +2678,7 @@ def check_clip(clip: "Clip") -> None:
             raise ValueError(f"clip {clip.name!r}: {key} contains NaN or infinite values")
         if key in CLIP_LIMITS and np.abs(value).max() > CLIP_LIMITS[key]:
             row = int(np.abs(value).max(axis=1).argmax())
-            raise ValueError(f"clip {clip.name!r}: {key} row {row} holds "
+            raise ValueError(f"clip {clip.name!r}: {key} frame {row + 1} holds "
                              f"{value[row][np.abs(value[row]).argmax()]:g}; expected "
                              f"values within +-{CLIP_LIMITS[key]:g}")
         setattr(clip, key, value)
@@ -2644,12 +2686,15 @@ def check_clip(clip: "Clip") -> None:
         raise ValueError(f"clip {clip.name!r}: needs at least 2 frames, got {T}")
     if abs(clip.time[0]) > 1e-9 or np.any(np.diff(clip.time) <= 0):
         raise ValueError(f"clip {clip.name!r}: time must start at 0 and increase")
+    if np.diff(clip.time).min() < 1 / MAX_FPS - 1e-12:    # (a unit mistake: ms for s)
+        raise ValueError(f"clip {clip.name!r}: frames {np.diff(clip.time).min():g} s apart; "
+                         f"expected at most {MAX_FPS:g} frames per second")
     if clip.time[-1] > MAX_CLIP_SECONDS:   # (resampled to the control step it would
         raise ValueError(f"clip {clip.name!r}: lasts {clip.time[-1]:g} s; expected at "
                          f"most {MAX_CLIP_SECONDS:g} s")      # fill gigabytes)
     norms = np.linalg.norm(clip.pelvis_quat, axis=1, keepdims=True)
     if norms.min() < 1e-6:    # not a rotation: normalising would give NaN
-        raise ValueError(f"clip {clip.name!r}: pelvis_quat row {int(norms.argmin())} is "
+        raise ValueError(f"clip {clip.name!r}: pelvis_quat frame {int(norms.argmin()) + 1} is "
                          f"zero; a quaternion needs a length > 0")
     clip.pelvis_quat = clip.pelvis_quat / norms
 
@@ -2743,7 +2788,7 @@ def atomic_path(path: str | os.PathLike, suffix: str = ".tmp"):
     path = Path(path)
     refuse_special(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=suffix)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name[:100] + ".", suffix=suffix)
     os.close(fd)
     try:
         yield tmp
@@ -2754,10 +2799,22 @@ def atomic_path(path: str | os.PathLike, suffix: str = ".tmp"):
         raise
 
 
+def strict_json(obj):
+    """obj with every NaN or infinity as None (null): JSON has no NaN, and a reader of strict
+    JSON (a browser, jq) refuses a file that holds one."""
+    if isinstance(obj, float):
+        return obj if np.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: strict_json(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [strict_json(v) for v in obj]
+    return obj
+
+
 def write_json_atomic(path: str | os.PathLike, obj) -> None:
     try:
         with atomic_path(path) as tmp, open(tmp, "w") as f:
-            json.dump(obj, f, indent=2)
+            json.dump(strict_json(obj), f, indent=2, allow_nan=False)
     except OSError as error:      # a full disk: the file there before, if any, is unchanged
         raise OutputError(f"{path}: could not write ({error.strerror or error}); the file "
                           f"there before, if any, is unchanged") from None
@@ -2765,13 +2822,25 @@ def write_json_atomic(path: str | os.PathLike, obj) -> None:
 
 def append_jsonl(path: str | os.PathLike, row: dict) -> None:
     """Append one JSON line in a single write call."""
-    data = (json.dumps(row) + "\n").encode()
+    data = (json.dumps(strict_json(row), allow_nan=False) + "\n").encode()
     fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
     try:
         if os.write(fd, data) != len(data):
             raise OSError(errno.ENOSPC, "short write (disk full?)", str(path))
     finally:
         os.close(fd)
+
+
+def read_json(path: str | os.PathLike) -> dict:
+    """A JSON table a run wrote (rehearse.json, config.json), or one line saying what is wrong."""
+    try:
+        value = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as error:
+        raise CheckpointError(f"{path}: not readable as JSON ({first_line(error)})") from None
+    if not isinstance(value, dict):
+        raise CheckpointError(f"{path}: expected a JSON object (a table), found "
+                              f"{type(value).__name__}")
+    return value
 
 
 def read_jsonl(path: str | os.PathLike) -> list[dict]:
@@ -2862,7 +2931,8 @@ def check_output(path: str | os.PathLike, flag: str, inputs=()) -> Path:
 
 # --- run folders: one training at a time, never over another run
 RUN_LOCK = "run.lock"
-RUN_FILES = ("config.json", "metrics.jsonl", "evals.jsonl", "checkpoint.pt", RUN_LOCK)
+RUN_FILES = ("config.json", "metrics.jsonl", "evals.jsonl", "checkpoint.pt", "rehearse.json",
+             RUN_LOCK)
 
 
 # The lock is an flock on run.lock, held by the open file for the run's whole life: the
@@ -2896,7 +2966,7 @@ def claim_run_dir(run_dir: Path, resume: bool, log=print) -> tuple[Path, bool]:
             raise OutputError(f"{file}: is {what}; a run folder's files are its own: remove "
                               f"it or give another --run-dir")
     if not resume:
-        held = [n for n in RUN_FILES[:4] if (run_dir / n).exists()]
+        held = [n for n in RUN_FILES[:-1] if (run_dir / n).exists()]
         if held:
             raise OutputError(f"{run_dir}: already holds a training run ({', '.join(held)}); "
                               f"continue it with --resume {run_dir}, or give another --run-dir")
@@ -2992,10 +3062,22 @@ def load_checkpoint(path: str | os.PathLike, for_training: bool = False,
     import torch
     path = Path(path)
     if path.is_dir():
+        others = sorted(p.name for p in path.glob("*.pt"))
         path = path / "checkpoint.pt"
+        if not path.is_file() and others:
+            raise CheckpointError(f"{path}: no such checkpoint file; the folder holds "
+                                  f"{', '.join(others)}: give that file")
     if not path.is_file():
         raise CheckpointError(f"{path}: no such checkpoint file")
     fail = lambda problem: CheckpointError(f"{path}: {problem}")  # noqa: E731
+    try:
+        with zipfile.ZipFile(path) as archive:    # torch's reader checks no CRC: this does
+            damaged = archive.testzip()
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError):
+        damaged = None                             # (not a zip at all: said just below)
+    if damaged:
+        raise fail(f"damaged: the stored checksum of {damaged} does not match its bytes "
+                   f"(a changed bit); expected a checkpoint as torch.save wrote it")
     if not zipfile.is_zipfile(path):    # torch.save writes a zip archive
         what = "the file is empty" if path.stat().st_size == 0 else \
             "not a file written by torch.save, which writes a zip archive"
@@ -3058,10 +3140,12 @@ def load_checkpoint(path: str | os.PathLike, for_training: bool = False,
         if not torch.isfinite(value).all() or (key == "obs_var" and (value < 0).any()):
             raise fail(f"{key} holds NaN, infinite{' or negative' * (key == 'obs_var')} values")
     for key in ("step", "obs_count", "wall_seconds") + (("iteration",) if for_training else ()):
-        value = state[key]
-        if isinstance(value, bool) or not isinstance(value, numbers.Real) or \
-                not np.isfinite(value) or value < 0:
-            raise fail(f"{key} must be a number >= 0, got {value!r}")
+        value, whole = state[key], key in ("step", "iteration")
+        if isinstance(value, bool) or not isinstance(
+                value, numbers.Integral if whole else numbers.Real) or \
+                not 0 <= value < 2 ** 53:                     # (NaN, inf and 10**30 fail)
+            raise fail(f"{key} must be a {'whole ' * whole}number from 0 to 2^53, got "
+                       f"{value!r:.40}")
     return state
 
 

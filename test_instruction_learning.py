@@ -725,7 +725,7 @@ def test_amass_reader_reads_smpl_h_and_smpl_x(tmp_path):
     (dict(poses=np.zeros((1, 156)), trans=np.zeros((1, 3))), r"has 1 frame\(s\); a motion "
      "needs at least 2"),
     (dict(trans=np.zeros((4, 3))), r"'trans' has shape \(4, 3\), expected \(5, 3\)"),
-    (dict(poses=np.full((5, 156), np.nan)), "NaN or infinite values \\(first at frame 0"),
+    (dict(poses=np.full((5, 156), np.nan)), "NaN or infinite values \\(first at frame 1"),
 ])
 def test_amass_reader_errors_name_the_file_and_the_problem(tmp_path, overrides, message):
     path = write_amass(tmp_path / "bad_poses.npz", **overrides)
@@ -1020,7 +1020,7 @@ def test_a_prepared_clip_is_kept_on_disk_and_read_back_the_same(tmp_path, monkey
     path = tmp_path / "punches.npz"
     path.write_bytes((LIBRARY / "punches.npz").read_bytes())
     first, report = il.load_motion(path, dt=0.02)
-    cached = list((tmp_path / "cache").glob("punches-*.npz"))
+    cached = list((tmp_path / "cache").glob("punches-*.prepared"))
     assert len(cached) == 1 and not list((tmp_path / "cache").glob("*.tmp"))
     _forget_in_process(path)
     read_motion = il._read_motion
@@ -1051,12 +1051,57 @@ def test_a_prepared_clip_is_kept_on_disk_and_read_back_the_same(tmp_path, monkey
     assert il._cache_file(path, settings) != cached[0]
 
 
+def test_the_clip_cache_s_corners_are_a_cache_s(tmp_path, monkeypatch):
+    """Issue 34: an entry of any kind that is not a plain file is passed over (one warning);
+    a quoted tilde is the home folder; a cache in the clips folder is not read as clips; a
+    long name is cached; the key covers the preamble and MuJoCo's version."""
+    clips = tmp_path / "clips"
+    clips.mkdir()
+    path = clips / ("w" * 240 + ".clip.npz")
+    il.save_clip(_waving_clip(), path, source="test")
+    monkeypatch.setattr(il, "CLIP_CACHE", str(clips))            # the cache in the clips folder
+    il.load_motion(path)
+    entry, = [p for p in clips.iterdir() if p != path]
+    assert entry.suffix == ".prepared" and len(entry.name) < 120
+    assert list(il.motion_paths(str(clips))) == [path.name.removesuffix(".clip.npz")]
+    for kind in ("folder", "dangling symlink", "fifo"):
+        entry.unlink() if not entry.is_dir() or entry.is_symlink() else entry.rmdir()
+        {"folder": entry.mkdir, "fifo": lambda: os.mkfifo(entry),
+         "dangling symlink": lambda: entry.symlink_to(tmp_path / "gone")}[kind]()
+        _forget_in_process(path)
+        monkeypatch.setattr(il, "_CACHE_WARNED", [])
+        with pytest.warns(UserWarning, match="is not a regular file"):
+            np.testing.assert_allclose(il.load_motion(path)[0].joints, _waving_clip().joints)
+    entry.unlink()
+    monkeypatch.setenv("INSTRUCTION_LEARNING_CACHE", "~/some cache")
+    code = "import instruction_learning as il; print(il.CLIP_CACHE)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         cwd=Path(il.__file__).parent).stdout.strip()
+    assert out == str(Path.home() / "some cache")
+    il._code_version.cache_clear()
+    source = Path(il.__file__).read_text()
+    preamble = source[:source.index("# 1. Configuration")]
+    assert "JOINT_NAMES = (" in preamble
+    monkeypatch.setattr(il.mujoco, "__version__", "0.0.0")
+    key = il._code_version()
+    il._code_version.cache_clear()
+    monkeypatch.undo()
+    assert il._code_version() != key              # another MuJoCo: another key
+
+
 def test_a_clip_cache_that_cannot_be_written_is_skipped_with_a_warning(tmp_path, monkeypatch):
     path = tmp_path / "wave.clip.npz"
     il.save_clip(_waving_clip(), path, source="test")
     monkeypatch.setattr(il, "CLIP_CACHE", "/dev/full/cache")    # /dev/full is no folder
-    with pytest.warns(UserWarning, match=r"clip cache /dev/full/cache: not written"):
+    monkeypatch.setattr(il, "_CACHE_WARNED", [])
+    with pytest.warns(UserWarning, match=r"clip cache /dev/full/cache: not written") as said:
         clip, _ = il.load_motion(path)
+        for other in ("b", "c"):                           # one warning per process, not per clip
+            il.save_clip(_waving_clip(), tmp_path / f"{other}.clip.npz", source="test")
+            il.load_motion(tmp_path / f"{other}.clip.npz")
+    assert len([w for w in said if "clip cache" in str(w.message)]) == 1
+    for other in ("b", "c"):
+        (tmp_path / f"{other}.clip.npz").unlink()
     np.testing.assert_allclose(clip.joints, _waving_clip().joints)
     monkeypatch.setattr(il, "CLIP_CACHE", "")                  # off: nothing written anywhere
     _forget_in_process(path)
@@ -2720,7 +2765,7 @@ def test_convert_train_and_eval_refuse_a_clip_with_a_bad_quaternion(capsys, tmp_
         assert rc == 2 and re.search(message, err) and "Traceback" not in err, (args, err)
         assert snapshot(tmp_path) == before
     assert not (tmp_path / "out.clip.npz").exists() and not (tmp_path / "run").exists()
-    with pytest.raises(ValueError, match="pelvis_quat row 1 is zero"):
+    with pytest.raises(ValueError, match="pelvis_quat frame 2 is zero"):
         il.Clip("c", np.array([0.0, 1.0]), np.zeros((2, 19)), np.zeros((2, 3)),
                 np.array([[1.0, 0, 0, 0], [0, 0, 0, 0]]))
 
@@ -3095,7 +3140,7 @@ def test_3_convert_refuses_an_overflowing_quaternion_row(capsys, tmp_path):
         assert re.search(r"root_rot.csv: data row 3 \(line 4\), column 1 holds 1e\+200; "
                          r"expected values within \+-1e\+06", err), err
     assert snapshot(tmp_path) == before
-    with pytest.raises(ValueError, match=r"pelvis_quat row 1 holds 1e\+200"):
+    with pytest.raises(ValueError, match=r"pelvis_quat frame 2 holds 1e\+200"):
         il.Clip("c", np.array([0.0, 1.0]), np.zeros((2, 19)), np.zeros((2, 3)),
                 np.array([[1.0, 0, 0, 0], [1e200, 0, 0, 1e200]]))
 
@@ -3229,7 +3274,7 @@ def _short_h2o(folder, T=2, fps="100"):
     (lambda d: _short_h2o(d / "short"), r"lasts 0.01 s, less than one control step \(0.02 s\)"),
     (lambda d: _clip_file(d, time=np.array(0.0)), r"time has shape \(\), expected \(T,\)"),
     (lambda d: _clip_file(d, time=np.arange(3) * 1e4), r"lasts 20000 s; expected at most 3600"),
-    (lambda d: _clip_file(d, joints=np.full((3, 19), 1e6)), r"joints row 0 holds 1e\+06; "
+    (lambda d: _clip_file(d, joints=np.full((3, 19), 1e6)), r"joints frame 1 holds 1e\+06; "
      r"expected values within \+-6.28319"),
     (lambda d: _clip_file(d, joints=np.zeros((3, 19)) + 1j), "joints must hold real numbers, "
      "got dtype complex128"),
@@ -3424,8 +3469,9 @@ def test_finetune_finds_the_shipped_generalist_and_its_clips_from_any_folder(tmp
     monkeypatch.chdir(tmp_path)
     cfg = il.preset_config("finetune", motions="wave_left")
     assert il._resolve_file(cfg.init_from) == il.HERE / "shipped" / "starter" / "policy.pt"
-    kept = il.rehearse_clips(cfg, {})
+    kept, files = il.rehearse_clips(cfg, {})
     assert "golf" in kept and "bend_forward" in kept and len(kept) > 30
+    assert list(files) == list(kept) and all(Path(f).is_absolute() for f in files.values())
     assert il._resolve_file("no/such.pt") == Path("no/such.pt")  # the error names it as given
 
 
@@ -3451,9 +3497,24 @@ def test_finetune_rehearses_the_checkpoints_motions_and_judges_only_the_new_ones
     own = il.load_motions(tiny_config(motions="wave_left"))
     other = {"wave_left": dataclasses.replace(own["wave_left"],
                                               joints=own["wave_left"].joints + 0.01)}
-    kept = il.rehearse_clips(cfg, other)
+    kept, _ = il.rehearse_clips(cfg, other)
     assert list(kept) == ["wave_left (kept)"]
-    assert il.rehearse_clips(cfg, own) == {}          # the run's own motion: not twice
+    with pytest.raises(il.MotionFileError, match="nothing is left to rehearse"):
+        il.rehearse_clips(cfg, own)                   # the run's own motion: not twice
+    # the run folder keeps the rehearsal set: its resume needs no --init-from file
+    saved = json.loads((tmp_path / "ft" / "rehearse.json").read_text())
+    assert list(saved) == ["wave_left"] and Path(saved["wave_left"]).is_file()
+    for name in ("checkpoint.pt", "config.json"):      # (tiny_run is the module's: copy it)
+        (tmp_path / "gone" / name).parent.mkdir(exist_ok=True)
+        (tmp_path / "gone" / name).write_bytes((tiny_run / name).read_bytes())
+    state = il.load_checkpoint(tmp_path / "ft", for_training=True)
+    state["config"]["init_from"] = str(tmp_path / "gone" / "checkpoint.pt")
+    il.save_checkpoint(tmp_path / "ft" / "checkpoint.pt", state)
+    (tmp_path / "gone" / "checkpoint.pt").unlink()
+    lines = []
+    il.train(il.Config(), tmp_path / "ft", resume=True, log=lines.append,
+             resume_overrides={"steps": 2880})
+    assert "rehearse: 1 motion beside them (wave_left), 25% of the episodes" in lines
 
 
 @pytest.mark.slow
