@@ -28,6 +28,11 @@ import tempfile
 import time
 from pathlib import Path
 
+if __name__ == "__main__":   # Ctrl-C while the libraries below load: one line, no traceback
+    import signal
+    signal.signal(signal.SIGINT, lambda *_: os._exit(
+        print("interrupted (Ctrl-C); nothing was written", file=sys.stderr) or 130))
+
 import mujoco
 import numpy as np
 
@@ -36,7 +41,8 @@ from instruction_learning import (  # noqa: F401  (the method's public functions
     MotionFileError, NUM_JOINTS, OBS_JOINT_POS, OBS_SIZE, OutputError, PAPER_FAMILY,
     PLANTED_TOL, POLICY_KEYS, RESUME_OVERRIDES, SCENE_XML, add_config_flags, anchor_planted_feet,
     EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_TRAINING_FAILED, TrainingError,
-    in_interval, BackendError, check_device, exit_code, read_evals,
+    in_interval, BackendError, check_device, exit_code, read_evals, Interrupted, one_line_errors,
+    EVALUATION_SETTINGS,
     append_jsonl, atomic_path, check_output, collect_rollout, config_from_args, evaluate,
     evaluate_clip, find_motion, given_settings, h1_kinematics, load_checkpoint, load_model,
     load_motion, load_motions, load_policy, mean_action, motion_paths, pose_h1, ppo_update,
@@ -1682,6 +1688,11 @@ def _run(args: argparse.Namespace, argv: list[str], parser: argparse.ArgumentPar
                       motions=args.motions, clips_dir=args.clips)
         return 0
     if args.command == "play":
+        unused = sorted(given_settings(argv) - set(EVALUATION_SETTINGS))
+        if unused:
+            parser.error(f"play plays a policy as it was trained; "
+                         f"{', '.join('--' + k.replace('_', '-') for k in unused)}: settings of "
+                         f"training, which it does not use")
         overrides = {k: getattr(args, k) for k in given_settings(argv) - {"motions", "clips"}}
         try:
             Config(**overrides)
@@ -1957,6 +1968,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("output", help="output .pt path")
 
     argv = sys.argv[1:] if argv is None else argv
+    import signal
+    signal.signal(signal.SIGINT, signal.default_int_handler)     # (the import-time one: off)
+    one_line_errors(parser)
     args = parser.parse_args(argv)
     try:
         return _run(args, argv, parser)
@@ -1969,6 +1983,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:             # Ctrl-C outside a training (which saves and stops)
         print("interrupted (Ctrl-C)", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except Interrupted as stop:           # Ctrl-C or SIGTERM while a training was starting
+        print(f"interrupted ({stop}) before training began; nothing was written",
+              file=sys.stderr)
+        return 128 + signal.Signals[str(stop)]
 
 
 if __name__ == "__main__":

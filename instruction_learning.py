@@ -52,6 +52,11 @@ import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
+if __name__ == "__main__":   # Ctrl-C while the libraries below load: one line, no traceback
+    import signal
+    signal.signal(signal.SIGINT, lambda *_: os._exit(
+        print("interrupted (Ctrl-C); nothing was written", file=sys.stderr) or 130))
+
 import mujoco
 import mujoco.batch
 import numpy as np
@@ -2281,6 +2286,8 @@ def start_run(cfg: Config, run_dir: Path, resume: bool = False, log=print,
     state, resume_overrides = None, resume_overrides or {}
     if resume:
         state = load_checkpoint(run_dir / "checkpoint.pt", True, env_class.config_class)
+        resume_overrides = {**edited_config(run_dir, state, env_class.config_class, log),
+                            **resume_overrides}          # (a flag given wins)
         if resume_overrides.get("steps", np.inf) < state["step"]:
             raise CheckpointError(f"{run_dir}: --steps {resume_overrides['steps']:,} is below "
                                   f"the step the run has reached ({state['step']:,})")
@@ -2337,6 +2344,12 @@ def start_run(cfg: Config, run_dir: Path, resume: bool = False, log=print,
             raise CheckpointError(f"--init-from {cfg.init_from}: {error}") from None
         log(f"init: networks{', optimiser' * ('optimizer' in start)} and observation "
             f"statistics from {cfg.init_from} (step {int(start['step']):,})")
+        changed = [k for k in EVALUATION_SETTINGS[:11] if k in start["config"]
+                   and start["config"][k] != getattr(cfg, k)]
+        if changed:      # the policy it starts from acts in another action space or clock
+            log(f"note: --init-from {cfg.init_from} was trained with " + ", ".join(
+                f"{k} {start['config'][k]!r}" for k in changed) + " (this run: " + ", ".join(
+                f"{getattr(cfg, k)!r}" for k in changed) + "): what it played may change")
     if state is not None:
         try:
             _restore(agent, optimizer, run.norm, state)
@@ -2374,6 +2387,29 @@ def start_run(cfg: Config, run_dir: Path, resume: bool = False, log=print,
     env.set_clip(motions.index(motion))
     run.obs = env.reset()
     return run
+
+
+def edited_config(run_dir: Path, state: dict, config_class=Config, log=print) -> dict:
+    """What a hand edit of run_dir/config.json changed from the checkpoint's settings: used
+    where a resume may change a setting (RESUME_OVERRIDES, said), refused elsewhere."""
+    path = run_dir / "config.json"
+    if not path.is_file():
+        return {}
+    known = {f.name for f in dataclasses.fields(config_class)}
+    edited = {k: v for k, v in read_json(path).items()
+              if k in known and k in state["config"] and state["config"][k] != v}
+    refused = sorted(set(edited) - set(RESUME_OVERRIDES))
+    if refused:
+        then = state["config"]
+        raise CheckpointError(
+            f"{path}: differs from the run's checkpoint in " + ", ".join(
+                f"{k} ({then[k]!r} there, {edited[k]!r} here)" for k in refused) +
+            f"; a resume can change only {_flags(RESUME_OVERRIDES)} (as flags or here): "
+            f"restore the file, or start a new run with these settings")
+    if edited:
+        log("resume: config.json's " + ", ".join(f"{k} {v!r}" for k, v in edited.items()) +
+            " used (edited by hand)")
+    return edited
 
 
 def save_run(run: Run, tag: str = "", log=print) -> None:
@@ -2485,13 +2521,21 @@ def training_run(cfg: Config, run_dir: str | os.PathLike, resume: bool = False, 
     import signal
     run_dir = Path(run_dir)
     lock, created = claim_run_dir(run_dir, resume, log)
-    previous = {}
-    try:
-        run = start_run(cfg, run_dir, resume, log, resume_overrides, env_class)
+    run = None
 
-        def on_signal(signum, frame):
-            run.stop = signal.Signals(signum).name
-        previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    def on_signal(signum, frame):
+        if run is None:             # still starting (clips, networks): stop at once
+            raise Interrupted(signal.Signals(signum).name)
+        run.stop = signal.Signals(signum).name
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        try:
+            run = start_run(cfg, run_dir, resume, log, resume_overrides, env_class)
+        except Interrupted:         # a fresh run leaves no half-started folder behind
+            if not resume and not (run_dir / "checkpoint.pt").exists():
+                for name in ("config.json", "rehearse.json"):
+                    (run_dir / name).unlink(missing_ok=True)
+            raise
         failed = False
         try:
             yield run
@@ -2644,6 +2688,18 @@ def config_from_args(args: argparse.Namespace, cls=Config, argv: list[str] | Non
                                               for k in given_settings(argv, cls)})
 
 
+def one_line_errors(parser: argparse.ArgumentParser) -> None:
+    """argparse's errors (its and the subcommands') as one line: its usage of 50 flags
+    would fill the screen above the one line that matters."""
+    def error(message: str):
+        parser.exit(2, f"{parser.prog}: error: {message} (--help lists the options)\n")
+    parser.error = error
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                one_line_errors(sub)
+
+
 def _parse_bool(text: str) -> bool:
     if text.lower() in ("1", "true", "yes", "on"):
         return True
@@ -2732,6 +2788,10 @@ def check_device(cfg: Config) -> None:
 
 
 # --- training that cannot go on
+class Interrupted(Exception):
+    """Ctrl-C or SIGTERM (the signal's name) while a training was starting."""
+
+
 class TrainingError(RuntimeError):
     """An update crashed or made a loss or a weight NaN or infinite; the message names the
     update and the number. The run's last good checkpoint is kept."""
@@ -3221,6 +3281,11 @@ def _learning_command(args: argparse.Namespace, argv: list[str],
         check_device(Config(**overrides))    # validate the flags given before any work
     except ValueError as error:
         parser.error(str(error))
+    unused = sorted(given - set(EVALUATION_SETTINGS)) + (["run_dir"] if args.run_dir else [])
+    if args.eval and unused:
+        parser.error(f"--eval plays a policy as it was trained; {_flags(unused)} "
+                     f"{'is a setting' if len(unused) == 1 else 'are settings'} of training, "
+                     f"which it does not use")
     if args.eval:
         if args.episodes < 1:
             parser.error(f"--episodes must be at least 1, got {args.episodes}")
@@ -3234,10 +3299,12 @@ def _learning_command(args: argparse.Namespace, argv: list[str],
         other = sorted(given - set(RESUME_OVERRIDES)) + \
             (["run_dir"] if args.run_dir else [])
         if other:
-            flags = lambda names: ", ".join("--" + k.replace("_", "-") for k in names)  # noqa
             parser.error(f"--resume continues the run with its own config; only "
-                         f"{flags(RESUME_OVERRIDES)} may be given with it, not {flags(other)}")
+                         f"{_flags(RESUME_OVERRIDES)} may be given with it, not {_flags(other)}")
         return exit_code(train(Config(), args.resume, resume=True, resume_overrides=overrides))
+    if "rehearse_share" in given and "rehearse" not in given and \
+            not PRESETS.get(args.preset, {}).get("rehearse"):
+        parser.error("--rehearse-share is the share of --rehearse's motions: give --rehearse too")
     try:
         cfg = config_from_args(args, Config, argv)
     except ValueError as error:
@@ -3259,17 +3326,34 @@ def _learning_command(args: argparse.Namespace, argv: list[str],
     return exit_code(train(cfg, run_dir))
 
 
+def _flags(names) -> str:
+    return ", ".join("--" + k.replace("_", "-") for k in names)
+
+
+# The settings that change how a trained policy plays (--eval, experiments.py play): the
+# others are training's, refused there rather than ignored.
+EVALUATION_SETTINGS = ("k_b", "k_k", "max_angle_deg", "max_pos_err", "switch_window",
+                       "hold_pelvis", "max_episode_steps", "control_dt", "physics_dt",
+                       "action_clip", "motions", "clips", "prepare_clips", "backend", "device",
+                       "threads")
+
 # The tools around the method are experiments.py's commands (python experiments.py COMMAND).
 EXPERIMENT_COMMANDS = ("clips", "bench", "backends", "drives", "show", "play", "figures",
                        "ablation", "leaveout", "robustness", "progress", "bar", "export")
 
 
 def main(argv: list[str] | None = None) -> int:
+    import signal
+    signal.signal(signal.SIGINT, signal.default_int_handler)     # (the import-time one: off)
     try:
         return _main(argv)
     except KeyboardInterrupt:    # Ctrl-C outside training (which stops by itself, saved)
         print("interrupted (Ctrl-C); nothing was written", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except Interrupted as stop:  # Ctrl-C or SIGTERM while a training was starting
+        print(f"interrupted ({stop}) before training began; nothing was written",
+              file=sys.stderr)
+        return 128 + signal.Signals[str(stop)]
 
 
 def _unknown_flag(parser: argparse.ArgumentParser, argv: list[str]) -> str | None:
@@ -3319,12 +3403,13 @@ def _main(argv: list[str] | None = None) -> int:
     p.add_argument("input", help="AMASS *_poses.npz / *_stageii.npz, or an H2O clip folder")
     p.add_argument("output", help="output path, ending in .clip.npz")
 
+    one_line_errors(parser)
     if _lab_command(argv):
         parser.error(_lab_command(argv))
     unknown = _unknown_flag(parser, argv if "convert" not in argv else
                             argv[:argv.index("convert")])
     if unknown:
-        parser.error(f"unknown option {unknown} (the options: --help)")
+        parser.error(f"unknown option {unknown}")
     args = parser.parse_args(argv)
     if args.command is None and not argv:
         parser.print_help()

@@ -1666,7 +1666,9 @@ def test_curriculum_subsets_keep_the_pattern_and_short_runs_are_scaled():
 
 
 def train_cli(*args, **kw):
-    return subprocess.Popen([sys.executable, "instruction_learning.py", *args],
+    program = "experiments.py" if args and args[0] in il.EXPERIMENT_COMMANDS + ("train",) \
+        else "instruction_learning.py"                                     # (as run_cli)
+    return subprocess.Popen([sys.executable, program, *args],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, **kw)
 
 
@@ -2064,7 +2066,7 @@ def test_play_writes_a_video_of_the_policy(tmp_path, tiny_run):
     result = subprocess.run([sys.executable, "experiments.py", "play",
                              str(tiny_run / "checkpoint.pt"), "--motion", "wave_left",
                              "--video", str(video), "--max-episode-steps", "10",
-                             "--threads", "1", "--num-envs", "4"],   # (play uses one copy)
+                             "--threads", "1"],
                             capture_output=True, text=True, timeout=300 * HANG, env=env)
     assert result.returncode == 0, result.stderr
     import imageio.v3 as iio
@@ -2733,13 +2735,16 @@ def test_init_from_fine_tunes_a_new_run_from_a_checkpoint(capsys, tmp_path, tiny
     rc, _, err = run_main(capsys, "--motions", "wave_left", "--init-from", tmp_path / "no.pt",
                           "--run-dir", tmp_path / "run2", *SMALL)
     assert rc == 2 and "no such checkpoint" in err and not (tmp_path / "run2").exists()
-    # a network of another observation size (--observe-ff) is refused in one line
-    rc, _, err = run_main(capsys, "--motions", "wave_left", "--init-from", tiny_run / "checkpoint.pt",
-                          "--observe-ff", "true", "--run-dir", tmp_path / "run3", *SMALL)
+    # a network of another observation size (a variant's, 65 values) is refused in one line
+    other = il.load_checkpoint(tiny_run / "checkpoint.pt")
+    other["agent"]["actor.0.weight"] = torch.zeros(512, 65)
+    torch.save(other, tmp_path / "other.pt")
+    rc, _, err = run_main(capsys, "--motions", "wave_left", "--init-from", tmp_path / "other.pt",
+                          "--run-dir", tmp_path / "run3", *SMALL)
     assert rc == 2 and not (tmp_path / "run3").exists()
-    assert err.strip().splitlines() == [f"error: --init-from {tiny_run / 'checkpoint.pt'}: its "
-                                        f"networks observe 46 values, this run's 65 (give the "
-                                        f"same --observe-ff as it was trained with: False)"]
+    assert err.strip().splitlines() == [f"error: {tmp_path / 'other.pt'}: network weight "
+                                        f"'actor.0.weight' has shape (512, 65), expected "
+                                        f"(512, 46) for its config"]
 
 
 def write_h2o_with(folder, row, values):
@@ -2852,7 +2857,8 @@ def test_invalid_values_are_refused_by_the_flags_before_any_work(capsys, tmp_pat
             (["--eval", "none", "--k-b", "inf"], "must be a finite number, got inf"),
             (["--physics-dt", "0"], r"physics_dt \(--physics-dt\) must be in \(0, 1\]"),
             (["--eval", "none", "--motions", ""], "an empty entry in ''")):
-        rc, _, err = run_main(capsys, *args, "--run-dir", tmp_path / "run")
+        rc, _, err = run_main(capsys, *args, *([] if "--eval" in args else
+                                               ["--run-dir", tmp_path / "run"]))
         assert rc == 2 and re.search(message, err) and "Traceback" not in err, (args, err)
     assert not (tmp_path / "run").exists()
 
@@ -3601,3 +3607,110 @@ def test_b4_a_resume_that_stops_at_the_bar_names_the_policy_it_saves(tmp_path):
     # a resume evaluates nothing twice: one row per evaluated step
     steps = [e["step"] for e in il.read_jsonl(run / "evals.jsonl")]
     assert len(steps) == len(set(steps))
+
+
+# The rough edges of the same probe, a test of each kind's cause.
+
+@pytest.mark.slow
+def test_every_command_knows_its_inputs_and_ignores_none(capsys, tmp_path):
+    """Kind 1: a flag the mode does not use is one line; an edited config.json is used where a
+    resume may change it and refused elsewhere, with the flags that may be given."""
+    for args, message in (
+            (["--eval", "none", "--steps", "10"], "--steps is a setting of training"),
+            (["--eval", "none", "--learning-rate", "0.1", "--run-dir", tmp_path / "r"],
+             "--learning-rate, --run-dir are settings of training"),
+            (["play", "shipped/policy.pt", "--motion", "golf", "--init-from", "x.pt"],
+             "--init-from: settings of training"),
+            (["--motions", "golf", "--rehearse-share", "0.3"], "give --rehearse too"),
+            (["--motions", "golf", "--stop-at-bar", "true"], "it needs --eval-every N")):
+        rc, _, err = run_main(capsys, *args)
+        assert rc == 2 and message in err and len(err.strip().splitlines()) <= 2, (args, err)
+    run, _ = _evaluated_run(tmp_path)
+    config = json.loads((run / "config.json").read_text())
+    (run / "config.json").write_text(json.dumps({**config, "k_b": 10.0}))
+    before = snapshot(run)
+    rc, _, err = run_main(capsys, "--resume", run)
+    assert rc == 2 and "differs from the run's checkpoint in k_b (30.0 there, 10.0 here)" in err
+    assert "--steps" in err and snapshot(run) == before
+    (run / "config.json").write_text(json.dumps({**config, "steps": 2880}))
+    rc, out, err = run_main(capsys, "--resume", run)
+    assert rc == 0 and "config.json's steps 2880 used" in out, err
+    assert il.load_checkpoint(run)["step"] == 2880
+
+
+def _damaged(tmp_path, name, change):
+    state = il.load_checkpoint(Path("shipped/policy.pt"))
+    change(state)
+    il.save_checkpoint(tmp_path / name, state)
+    return tmp_path / name
+
+
+def test_damaged_or_odd_inputs_are_refused_where_they_are_read(capsys, tmp_path):
+    """Kind 2: a flipped bit (torch checks no CRC), an absurd step, a 100 kHz clip, a folder
+    holding policy.pt, '--motions .', malformed evaluation rows under bar: one line each."""
+    path = tmp_path / "flipped.pt"
+    data = bytearray(Path("shipped/policy.pt").read_bytes())
+    data[len(data) // 2] ^= 0x10
+    path.write_bytes(bytes(data))
+    with pytest.raises(il.CheckpointError, match="checksum .* does not match"):
+        il.load_checkpoint(path)
+    with pytest.raises(il.CheckpointError, match=r"step must be a whole number from 0 to 2\^53"):
+        il.load_checkpoint(_damaged(tmp_path, "huge.pt", lambda s: s.update(step=10 ** 30)))
+    with pytest.raises(il.CheckpointError, match="the folder holds policy.pt: give that file"):
+        il.load_checkpoint("shipped/starter")
+    t = np.arange(300_000) / 100_000.0
+    with pytest.raises(ValueError, match="expected at most 1000 frames per second"):
+        il.Clip("fast", t, np.zeros((len(t), 19)), np.zeros((len(t), 3)),
+                np.tile([1.0, 0, 0, 0], (len(t), 1)))
+    folder = tmp_path / "my_h2o_clip"
+    write_h2o(folder)
+    here = os.getcwd()
+    os.chdir(folder)
+    try:
+        assert list(il.motion_paths(".")) == ["my_h2o_clip"]
+    finally:
+        os.chdir(here)
+    run = tmp_path / "ablation_like"
+    run.mkdir()
+    (run / "config.json").write_text("[1, 2]")
+    il.append_jsonl(run / "evals.jsonl", {"step": 100, "completed": 9})    # an ablation's row
+    (run / "evals.jsonl").write_text((run / "evals.jsonl").read_text() + '"a string"\n')
+    rc, _, err = run_main(capsys, "bar", run)
+    assert rc == 2 and "holds no evaluation of a training run" in err and "Traceback" not in err
+    assert il.strict_json({"a": float("nan"), "b": [1.0, float("inf")]}) == \
+        {"a": None, "b": [1.0, None]}
+    il.write_json_atomic(tmp_path / "nan.json", {"pos_err_mean": float("nan")})
+    assert json.loads((tmp_path / "nan.json").read_text(),
+                      parse_constant=lambda c: pytest.fail(c)) == {"pos_err_mean": None}
+
+
+def test_signals_at_any_moment_end_with_one_line_and_leave_nothing(tmp_path):
+    """Kind 5: Ctrl-C while the libraries load; SIGTERM while a training prepares its clips."""
+    import signal as signal_
+    import time as time_
+    proc = subprocess.Popen([sys.executable, "instruction_learning.py", "--help"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time_.sleep(0.3)                                    # (importing mujoco and numpy)
+    proc.send_signal(signal_.SIGINT)
+    out, err = proc.communicate(timeout=60 * HANG)
+    assert "Traceback" not in err and len(err.strip().splitlines()) <= 1, err
+    assert proc.returncode in (0, 130)                  # (0: it had printed its help already)
+    clip = tmp_path / "long.clip.npz"
+    il.save_clip(_waving_clip(seconds=60.0), clip, source="test")
+    run = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "instruction_learning.py", "--motions", str(clip),
+                             "--steps", "960", "--run-dir", str(run), *SMALL],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=dict(os.environ, INSTRUCTION_LEARNING_CACHE=""))
+    for _ in range(600):                                # until the run folder is claimed
+        if (run / "run.lock").exists():
+            break
+        time_.sleep(0.05)
+    proc.send_signal(signal_.SIGTERM)
+    out, err = proc.communicate(timeout=120 * HANG)
+    assert proc.returncode == 143 and "Traceback" not in err, (out, err)
+    if (run / "checkpoint.pt").is_file():               # (it had begun: saved, resumable)
+        return
+    assert err.strip().splitlines() == [
+        "interrupted (SIGTERM) before training began; nothing was written"], err
+    assert not run.exists()
