@@ -2297,7 +2297,11 @@ def start_run(cfg: Config, run_dir: Path, resume: bool = False, log=print,
         if changed:
             log("resume: applied " + ", ".join(f"--{k.replace('_', '-')} {old} -> {new}"
                                                for k, (old, new) in changed.items()))
-    check_device(cfg)
+    try:
+        check_device(cfg)
+    except BackendError as error:    # a run resumed on a machine without its backend
+        raise BackendError(f"{error}" + ("" if state is None else "; the run may go on here "
+                           "with --backend batch --device cpu (resume flags)")) from None
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     clips = load_motions(cfg, flag="--motions" if state is None else
@@ -2981,8 +2985,10 @@ def check_output(path: str | os.PathLike, flag: str, inputs=()) -> Path:
                               f"there would destroy it: give another path")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=path.parent, prefix=".write-test-"):
-            pass
+        with tempfile.NamedTemporaryFile(dir=path.parent, prefix=".write-test-") as test:
+            test.write(b"x" * 4096)         # (an empty file needs no room: a full disk
+            test.flush()                     # answers only when something is written)
+            os.fsync(test.fileno())
     except OSError as error:
         raise OutputError(f"{flag} {path}: cannot write there ({error.strerror or error})"
                           ) from None

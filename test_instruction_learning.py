@@ -3714,3 +3714,20 @@ def test_signals_at_any_moment_end_with_one_line_and_leave_nothing(tmp_path):
     assert err.strip().splitlines() == [
         "interrupted (SIGTERM) before training began; nothing was written"], err
     assert not run.exists()
+
+
+@pytest.mark.slow
+def test_messages_blame_what_was_given(capsys, tmp_path, monkeypatch):
+    """Kind 4: a resumed warp run on a machine without MuJoCo Warp says which flags go on
+    here; motions that come from --rehearse are blamed on --rehearse, not --motions."""
+    il.train(tiny_config(steps=960), tmp_path / "run", log=lambda m: None)
+    state = il.load_checkpoint(tmp_path / "run", for_training=True)
+    state["config"]["backend"] = "warp"
+    il.save_checkpoint(tmp_path / "run" / "checkpoint.pt", state)
+    (tmp_path / "run" / "config.json").write_text(json.dumps(state["config"]))
+    monkeypatch.setitem(sys.modules, "mujoco_warp", None)      # as if not installed
+    rc, _, err = run_main(capsys, "--resume", tmp_path / "run")
+    assert rc == 2 and "--backend batch --device cpu" in err and len(err.splitlines()) == 1
+    rc, _, err = run_main(capsys, "--motions", "wave_left", "--mix-motions", "true",
+                          "--rehearse", "no_such_motion", "--run-dir", tmp_path / "r2")
+    assert rc == 2 and err.startswith("error: --rehearse: 'no_such_motion'"), err
