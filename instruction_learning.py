@@ -2011,6 +2011,7 @@ _LOADED: dict = {}     # (file stats, settings) -> (clip, report), filled by loa
 CLIP_CACHE = os.path.expanduser(os.environ.get(
     "INSTRUCTION_LEARNING_CACHE", str(Path.home() / ".cache" / "instruction_learning")))
 _CACHE_WARNED: list = []       # a cache that cannot be used is said once per process
+_PRUNED: list = []
 
 
 @functools.cache
@@ -2034,7 +2035,19 @@ def _cache_file(path: Path, settings: tuple) -> Path:
         digest.update(file.relative_to(path).as_posix().encode() if path.is_dir() else b"")
         digest.update(file.read_bytes())
     name = path.resolve().name.split(".")[0][:80]       # (a file name has at most 255 bytes)
-    return Path(CLIP_CACHE) / f"{name}-{digest.hexdigest()[:24]}.prepared"
+    return Path(CLIP_CACHE) / f"{name}-{_code_version()[:8]}{digest.hexdigest()[:16]}.prepared"
+
+
+def _prune_cache() -> None:
+    """Entries prepared by another version of the code can never be read again: remove them
+    (once per process, before its first entry is written)."""
+    if _CACHE_WARNED or _PRUNED:
+        return
+    _PRUNED.append(True)
+    for entry in Path(CLIP_CACHE).glob("*-*.prepared"):
+        if entry.is_file() and not entry.is_symlink() and \
+                entry.name.rsplit("-", 1)[1][:8] != _code_version()[:8]:
+            entry.unlink(missing_ok=True)
 
 
 def _cache_warning(text: str) -> None:
@@ -2063,6 +2076,7 @@ def _cached_read_motion(path: Path, settings: tuple):
         pass                                             # not there (or damaged): prepare it
     clip, report = _read_motion(path, None, *settings)
     try:
+        _prune_cache()
         with atomic_path(cache) as temporary, open(temporary, "wb") as f:   # whole, or not
             np.savez(f, name=clip.name, time=clip.time, joints=clip.joints,    # at all
                      pelvis_pos=clip.pelvis_pos, pelvis_quat=clip.pelvis_quat,

@@ -1087,6 +1087,14 @@ def test_the_clip_cache_s_corners_are_a_cache_s(tmp_path, monkeypatch):
     il._code_version.cache_clear()
     monkeypatch.undo()
     assert il._code_version() != key              # another MuJoCo: another key
+    # an entry of another code version is removed when the next one is written
+    old = clips / "old-0123456789abcdef01234567.prepared"
+    old.write_bytes(b"from another version")
+    monkeypatch.setattr(il, "CLIP_CACHE", str(clips))
+    monkeypatch.setattr(il, "_PRUNED", [])
+    _forget_in_process(path)
+    il.load_motion(path)
+    assert not old.exists() and len(list(clips.glob("*.prepared"))) == 1
 
 
 def test_a_clip_cache_that_cannot_be_written_is_skipped_with_a_warning(tmp_path, monkeypatch):
