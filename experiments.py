@@ -729,7 +729,7 @@ def ablation_config(base: Config, variant: str, motion: str, clip: Clip, seed: i
 def config_differences(state: dict, cfg) -> dict:
     """The settings in which a checkpoint's run differs from cfg, {name: (then, now)}, leaving
     out those a run may change on the way (threads, checkpoints, the planned curriculum)."""
-    ignore = ("threads", "torch_threads", "checkpoint_every", "curriculum")
+    ignore = ("threads", "torch_threads", "checkpoint_every", "curriculum")  # (torch_threads: old)
     return {k: (v, getattr(cfg, k)) for k, v in state["config"].items()
             if k not in ignore and hasattr(cfg, k) and v != getattr(cfg, k)}
 
@@ -1415,7 +1415,7 @@ def training_bounds(cfg: Config, physics_steps_per_s: float) -> dict:
         flop += 3 * forward - 2 * sizes[0] * sizes[1]
     per_update = cfg.buffer_size // cfg.num_envs * cfg.num_envs
     used = per_update // cfg.minibatch_size * cfg.minibatch_size / per_update
-    torch.set_num_threads(cfg.torch_threads or os.cpu_count())
+    torch.set_num_threads(cfg.threads or os.cpu_count())
     dtype = torch.bfloat16 if bf16 else torch.float32
     a, b = torch.randn(cfg.minibatch_size, 512, dtype=dtype), torch.randn(512, 512, dtype=dtype)
     reps, seconds = 100, []

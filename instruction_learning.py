@@ -182,6 +182,9 @@ class Config:
                                 "weighted by its slots (the generalist)")
     random_start: float = setting(0.0, "[0, 1]", "share of training episodes that start at a "
                                   "random frame (0: the reference system)")
+    failure_sampling: float = setting(0.0, "[0, 1]", "share of those random starts drawn "
+                                      "where training episodes fail, and of the motion weights "
+                                      "given by each motion's failures (0: uniform, the slots)")
     eval_every: int = setting(0, "[0, inf)", "evaluate every motion every this many steps of "
                               "training and at its end, as --eval does (0: never); evals.jsonl")
     eval_episodes: int = setting(10, "[1, 1000]", "episodes per motion of those evaluations")
@@ -207,8 +210,7 @@ class Config:
                            "(MuJoCo Warp, warp_backend.py; pip install -r requirements-warp.txt)")
     device: str = setting("cpu", "", "where warp steps the copies and the networks run: cpu "
                           "or cuda (a GPU; cuda:1 the second)")
-    threads: int = setting(0, "[0, inf)", "physics threads (0: all cores)")
-    torch_threads: int = setting(0, "[0, inf)", "threads for the networks (0: all cores)")
+    threads: int = setting(0, "[0, inf)", "physics threads and the PPO update's (0: all cores)")
     precision: str = setting("auto", "", "the actor's matrix products: bf16, fp32 or auto "
                              "(bf16 where the CPU has bf16 instructions)")
     checkpoint_every: int = setting(400_000, "[1, inf)", "steps between checkpoints")
@@ -441,6 +443,14 @@ class InstructionEnv:
         # reference system), at a later one (random_start) with the clip's own velocities.
         # Build these states once per clip; a reset is then one copy of a state row.
         self.start_states = [self._start_states(ref) for ref in self.refs]
+        # failure_sampling (ours): per clip, failures per bin (averaged, and since the last
+        # update), episodes ended and failed; the start distribution they give
+        bins = [int(np.ceil(len(r) * cfg.control_dt / BIN_SECONDS)) for r in self.refs]
+        self.failures = [np.zeros(b) for b in bins]
+        self.new_failures = [np.zeros(b) for b in bins]
+        self.ended, self.failed = np.zeros(len(self.clips)), np.zeros(len(self.clips))
+        self.failure_rates = np.zeros(len(self.clips))
+        self.start_weights = [None] * len(self.clips)
         self._reset()
 
     def _start_states(self, ref: np.ndarray) -> np.ndarray:
@@ -506,6 +516,8 @@ class InstructionEnv:
         if self.cfg.random_start:       # some episodes start at a random frame (not the last)
             late = self.rng.random(len(ids)) < self.cfg.random_start
             start[late] = self.rng.integers(0, last[late])
+            if self.cfg.failure_sampling:   # ... of those, some where episodes fail
+                self._failure_starts(c, start, late)
         self.clip_id[ids] = c
         self.step_count[ids] = self.start_step[ids] = start
         # The last step of a clip ends on its last frame; the step cap may come first.
@@ -515,6 +527,41 @@ class InstructionEnv:
             mine = c == clip
             self.batch.state[ids[mine]] = self.start_states[clip][start[mine]]
         self._one_clip = bool((self.clip_id == self.clip_id[0]).all())
+
+    def _failure_starts(self, c: np.ndarray, start: np.ndarray, late: np.ndarray) -> None:
+        """failure_sampling of the random starts: a bin drawn by failure_start_weights, a
+        frame uniformly within it (not the clip's last)."""
+        frames = int(round(BIN_SECONDS / self.cfg.control_dt))
+        chosen = late & (self.rng.random(len(c)) < self.cfg.failure_sampling)
+        for i in np.flatnonzero(chosen):
+            weights = self.start_weights[c[i]]
+            if weights is not None:
+                b = self.rng.choice(len(weights), p=weights)
+                start[i] = min(b * frames + self.rng.integers(frames), self.clip_last[c[i]] - 1)
+
+    def count_failures(self, term: np.ndarray, trunc: np.ndarray, k: np.ndarray) -> None:
+        """failure_sampling: the episodes that ended at this step, and where they failed."""
+        np.add.at(self.ended, self.clip_id[term | trunc], 1)
+        np.add.at(self.failed, self.clip_id[term], 1)
+        for c, kk in zip(self.clip_id[term], k[term]):
+            bins = self.new_failures[c]
+            bins[min(int(kk * self.cfg.control_dt / BIN_SECONDS), len(bins) - 1)] += 1
+
+    def update_sampling(self, slot_weights: np.ndarray | None) -> None:
+        """Once per PPO update (failure_sampling): fold the update's failures into the
+        averages, and redraw from them: start bins per clip, motion weights (mix_motions)."""
+        a = FAILURE_EMA
+        for c in range(len(self.clips)):
+            self.failures[c] = (1 - a) * self.failures[c] + a * self.new_failures[c]
+            self.new_failures[c][:] = 0.0
+            self.start_weights[c] = failure_start_weights(self.failures[c])
+        seen = self.ended > 0
+        self.failure_rates[seen] = (1 - a) * self.failure_rates[seen] + \
+            a * self.failed[seen] / self.ended[seen]
+        self.ended[:], self.failed[:] = 0.0, 0.0
+        if slot_weights is not None:
+            self.motion_weights = mixed_motion_weights(slot_weights, self.failure_rates,
+                                                       self.cfg.failure_sampling)
 
     # ------------------------------------------------------------------ step
     def step(self, u_nn: np.ndarray):
@@ -562,6 +609,8 @@ class InstructionEnv:
         # Truncated, not terminated, at the clip's end and at the step cap: the value of the
         # state that was reached still counts (the learner bootstraps from final_obs).
         trunc = ~term & (k_next >= self.episode_steps)
+        if cfg.failure_sampling:
+            self.count_failures(term, trunc, k_next)
 
         info = {"angle_deg": angle, "pos_err": pos_err, "fault": fault, "in_window": in_window,
                 "final_obs": obs}
@@ -639,6 +688,32 @@ def plan_curriculum(cfg: Config, clips: dict[str, Clip], log=print) -> tuple:
         f"{'they get' if hard else 'a hard motion would get'} two slots in a row, twice a "
         f"cycle (as the paper's golf and tennis); the others one slot each")
     return curriculum_pattern(list(clips), hard)
+
+
+# Failure-driven sampling (ours, not the paper's: failure_sampling > 0), after BeyondMimic's
+# adaptive sampling and PHC's hard-negative mining: each clip is cut into bins of BIN_SECONDS;
+# the terminations of training episodes in each bin are averaged over PPO updates
+# (FAILURE_EMA); a start bin weighs the failures in it and in the following bins
+# (FAILURE_KERNEL: a fall at second 4 was set up at seconds 2-3). Nothing is simulated for it:
+# the statistics are the training episodes'.
+BIN_SECONDS, FAILURE_EMA, FAILURE_KERNEL = 1.0, 0.2, (1.0, 0.5, 0.25)
+
+
+def failure_start_weights(failures: np.ndarray) -> np.ndarray | None:
+    """The distribution of episode starts over a clip's bins from its averaged failures per
+    bin: w_b = sum_k K_k f_(b+k); None where the clip has no failure (draw uniformly)."""
+    padded = np.concatenate([failures, np.zeros(len(FAILURE_KERNEL) - 1)])
+    w = sum(k * padded[i:i + len(failures)] for i, k in enumerate(FAILURE_KERNEL))
+    return w / w.sum() if w.sum() > 0 else None
+
+
+def mixed_motion_weights(slot_weights: np.ndarray, failure_rates: np.ndarray,
+                         share: float) -> np.ndarray:
+    """Motion weights: (1 - share) of the curriculum's slots, share by each motion's rate of
+    failed episodes (PHC: the motions the policy fails are drawn more often)."""
+    if failure_rates.sum() <= 0:
+        return slot_weights
+    return (1 - share) * slot_weights + share * failure_rates / failure_rates.sum()
 
 
 def curriculum_slot(cur: Curriculum, step: int) -> tuple[int, str, int]:
@@ -883,7 +958,7 @@ def ppo_update(run: Run, buf: dict[str, np.ndarray]) -> dict:
     import torch
     cfg = run.cfg
     T, N = buf["rewards"].shape
-    torch.set_num_threads(cfg.torch_threads or os.cpu_count())
+    torch.set_num_threads(cfg.threads or os.cpu_count())
     progress = run.step / cfg.steps
     lr = schedule(cfg.learning_rate, 0.0, progress)
     epsilon = schedule(cfg.clip_epsilon, EPSILON_END, progress)
@@ -921,6 +996,8 @@ def ppo_update(run: Run, buf: dict[str, np.ndarray]) -> dict:
 def train_one_update(run: Run, log=print) -> dict:
     """Collect a rollout, update the networks, log; a checkpoint every checkpoint_every."""
     rollout = collect_rollout(run)
+    if run.cfg.failure_sampling:        # ours: starts and motions where the episodes failed
+        run.env.update_sampling(run.slot_weights)
     row = log_update(run, ppo_update(run, rollout), log)
     if run.step - run.last_checkpoint >= run.cfg.checkpoint_every:
         save_run(run)
@@ -2248,7 +2325,7 @@ def load_motions(cfg: Config, spec: str | None = None, model: mujoco.MjModel | N
 
 # What may change when a run is resumed: how it uses the machine, and its length (--steps, to
 # extend a run: the schedules of the learning rate, epsilon and beta then stretch to the new end).
-RESUME_OVERRIDES = ("threads", "torch_threads", "checkpoint_every", "steps", "eval_every",
+RESUME_OVERRIDES = ("threads", "checkpoint_every", "steps", "eval_every",
                     "eval_episodes", "stop_at_bar", "backend", "device")
 
 
@@ -2282,6 +2359,7 @@ class Run:
     stop: str = ""                 # the name of the signal that asked the run to stop
     clips: dict = field(default_factory=dict)       # name -> Clip, as loaded (for evaluation)
     evals: list = field(default_factory=list)       # this run's evaluations, its evals.jsonl
+    slot_weights: np.ndarray = None  # mix_motions: the motion weights of the slots (rehearsal)
 
     @property
     def end(self) -> int:
@@ -2349,11 +2427,12 @@ def start_run(cfg: Config, run_dir: Path, resume: bool = False, log=print,
             log(f"rehearse: {n} motion{'s' * (n != 1)} beside them "
                 f"({', '.join(list(rehearsed)[:5])}{', ...' * (n > 5)}), {share:.0%} of the "
                 f"episodes")
+    slot_weights = None if env.motion_weights is None else env.motion_weights.copy()
     agent = make_agent(cfg).to(cfg.device)       # (device cuda: the networks on the GPU)
     optimizer = torch.optim.Adam(agent.parameters(), lr=cfg.learning_rate, eps=1e-5)
     run = Run(cfg, run_dir, env, cur, motions, agent, optimizer, RunningNorm(cfg.obs_size),
               rng, obs=None, ep_return=np.zeros(cfg.num_envs),
-              ep_length=np.zeros(cfg.num_envs, dtype=np.int64))
+              ep_length=np.zeros(cfg.num_envs, dtype=np.int64), slot_weights=slot_weights)
     if state is None and cfg.init_from:     # fine-tuning: what was learnt, a new schedule
         start = load_checkpoint(_resolve_file(cfg.init_from))
         try:
@@ -2372,6 +2451,8 @@ def start_run(cfg: Config, run_dir: Path, resume: bool = False, log=print,
         try:
             _restore(agent, optimizer, run.norm, state)
             rng.bit_generator.state = state["numpy_rng"]
+            if cfg.failure_sampling and "sampling" in state:    # where episodes failed
+                restore_sampling(run, state["sampling"])
             torch.set_rng_state(state["torch_rng"])
         except (CheckpointError, KeyError, TypeError, ValueError, RuntimeError) as error:
             raise CheckpointError(f"{run_dir / 'checkpoint.pt'}: cannot resume from it "
@@ -2430,6 +2511,33 @@ def edited_config(run_dir: Path, state: dict, config_class=Config, log=print) ->
     return edited
 
 
+def restore_sampling(run: Run, saved: dict) -> None:
+    """failure_sampling on resume: the averaged failures of the checkpoint, and the draws
+    they give."""
+    try:
+        failures = [np.array(f, dtype=float) for f in saved["failures"]]
+        rates = np.array(saved["failure_rates"], dtype=float)
+    except (KeyError, TypeError, ValueError) as error:
+        raise CheckpointError(f"its sampling statistics are damaged ({error})") from None
+    env = run.env
+    if [len(f) for f in failures] != [len(f) for f in env.failures] or \
+            rates.shape != env.failure_rates.shape or not all(
+                np.isfinite(f).all() and (f >= 0).all() for f in failures + [rates]):
+        raise CheckpointError("its sampling statistics do not fit the run's clips")
+    env.failures, env.failure_rates = failures, rates
+    env.start_weights = [failure_start_weights(f) for f in failures]
+    if run.slot_weights is not None:
+        env.motion_weights = mixed_motion_weights(run.slot_weights, rates,
+                                                  run.cfg.failure_sampling)
+
+
+def fails_most(run: Run) -> tuple[str, int] | None:
+    """failure_sampling: the motion and second where training episodes fail most."""
+    best = max(((f.max(), c, int(f.argmax())) for c, f in enumerate(run.env.failures)
+                if len(f)), default=(0, 0, 0))
+    return (run.motions[best[1]], int(best[2] * BIN_SECONDS)) if best[0] > 0 else None
+
+
 def save_run(run: Run, tag: str = "", log=print) -> None:
     """The run's checkpoint: networks, optimiser, observation statistics, random states."""
     import torch
@@ -2439,7 +2547,9 @@ def save_run(run: Run, tag: str = "", log=print) -> None:
         "obs_mean": torch.tensor(run.norm.mean), "obs_var": torch.tensor(run.norm.var),
         "obs_count": float(run.norm.count), "step": run.step, "iteration": run.iteration,
         "wall_seconds": run.wall_before + time.perf_counter() - run.started,
-        "numpy_rng": run.rng.bit_generator.state, "torch_rng": torch.get_rng_state()})
+        "numpy_rng": run.rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
+        "sampling": {"failures": [f.tolist() for f in run.env.failures],
+                     "failure_rates": run.env.failure_rates.tolist()}})
     run.last_checkpoint = run.step
     if tag:
         log(f"checkpoint saved ({tag}) at step {run.step:,}: {run.run_dir / 'checkpoint.pt'}")
@@ -2506,6 +2616,9 @@ def log_update(run: Run, update: dict, log=print) -> dict:
            **update}
     if cfg.mix_motions:     # per motion: [episodes ended, of them completed] in this update
         row["by_motion"], run.by_motion = dict(sorted(run.by_motion.items())), {}
+    where = fails_most(run) if cfg.failure_sampling else None
+    if where:               # failure_sampling: where the episodes fail most, motion and second
+        row["fails_most"] = {"motion": where[0], "second": where[1]}
     run.episodes_before += max(0, len(run.episodes) - EPISODE_WINDOW)
     run.episodes = recent
     try:
@@ -2522,7 +2635,9 @@ def log_update(run: Run, update: dict, log=print) -> dict:
             f"{max(run.end - run.step, 0) / max(rate, 1e-9) / 60:6.1f} min  reward "
             f"{row['episode_reward'] or 0:7.2f}  length {row['episode_length'] or 0:6.1f}  " +
             (f"motions mixed ({len(run.motions)})" if cfg.mix_motions else
-             f"motion {motion} (slot {slot + 1}/{len(run.cur.slots)}, phase {phase})"))
+             f"motion {motion} (slot {slot + 1}/{len(run.cur.slots)}, phase {phase})") +
+            (f"  fails most: {where[0]} at {where[1]}-{where[1] + BIN_SECONDS:g} s" if where
+             else ""))
     run.row = row
     return row
 
@@ -3189,7 +3304,8 @@ def load_checkpoint(path: str | os.PathLike, for_training: bool = False,
         raise fail(f"its config is invalid: {error}") from None
     known = {f.name for f in dataclasses.fields(config_class)}
     foreign = {k: v for k, v in state["config"].items()
-               if k not in known and FORMER_SETTINGS.get(k, not v) != v}
+               if k not in known and k != "torch_threads"        # (now threads: any value)
+               and FORMER_SETTINGS.get(k, not v) != v}
     if for_training and foreign:     # resumed without them, the run would change unseen
         raise fail(f"it was trained with settings this program does not have ("
                    f"{', '.join(f'{k} {v!r}' for k, v in foreign.items())}): a run of the "

@@ -1761,14 +1761,14 @@ def test_interrupt_saves_a_checkpoint_and_resume_continues(tmp_path):
     assert refused.returncode == 2 and "--resume continues the run with its own config" in \
         refused.stderr and "--k-b" in refused.stderr
     # resume with a budget just above where it stopped (--steps extends a run): it continues
-    proc = train_cli("--resume", str(run), "--threads", "1", "--torch-threads", "1",
+    proc = train_cli("--resume", str(run), "--threads", "1",
                      "--steps", str(stopped_at + 2000))
     out, _ = proc.communicate(timeout=300 * HANG)
     assert proc.returncode == 0, out
-    assert f"applied --threads 0 -> 1, --torch-threads 0 -> 1, --steps 200000 -> " \
+    assert f"applied --threads 0 -> 1, --steps 200000 -> " \
            f"{stopped_at + 2000}" in out
     assert f"resuming {run} at step {stopped_at:,}" in out
-    assert il.load_checkpoint(run)["config"]["torch_threads"] == 1
+    assert il.load_checkpoint(run)["config"]["threads"] == 1
     metrics = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     assert metrics[-1]["step"] > stopped_at
     steps = [m["step"] for m in metrics]
@@ -2640,7 +2640,7 @@ def copy_run(run, tmp_path):
 
 def tiny_config(**overrides):
     return il.Config(**{**dict(motions="wave_left", steps=1000, buffer_size=960,
-                               minibatch_size=480, num_envs=8, threads=1, torch_threads=1),
+                               minibatch_size=480, num_envs=8, threads=1),
                         **overrides})
 
 
@@ -3088,7 +3088,7 @@ def test_1_a_failed_update_keeps_the_last_good_checkpoint(capsys, tmp_path, monk
     run = tmp_path / "run"
     rc, out, err = run_main(capsys, "--motions", "wave_left", "--steps", 4000,
                             "--checkpoint-every", 960, "--run-dir", run, "--threads", 1,
-                            "--torch-threads", 1, *SMALL)
+                            *SMALL)
     assert rc == 3 and len(err.strip().splitlines()) == 1, err
     assert re.search(message, err) and "Traceback" not in err, err
     assert f"{run / 'checkpoint.pt'} keeps the last good checkpoint (step 960)" in err
@@ -3739,3 +3739,52 @@ def test_messages_blame_what_was_given(capsys, tmp_path, monkeypatch):
     rc, _, err = run_main(capsys, "--motions", "wave_left", "--mix-motions", "true",
                           "--rehearse", "no_such_motion", "--run-dir", tmp_path / "r2")
     assert rc == 2 and err.startswith("error: --rehearse: 'no_such_motion'"), err
+
+
+# ============================================================================== issue 35
+# Failure-driven sampling (ours): episode starts where training episodes fail.
+
+def test_failure_sampling_draws_starts_before_the_failures_and_motions_that_fail():
+    w = il.failure_start_weights(np.array([0.0, 0.0, 2.0, 0.0]))
+    np.testing.assert_allclose(w, np.array([0.5, 1.0, 2.0, 0.0]) / 3.5)   # K = 1, 0.5, 0.25
+    assert il.failure_start_weights(np.zeros(3)) is None                   # none: uniform
+    np.testing.assert_allclose(il.mixed_motion_weights(np.array([0.5, 0.5]),
+                                                       np.array([0.0, 1.0]), 0.5), [0.25, 0.75])
+    np.testing.assert_array_equal(il.mixed_motion_weights(np.array([0.5, 0.5]), np.zeros(2),
+                                                          0.5), [0.5, 0.5])
+    assert il.Config().failure_sampling == 0.0          # off in the paper's method
+    env = small_env(num_envs=64, random_start=1.0, failure_sampling=1.0)   # the 10 s stand
+    env.start_weights[0] = np.eye(len(env.failures[0]))[3]                 # all on second 3
+    env.reset()
+    assert ((env.start_step >= 150) & (env.start_step < 200)).all()
+    # a fall at step k counts in bin k * dt; an update folds it into the average
+    term, trunc = np.zeros(64, bool), np.zeros(64, bool)
+    term[:4], trunc[4:6] = True, True
+    env.count_failures(term, trunc, np.full(64, 260))
+    assert env.new_failures[0][5] == 4 and env.failed[0] == 4 and env.ended[0] == 6
+    env.update_sampling(None)
+    assert env.failures[0][5] == pytest.approx(il.FAILURE_EMA * 4)
+    assert env.start_weights[0].argmax() == 5 and env.start_weights[0][3] > 0
+    assert env.failure_rates[0] == pytest.approx(il.FAILURE_EMA * 4 / 6)
+    plain = small_env(num_envs=4, random_start=1.0)     # off: no statistics kept
+    plain.step(np.zeros((4, 19)))
+    assert plain.ended.sum() == 0
+
+
+@pytest.mark.slow
+def test_failure_sampling_statistics_are_saved_and_survive_resume(tmp_path):
+    lines = []
+    cfg = tiny_config(motions="golf", steps=1920, random_start=0.5, failure_sampling=0.5,
+                      init_log_std=0.5)             # (noisy: episodes fall)
+    il.train(cfg, tmp_path / "run", log=lines.append)
+    state = il.load_checkpoint(tmp_path / "run", for_training=True)
+    failures = state["sampling"]["failures"]
+    assert len(failures) == 1 and sum(failures[0]) > 0
+    assert any("fails most: golf at" in line for line in lines)
+    rows = il.read_metrics(tmp_path / "run")
+    assert rows[-1]["fails_most"]["motion"] == "golf"
+    with il.training_run(il.Config(), tmp_path / "run", resume=True, log=lambda m: None,
+                         resume_overrides={"steps": 2880}) as run:
+        np.testing.assert_allclose(run.env.failures[0], failures[0])
+        assert run.env.start_weights[0] is not None
+        run.stop = "SIGINT"                          # (end it here)
