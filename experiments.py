@@ -42,6 +42,7 @@ from instruction_learning import (  # noqa: F401  (the method's public functions
     PLANTED_TOL, POLICY_KEYS, RESUME_OVERRIDES, SCENE_XML, add_config_flags, anchor_planted_feet,
     EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_TRAINING_FAILED, TrainingError,
     in_interval, BackendError, check_device, exit_code, read_evals, Interrupted, one_line_errors,
+    failure_start_weights,
     EVALUATION_SETTINGS,
     append_jsonl, atomic_path, check_output, collect_rollout, config_from_args, evaluate,
     evaluate_clip, find_motion, given_settings, h1_kinematics, load_checkpoint, load_model,
@@ -630,7 +631,54 @@ def paper_figures(run_dir: str | os.PathLike, checkpoint: str | os.PathLike | No
     fig.suptitle("Fig. 6: tracking error over time")
     fig.tight_layout()
     save(fig, "fig6_error_over_time")
+    state = load_checkpoint(checkpoint)
+    if state.get("sampling") and any(sum(f) for f in state["sampling"]["failures"]):
+        start_distribution_figure(state, out_dir / "start_distribution.png", log)
     return evaluation
+
+
+def start_distribution(state: dict) -> dict[str, np.ndarray]:
+    """A --failure-sampling run's checkpoint: per motion, the probability of each second of
+    the clip as the start of a random-start episode, as the run draws it now (1 - share
+    uniform over the frames, share by il.failure_start_weights of its averaged failures)."""
+    share = state["config"].get("failure_sampling", 0.0)
+    out = {}
+    for name, failures in zip(state["sampling"]["motions"], state["sampling"]["failures"]):
+        failures = np.array(failures, dtype=float)
+        uniform = np.full(len(failures), 1.0 / len(failures))
+        weights = failure_start_weights(failures)
+        out[name] = uniform if weights is None else (1 - share) * uniform + share * weights
+    return out
+
+
+def start_distribution_figure(state: dict, path: str | os.PathLike, log=print) -> None:
+    """The drawn start distribution over each clip (bars, per second) and where the training
+    episodes fail (dots): the curriculum adapting to the policy (issue 35)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    drawn = start_distribution(state)
+    failing = [n for n, f in zip(state["sampling"]["motions"], state["sampling"]["failures"])
+               if sum(f)] or list(drawn)
+    shown = failing[:8]
+    fig, axes = plt.subplots(len(shown), 1, figsize=(8, 1.6 * len(shown) + 0.6), squeeze=False)
+    for ax, name in zip(axes[:, 0], shown):
+        i = state["sampling"]["motions"].index(name)
+        p = drawn[name]
+        ax.bar(np.arange(len(p)), p, width=0.9, align="edge", label="start drawn")
+        f = np.array(state["sampling"]["failures"][i])
+        if f.max() > 0:
+            ax.plot(np.arange(len(f)) + 0.5, f / f.max() * p.max(), "o", color="C3",
+                    label="failures (scaled)")
+        ax.set_ylabel(name, fontsize=8)
+    axes[-1, 0].set_xlabel("second of the clip")
+    axes[0, 0].legend(fontsize=7, loc="upper right")
+    fig.suptitle(f"Random starts at step {state['step']:,}: where the training episodes fail")
+    fig.tight_layout()
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    log(f"wrote {path}")
 
 
 # =============================================================================================

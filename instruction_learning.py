@@ -2489,11 +2489,13 @@ def start_run(cfg: Config, run_dir: Path, resume: bool = False, log=print,
 
 
 def edited_config(run_dir: Path, state: dict, config_class=Config, log=print) -> dict:
-    """What a hand edit of run_dir/config.json changed from the checkpoint's settings: used
-    where a resume may change a setting (RESUME_OVERRIDES, said), refused elsewhere."""
+    """What a hand edit of run_dir/config.json (newer than the checkpoint) changed from the
+    checkpoint's settings: used where a resume may change a setting (RESUME_OVERRIDES, said),
+    refused elsewhere."""
     path = run_dir / "config.json"
-    if not path.is_file():
-        return {}
+    if not path.is_file() or \
+            path.stat().st_mtime_ns <= (run_dir / "checkpoint.pt").stat().st_mtime_ns:
+        return {}              # (written with the checkpoint, or before it: not an edit)
     known = {f.name for f in dataclasses.fields(config_class)}
     edited = {k: v for k, v in read_json(path).items()
               if k in known and k in state["config"] and state["config"][k] != v}
@@ -2548,7 +2550,8 @@ def save_run(run: Run, tag: str = "", log=print) -> None:
         "obs_count": float(run.norm.count), "step": run.step, "iteration": run.iteration,
         "wall_seconds": run.wall_before + time.perf_counter() - run.started,
         "numpy_rng": run.rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
-        "sampling": {"failures": [f.tolist() for f in run.env.failures],
+        "sampling": {"motions": list(run.motions),
+                     "failures": [f.tolist() for f in run.env.failures],
                      "failure_rates": run.env.failure_rates.tolist()}})
     run.last_checkpoint = run.step
     if tag:

@@ -2650,7 +2650,7 @@ def test_a_fresh_run_refuses_a_folder_that_holds_a_run(capsys, tmp_path, tiny_ru
     before = snapshot(run)
     rc, _, err = run_main(capsys, "--motions", "wave_left", "--steps", "1000", "--run-dir", run,
                           *SMALL)
-    assert rc == 2 and "already holds a training run (checkpoint.pt, metrics.jsonl)" in err
+    assert rc == 2 and "already holds a training run (config.json, metrics.jsonl, checkpoint.pt)" in err
     assert f"--resume {run}" in err and len(err.strip().splitlines()) == 1
     assert snapshot(run) == before
     (run / "afile").write_text("x")
@@ -3783,6 +3783,10 @@ def test_failure_sampling_statistics_are_saved_and_survive_resume(tmp_path):
     assert any("fails most: golf at" in line for line in lines)
     rows = il.read_metrics(tmp_path / "run")
     assert rows[-1]["fails_most"]["motion"] == "golf"
+    drawn = ex.start_distribution(state)["golf"]
+    assert drawn.sum() == pytest.approx(1.0) and drawn.max() > 1.0 / len(drawn)
+    ex.start_distribution_figure(state, tmp_path / "starts.png", log=lambda m: None)
+    assert (tmp_path / "starts.png").stat().st_size > 5000
     with il.training_run(il.Config(), tmp_path / "run", resume=True, log=lambda m: None,
                          resume_overrides={"steps": 2880}) as run:
         np.testing.assert_allclose(run.env.failures[0], failures[0])
