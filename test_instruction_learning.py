@@ -3792,3 +3792,25 @@ def test_failure_sampling_statistics_are_saved_and_survive_resume(tmp_path):
         np.testing.assert_allclose(run.env.failures[0], failures[0])
         assert run.env.start_weights[0] is not None
         run.stop = "SIGINT"                          # (end it here)
+
+
+# ============================================================================== issue 36
+
+@pytest.mark.slow
+@pytest.mark.parametrize("system, expected", [("Darwin", "None"), ("Windows", "None"),
+                                              ("Linux", "egl")])
+def test_every_notebook_s_first_cell_picks_the_renderer_of_its_platform(system, expected):
+    """MUJOCO_GL=egl exists only on Linux (mujoco refuses it elsewhere): each notebook's first
+    cell sets it only on a Linux without a display (this machine), else leaves MuJoCo's own."""
+    cells = []
+    for path in sorted((Path(il.__file__).parent / "notebooks").glob("*.ipynb")):
+        first = next(c for c in json.loads(path.read_text())["cells"] if c["cell_type"] == "code")
+        cells.append("".join(first["source"]))
+    code = (f"import platform; platform.system = lambda: {system!r}\n" +
+            "\n".join(cells) + "\nimport os; print(os.environ.get('MUJOCO_GL'))")
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "DISPLAY")}
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                            cwd=Path(il.__file__).parent / "notebooks", env=env,
+                            timeout=120 * HANG)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip().splitlines()[-1] == expected
