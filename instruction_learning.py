@@ -3,7 +3,8 @@
 Reimplements, in one file, "Learning Whole-body Motion Control through Instruction Learning
 and Human Motion Data" (Xu, Chen, Ye, Xing). A Unitree H1 (19 joints, MuJoCo model in h1/)
 imitates human motion: the joint targets are a feedforward u_ff taken from a retargeted motion
-clip plus a bounded, low-pass filtered feedback u_fb from a policy network (Eqs. 3-4); the
+clip plus a low-pass filtered feedback u_fb from a policy network (Eqs. 3-4; bounded to
+[-1, 1] as the reference system clips the network's output); the
 reward only asks the robot to stay alive and keep its pelvis near the reference (Eq. 5); an
 episode ends when the pelvis drifts too far (Eq. 6).
 
@@ -141,8 +142,9 @@ class Config:
     k_p: float = setting(1.0, "[0, 1000]", "Eq. (5): weight per metre of position error")
     max_angle_deg: float = setting(30.0, "(0, 180]", "Eq. (6): the largest orientation error")
     max_pos_err: float = setting(0.3, "(0, 100]", "Eq. (6): the largest position error, m")
-    switch_window: int = setting(3, "[0, inf)", "Sec. 2.3: W steps after each episode start "
-                                 "with the alive reward only and no termination")
+    switch_window: int = setting(3, "[0, inf)", "Sec. 2.3's window: W steps after each episode "
+                                 "start (the reference system's choice) with the alive "
+                                 "reward only and no termination (the reference's too)")
     hold_pelvis: bool = setting(True, "", "weld the pelvis to its reference in the switching "
                                 "window (as the reference system)")
     max_episode_steps: int = setting(1000, "[1, inf)", "truncate an episode after this many "
