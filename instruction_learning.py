@@ -960,6 +960,9 @@ def ppo_update(run: Run, buf: dict[str, np.ndarray]) -> dict:
     import torch
     cfg = run.cfg
     T, N = buf["rewards"].shape
+    if T * N < cfg.minibatch_size:       # (no minibatch would fit: no step, no error)
+        raise ValueError(f"the rollout holds {T * N} samples, fewer than one minibatch "
+                         f"({cfg.minibatch_size}): give a smaller minibatch_size")
     torch.set_num_threads(cfg.threads or os.cpu_count())
     progress = run.step / cfg.steps
     lr = schedule(cfg.learning_rate, 0.0, progress)
