@@ -3806,7 +3806,10 @@ def test_every_notebook_s_first_cell_picks_the_renderer_of_its_platform(system, 
     for path in sorted((Path(il.__file__).parent / "notebooks").glob("*.ipynb")):
         first = next(c for c in json.loads(path.read_text())["cells"] if c["cell_type"] == "code")
         cells.append("".join(first["source"]))
-    code = (f"import platform; platform.system = lambda: {system!r}\n" +
+    # (torch picks its own library files by platform.system(): loaded before the pretence;
+    # mujoco, whose MUJOCO_GL check is what a Mac or Windows student meets, after it)
+    code = ("import torch, matplotlib.pyplot\n"
+            f"import platform; platform.system = lambda: {system!r}\n" +
             "\n".join(cells) + "\nimport os; print(os.environ.get('MUJOCO_GL'))")
     env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "DISPLAY")}
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
