@@ -42,7 +42,7 @@ from instruction_learning import (  # noqa: F401  (the method's public functions
     PLANTED_TOL, POLICY_KEYS, RESUME_OVERRIDES, SCENE_XML, add_config_flags, anchor_planted_feet,
     EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_TRAINING_FAILED, TrainingError,
     in_interval, BackendError, check_device, exit_code, read_evals, Interrupted, one_line_errors,
-    failure_start_weights,
+    failure_start_weights, interrupted_exit,
     EVALUATION_SETTINGS,
     append_jsonl, atomic_path, check_output, collect_rollout, config_from_args, evaluate,
     evaluate_clip, find_motion, given_settings, h1_kinematics, load_checkpoint, load_model,
@@ -2032,9 +2032,7 @@ def main(argv: list[str] | None = None) -> int:
         print("interrupted (Ctrl-C)", file=sys.stderr)
         return EXIT_INTERRUPTED
     except Interrupted as stop:           # Ctrl-C or SIGTERM while a training was starting
-        print(f"interrupted ({stop}) before training began; nothing was written",
-              file=sys.stderr)
-        return 128 + signal.Signals[str(stop)]
+        return interrupted_exit(stop)
 
 
 if __name__ == "__main__":

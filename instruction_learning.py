@@ -3495,9 +3495,14 @@ def main(argv: list[str] | None = None) -> int:
         print("interrupted (Ctrl-C); nothing was written", file=sys.stderr)
         return EXIT_INTERRUPTED
     except Interrupted as stop:  # Ctrl-C or SIGTERM while a training was starting
-        print(f"interrupted ({stop}) before training began; nothing was written",
-              file=sys.stderr)
-        return 128 + signal.Signals[str(stop)]
+        return interrupted_exit(stop)
+
+
+def interrupted_exit(stop: Interrupted) -> int:
+    """One line for a training interrupted while it started; 128 + the signal's number."""
+    import signal
+    print(f"interrupted ({stop}) before training began; nothing was written", file=sys.stderr)
+    return 128 + signal.Signals[str(stop)]
 
 
 def _unknown_flag(parser: argparse.ArgumentParser, argv: list[str]) -> str | None:
