@@ -2036,4 +2036,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    code = main()
+    import signal               # (a Ctrl-C while the interpreter shuts down: nothing to stop)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    sys.exit(code)

@@ -35,6 +35,14 @@ degrees are the reference system's choice (it adds k_b u_fb to joint targets in 
 
 from __future__ import annotations
 
+import os
+import sys
+
+if __name__ == "__main__":   # Ctrl-C while the libraries load: one line, no traceback
+    import signal
+    signal.signal(signal.SIGINT, lambda *_: os._exit(
+        print("interrupted (Ctrl-C); nothing was written", file=sys.stderr) or 130))
+
 import argparse
 import contextlib
 import copy
@@ -43,20 +51,13 @@ import errno
 import functools
 import json
 import numbers
-import os
 import re
-import sys
 import tempfile
 import time
 import warnings
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
-
-if __name__ == "__main__":   # Ctrl-C while the libraries below load: one line, no traceback
-    import signal
-    signal.signal(signal.SIGINT, lambda *_: os._exit(
-        print("interrupted (Ctrl-C); nothing was written", file=sys.stderr) or 130))
 
 import mujoco
 import mujoco.batch
@@ -3577,4 +3578,7 @@ def _main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    code = main()
+    import signal               # (a Ctrl-C while the interpreter shuts down: nothing to stop)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    sys.exit(code)

@@ -3698,22 +3698,22 @@ def test_signals_at_any_moment_end_with_one_line_and_leave_nothing(tmp_path):
     import time as time_
     proc = subprocess.Popen([sys.executable, "instruction_learning.py", "--help"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time_.sleep(0.3)                                    # (importing mujoco and numpy)
+    time_.sleep(0.5)                # (past the interpreter's start: importing the libraries)
     proc.send_signal(signal_.SIGINT)
     out, err = proc.communicate(timeout=60 * HANG)
     assert "Traceback" not in err and len(err.strip().splitlines()) <= 1, err
     assert proc.returncode in (0, 130)                  # (0: it had printed its help already)
     clip = tmp_path / "long.clip.npz"
-    il.save_clip(_waving_clip(seconds=60.0), clip, source="test")
+    il.save_clip(_waving_clip(seconds=300.0), clip, source="test")   # (seconds to prepare)
     run = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, "instruction_learning.py", "--motions", str(clip),
-                             "--steps", "960", "--run-dir", str(run), *SMALL],
+                             "--steps", "100000", "--run-dir", str(run), *SMALL],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=dict(os.environ, INSTRUCTION_LEARNING_CACHE=""))
-    for _ in range(600):                                # until the run folder is claimed
+    for _ in range(3000):                               # until the run folder is claimed
         if (run / "run.lock").exists():
             break
-        time_.sleep(0.05)
+        time_.sleep(0.01)
     proc.send_signal(signal_.SIGTERM)
     out, err = proc.communicate(timeout=120 * HANG)
     assert proc.returncode == 143 and "Traceback" not in err, (out, err)
