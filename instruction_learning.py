@@ -1206,10 +1206,10 @@ def evaluate(checkpoint: str | None, motions: str | list[str], clips_dir: str, e
         cfg = dataclasses.replace(cfg, **overrides)
     cfg = dataclasses.replace(cfg, clips=clips_dir)
     paths = motion_paths(motions, clips_dir)
-    results = {}
+    clips, results = load_motions(cfg, motions, log=log), {}
     log(f"{'motion':30s} {'done':>7s} {'pos err mean/max (m)':>21s} "
         f"{'rot err mean/max (deg)':>23s} {'joint dev (deg)':>15s}")
-    for name, clip in load_motions(cfg, motions).items():
+    for name, clip in clips.items():
         r = evaluate_clip(cfg, clip, agent, norm, episodes)
         r["clip"] = str(paths[name])
         results[name] = r
@@ -2084,8 +2084,9 @@ def load_motion(path: str | os.PathLike, model: mujoco.MjModel | None = None,
 
 _LOADED: dict = {}     # (file stats, settings) -> (clip, report), filled by load_motion
 
+
 # --- the clip cache: a prepared clip kept on disk, so the next process reads it in milliseconds
-# (a fine-tune rehearses 66 clips; retargeting them again took 2.4 min on the 2-core machine).
+# (a fine-tune rehearses 66 clips: 63 s to retarget one by one on 2 cores, 40 s side by side).
 # The key is the file's bytes, the settings, the source of the preamble (joint names) and of
 # the clip and motion-data sections (found by their titles), MuJoCo's version and the robot
 # model: an edit to any of them prepares the clip afresh. Entries end in .prepared (not .npz:
@@ -2167,6 +2168,43 @@ def _cached_read_motion(path: Path, settings: tuple):
     except (OSError, OutputError) as error:
         _cache_warning(f"not written ({getattr(error, 'strerror', None) or error})")
     return clip, report
+
+
+def prepare_side_by_side(paths: list, settings: tuple, log=print) -> None:
+    """The motion files not yet in the clip cache prepared into it side by side, one process
+    per core (a fresh fine-tune rehearses 66 clips of 1-2 s each). Each process runs the same
+    _cached_read_motion, so the clips are those prepared one after the other; a file a worker
+    cannot read is left to the caller, which reports it."""
+    if not CLIP_CACHE:
+        return
+    todo = [str(path) for path in dict.fromkeys(Path(p) for p in paths) if path.exists()
+            and _file_key(path) + settings not in _LOADED
+            and not _cache_file(path, settings).is_file()]
+    workers = min(len(todo), os.cpu_count() or 1)
+    if workers < 2:
+        return
+    import subprocess
+    log(f"preparing {len(todo)} clips on {workers} cores (once: the clip cache {CLIP_CACHE} "
+        f"keeps them)")
+    env = dict(os.environ, INSTRUCTION_LEARNING_CACHE=CLIP_CACHE,
+               PYTHONPATH=os.pathsep.join([str(HERE), os.environ.get("PYTHONPATH", "")]))
+    command = [sys.executable, "-c", "import sys, instruction_learning as il; "
+               "il._prepare_files(sys.argv[1:])", json.dumps(settings)]
+    workers = [subprocess.Popen(command + todo[i::workers], env=env, stdout=subprocess.DEVNULL,
+                                stderr=subprocess.DEVNULL) for i in range(workers)]
+    try:
+        for worker in workers:
+            worker.wait()
+    finally:
+        for worker in workers:        # Ctrl-C: the workers end with the caller
+            worker.kill()
+
+
+def _prepare_files(args: list[str]) -> None:     # a worker of prepare_side_by_side
+    dt, prepare = json.loads(args[0])             # the settings, (None or float, bool)
+    for path in args[1:]:
+        with contextlib.suppress(Exception):
+            _cached_read_motion(Path(path), (dt, prepare))
 
 
 def _file_key(path: Path) -> tuple:
@@ -2310,11 +2348,14 @@ def motion_paths(spec: str, clips_dir: str | os.PathLike = CLIPS_DIR, flag: str 
 
 
 def load_motions(cfg: Config, spec: str | None = None, model: mujoco.MjModel | None = None,
-                 flag: str = "--motions") -> dict[str, Clip]:
+                 flag: str = "--motions", log=print) -> dict[str, Clip]:
     """The clips of a motion set (cfg.motions by default), each named as in motion_paths and
     prepared as the config says (prepare_clips)."""
+    paths = motion_paths(spec or cfg.motions, cfg.clips, flag)
+    if model is None:
+        prepare_side_by_side(list(paths.values()), (None, cfg.prepare_clips), log)
     clips = {}
-    for name, path in motion_paths(spec or cfg.motions, cfg.clips, flag).items():
+    for name, path in paths.items():
         clip, _ = load_motion(path, model, prepare=cfg.prepare_clips)
         check_clip_length(clip, cfg.control_dt, path)
         clip.name = name

@@ -1051,6 +1051,36 @@ def test_a_prepared_clip_is_kept_on_disk_and_read_back_the_same(tmp_path, monkey
     assert il._cache_file(path, settings) != cached[0]
 
 
+def test_clips_prepared_side_by_side_are_those_prepared_one_by_one(tmp_path, monkeypatch):
+    """A motion set not yet in the clip cache is prepared by one worker process per core
+    (issue 36: a fresh fine-tune's 66 rehearsed clips); the clips are the same as one process
+    makes them, and a malformed file among them gets its own message from load_motions."""
+    folder = tmp_path / "motions"
+    folder.mkdir()
+    for name in ("punches", "reach_forward", "march"):
+        (folder / f"{name}.npz").write_bytes((LIBRARY / f"{name}.npz").read_bytes())
+    monkeypatch.setattr(il, "CLIP_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setattr(il.os, "cpu_count", lambda: 2)
+    said = []
+    cfg = il.Config(motions=str(folder))
+    side_by_side = il.load_motions(cfg, log=said.append)
+    assert said and said[0].startswith("preparing 3 clips on 2 cores")
+    assert len(list((tmp_path / "cache").glob("*.prepared"))) == 3   # the workers wrote them
+    for path in folder.iterdir():
+        _forget_in_process(path)
+    monkeypatch.setattr(il, "CLIP_CACHE", "")                        # one by one, no cache
+    one_by_one = il.load_motions(cfg, log=said.append)
+    assert len(said) == 1 and list(side_by_side) == list(one_by_one)
+    for name, clip in one_by_one.items():
+        for key in ("time", "joints", "pelvis_pos", "pelvis_quat"):
+            np.testing.assert_array_equal(getattr(side_by_side[name], key), getattr(clip, key))
+    # a file no worker can read: the caller's own message, naming it
+    (folder / "broken.npz").write_bytes(b"not a zip file")
+    monkeypatch.setattr(il, "CLIP_CACHE", str(tmp_path / "cache2"))
+    with pytest.raises(il.MotionFileError, match="broken.npz"):
+        il.load_motions(cfg, log=said.append)
+
+
 def test_the_clip_cache_s_corners_are_a_cache_s(tmp_path, monkeypatch):
     """Issue 34: an entry of any kind that is not a plain file is passed over (one warning);
     a quoted tilde is the home folder; a cache in the clips folder is not read as clips; a
