@@ -2036,7 +2036,11 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    code = main()
-    import signal               # (a Ctrl-C while the interpreter shuts down: nothing to stop)
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    import signal
+    try:
+        code = main()
+    except SystemExit as done:  # --help, argparse's errors: past them too, Ctrl-C is ignored
+        code = done.code
+    finally:                    # (a Ctrl-C while the interpreter shuts down: nothing to stop)
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
     sys.exit(code)

@@ -550,9 +550,10 @@ class InstructionEnv:
             bins = self.new_failures[c]
             bins[min(int(kk * self.cfg.control_dt / BIN_SECONDS), len(bins) - 1)] += 1
 
-    def update_sampling(self, slot_weights: np.ndarray | None) -> None:
+    def update_sampling(self, slot_weights: np.ndarray | None, own: int | None = None) -> None:
         """Once per PPO update (failure_sampling): fold the update's failures into the
-        averages, and redraw from them: start bins per clip, motion weights (mix_motions)."""
+        averages, and redraw from them: start bins per clip, motion weights (mix_motions;
+        own: mixed_motion_weights's)."""
         a = FAILURE_EMA
         for c in range(len(self.clips)):
             self.failures[c] = (1 - a) * self.failures[c] + a * self.new_failures[c]
@@ -564,7 +565,7 @@ class InstructionEnv:
         self.ended[:], self.failed[:] = 0.0, 0.0
         if slot_weights is not None:
             self.motion_weights = mixed_motion_weights(slot_weights, self.failure_rates,
-                                                       self.cfg.failure_sampling)
+                                                       self.cfg.failure_sampling, own)
 
     # ------------------------------------------------------------------ step
     def step(self, u_nn: np.ndarray):
@@ -711,12 +712,19 @@ def failure_start_weights(failures: np.ndarray) -> np.ndarray | None:
 
 
 def mixed_motion_weights(slot_weights: np.ndarray, failure_rates: np.ndarray,
-                         share: float) -> np.ndarray:
+                         share: float, own: int | None = None) -> np.ndarray:
     """Motion weights: (1 - share) of the curriculum's slots, share by each motion's rate of
-    failed episodes (PHC: the motions the policy fails are drawn more often)."""
-    if failure_rates.sum() <= 0:
+    failed episodes (PHC: the motions the policy fails are drawn more often). Fine-tuning: only
+    the run's own motions (the first `own`) are redistributed; the rehearsed keep their share."""
+    own = len(slot_weights) if own is None else own
+    rates = failure_rates[:own]
+    if rates.sum() <= 0:
         return slot_weights
-    return (1 - share) * slot_weights + share * failure_rates / failure_rates.sum()
+    if own == len(slot_weights):
+        return (1 - share) * slot_weights + share * rates / rates.sum()
+    weights = slot_weights.copy()
+    weights[:own] = (1 - share) * weights[:own] + share * weights[:own].sum() * rates / rates.sum()
+    return weights
 
 
 def curriculum_slot(cur: Curriculum, step: int) -> tuple[int, str, int]:
@@ -1003,7 +1011,7 @@ def train_one_update(run: Run, log=print) -> dict:
     """Collect a rollout, update the networks, log; a checkpoint every checkpoint_every."""
     rollout = collect_rollout(run)
     if run.cfg.failure_sampling:        # ours: starts and motions where the episodes failed
-        run.env.update_sampling(run.slot_weights)
+        run.env.update_sampling(run.slot_weights, len(run.clips))
     row = log_update(run, ppo_update(run, rollout), log)
     if run.step - run.last_checkpoint >= run.cfg.checkpoint_every:
         save_run(run)
@@ -2479,7 +2487,8 @@ def start_run(cfg: Config, run_dir: Path, resume: bool = False, log=print,
     optimizer = torch.optim.Adam(agent.parameters(), lr=cfg.learning_rate, eps=1e-5)
     run = Run(cfg, run_dir, env, cur, motions, agent, optimizer, RunningNorm(cfg.obs_size),
               rng, obs=None, ep_return=np.zeros(cfg.num_envs),
-              ep_length=np.zeros(cfg.num_envs, dtype=np.int64), slot_weights=slot_weights)
+              ep_length=np.zeros(cfg.num_envs, dtype=np.int64), slot_weights=slot_weights,
+              clips=clips)
     if state is None and cfg.init_from:     # fine-tuning: what was learnt, a new schedule
         start = load_checkpoint(_resolve_file(cfg.init_from))
         try:
@@ -2522,7 +2531,6 @@ def start_run(cfg: Config, run_dir: Path, resume: bool = False, log=print,
         log(f"note: training runs whole PPO updates of "
             f"{cfg.buffer_size // cfg.num_envs * cfg.num_envs:,} steps; it ends at step "
             f"{run.end:,}")
-    run.clips = clips
     if state is not None:     # the evaluations of the policies up to the checkpoint's
         repair_jsonl(run_dir / "evals.jsonl", run.step, log)
         run.evals = read_evals(run_dir)
@@ -2577,13 +2585,14 @@ def restore_sampling(run: Run, saved: dict) -> None:
     env.start_weights = [failure_start_weights(f) for f in failures]
     if run.slot_weights is not None:
         env.motion_weights = mixed_motion_weights(run.slot_weights, rates,
-                                                  run.cfg.failure_sampling)
+                                                  run.cfg.failure_sampling, len(run.clips))
 
 
 def fails_most(run: Run) -> tuple[str, int] | None:
-    """failure_sampling: the motion and second where training episodes fail most."""
+    """failure_sampling: the motion and second where training episodes fail most (of the
+    run's own motions: not a rehearsed one)."""
     best = max(((f.max(), c, int(f.argmax())) for c, f in enumerate(run.env.failures)
-                if len(f)), default=(0, 0, 0))
+                if len(f) and c < len(run.clips)), default=(0, 0, 0))
     return (run.motions[best[1]], int(best[2] * BIN_SECONDS)) if best[0] > 0 else None
 
 
@@ -3619,7 +3628,11 @@ def _main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    code = main()
-    import signal               # (a Ctrl-C while the interpreter shuts down: nothing to stop)
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    import signal
+    try:
+        code = main()
+    except SystemExit as done:  # --help, argparse's errors: past them too, Ctrl-C is ignored
+        code = done.code
+    finally:                    # (a Ctrl-C while the interpreter shuts down: nothing to stop)
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
     sys.exit(code)

@@ -3782,6 +3782,11 @@ def test_failure_sampling_draws_starts_before_the_failures_and_motions_that_fail
                                                        np.array([0.0, 1.0]), 0.5), [0.25, 0.75])
     np.testing.assert_array_equal(il.mixed_motion_weights(np.array([0.5, 0.5]), np.zeros(2),
                                                           0.5), [0.5, 0.5])
+    # fine-tuning: the run's own motions (the first `own`) share their 60 % by failure; the
+    # rehearsed ones keep theirs, however often they fail
+    np.testing.assert_allclose(il.mixed_motion_weights(np.array([0.3, 0.3, 0.2, 0.2]),
+                                                       np.array([0.0, 1.0, 1.0, 1.0]), 1.0, own=2),
+                               [0.0, 0.6, 0.2, 0.2])
     assert il.Config().failure_sampling == 0.0          # off in the paper's method
     env = small_env(num_envs=64, random_start=1.0, failure_sampling=1.0)   # the 10 s stand
     env.start_weights[0] = np.eye(len(env.failures[0]))[3]                 # all on second 3
