@@ -2046,7 +2046,7 @@ def test_pelvis_error_parts_splits_the_error_and_sees_the_policy_re_place_its_fe
 
 
 @pytest.mark.slow
-def test_shipped_generalist_plays_golf_and_tennis_by_path_within_the_papers_bars(tmp_path):
+def test_shipped_generalist_plays_golf_and_tennis_by_path_within_the_bar(tmp_path):
     """The generalist (shipped/generalist/) evaluated on clips given by path: golf and tennis
     10/10 within 0.10 m and 10 degrees mean error, as its eval.json says (to 1 cm: other
     CPUs round differently and ten seconds of physics amplify it), and `play` by path."""
