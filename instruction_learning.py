@@ -113,9 +113,11 @@ PRESETS = {
     "class": {"mix_motions": True, "random_start": 0.5, "init_log_std": -1.0,
               "k_r": 0.03, "steps": 4_000_000, "eval_every": 500_000, "stop_at_bar": True},
     # a new motion (--motions my.npz) from the shipped starter generalist (shipped/starter/:
-    # it plays what replay plays on real motion), its own clips rehearsed
+    # it plays what replay plays on real motion), its own clips rehearsed, episodes started
+    # where the new motion fails (real golf, 3 seeds: 307-512 k steps against 512-819 k)
     "finetune": {"init_from": "shipped/starter/policy.pt", "rehearse": "own",
-                 "rehearse_share": 0.5, "mix_motions": True, "random_start": 0.5,
+                 "rehearse_share": 0.5, "mix_motions": True, "random_start": 0.8,
+                 "failure_sampling": 1.0,
                  "steps": 2_000_000, "eval_every": 100_000, "stop_at_bar": True},
 }
 
