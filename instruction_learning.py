@@ -2199,20 +2199,25 @@ def prepare_side_by_side(paths: list, settings: tuple, log=print) -> None:
     env = dict(os.environ, INSTRUCTION_LEARNING_CACHE=CLIP_CACHE,
                PYTHONPATH=os.pathsep.join([str(HERE), os.environ.get("PYTHONPATH", "")]))
     command = [sys.executable, "-c", "import sys, instruction_learning as il; "
-               "il._prepare_files(sys.argv[1:])", json.dumps(settings)]
-    workers = [subprocess.Popen(command + todo[i::workers], env=env, stdout=subprocess.DEVNULL,
-                                stderr=subprocess.DEVNULL) for i in range(workers)]
+               "il._prepare_files(sys.argv[1], sys.stdin.read().splitlines())",
+               json.dumps(settings)]                  # (the files on stdin: no argv limit)
+    procs = [subprocess.Popen(command, env=env, stdin=subprocess.PIPE, text=True,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+             for _ in range(workers)]
     try:
-        for worker in workers:
-            worker.wait()
+        for i, proc in enumerate(procs):
+            proc.stdin.write("\n".join(todo[i::workers]))
+            proc.stdin.close()
+        for proc in procs:
+            proc.wait()
     finally:
-        for worker in workers:        # Ctrl-C: the workers end with the caller
-            worker.kill()
+        for proc in procs:            # Ctrl-C: the workers end with the caller
+            proc.kill()
 
 
-def _prepare_files(args: list[str]) -> None:     # a worker of prepare_side_by_side
-    dt, prepare = json.loads(args[0])             # the settings, (None or float, bool)
-    for path in args[1:]:
+def _prepare_files(settings: str, paths: list[str]) -> None:   # prepare_side_by_side's worker
+    dt, prepare = json.loads(settings)            # (None or float, bool)
+    for path in paths:
         with contextlib.suppress(Exception):
             _cached_read_motion(Path(path), (dt, prepare))
 
