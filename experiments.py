@@ -42,7 +42,7 @@ from instruction_learning import (  # noqa: F401  (the method's public functions
     PLANTED_TOL, POLICY_KEYS, RESUME_OVERRIDES, SCENE_XML, add_config_flags, anchor_planted_feet,
     EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_TRAINING_FAILED, TrainingError,
     in_interval, BackendError, check_device, exit_code, read_evals, Interrupted, one_line_errors,
-    failure_start_weights, interrupted_exit,
+    failure_start_weights, interrupted_exit, exit_with,
     EVALUATION_SETTINGS,
     append_jsonl, atomic_path, check_output, collect_rollout, config_from_args, evaluate,
     evaluate_clip, find_motion, given_settings, h1_kinematics, load_checkpoint, load_model,
@@ -2036,11 +2036,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    import signal
-    try:
-        code = main()
-    except SystemExit as done:  # --help, argparse's errors: past them too, Ctrl-C is ignored
-        code = done.code
-    finally:                    # (a Ctrl-C while the interpreter shuts down: nothing to stop)
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
-    sys.exit(code)
+    exit_with(main)

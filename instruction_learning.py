@@ -2096,7 +2096,7 @@ _LOADED: dict = {}     # (file stats, settings) -> (clip, report), filled by loa
 
 
 # --- the clip cache: a prepared clip kept on disk, so the next process reads it in milliseconds
-# (a fine-tune rehearses 66 clips: 63 s to retarget one by one on 2 cores, 40 s side by side).
+# (a fine-tune rehearses 66 clips, tens of seconds to retarget even side by side).
 # The key is the file's bytes, the settings, the source of the preamble (joint names) and of
 # the clip and motion-data sections (found by their titles), MuJoCo's version and the robot
 # model: an edit to any of them prepares the clip afresh. Entries end in .prepared (not .npz:
@@ -2190,12 +2190,13 @@ def prepare_side_by_side(paths: list, settings: tuple, log=print) -> None:
     todo = [str(path) for path in dict.fromkeys(Path(p) for p in paths) if path.exists()
             and _file_key(path) + settings not in _LOADED
             and not _cache_file(path, settings).is_file()]
-    workers = min(len(todo), os.cpu_count() or 1)
+    workers = min(len(todo), usable_cores())
     if workers < 2:
         return
     import subprocess
     log(f"preparing {len(todo)} clips on {workers} cores (once: the clip cache {CLIP_CACHE} "
         f"keeps them)")
+    started = time.perf_counter()
     env = dict(os.environ, INSTRUCTION_LEARNING_CACHE=CLIP_CACHE,
                PYTHONPATH=os.pathsep.join([str(HERE), os.environ.get("PYTHONPATH", "")]))
     command = [sys.executable, "-c", "import sys, instruction_learning as il; "
@@ -2213,6 +2214,13 @@ def prepare_side_by_side(paths: list, settings: tuple, log=print) -> None:
     finally:
         for proc in procs:            # Ctrl-C: the workers end with the caller
             proc.kill()
+    log(f"prepared {len(todo)} clips in {time.perf_counter() - started:.0f} s")
+
+
+def usable_cores() -> int:
+    """The cores this process may run on (taskset, a container's CPU set), else all."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else \
+        os.cpu_count() or 1
 
 
 def _prepare_files(settings: str, paths: list[str]) -> None:   # prepare_side_by_side's worker
@@ -3634,12 +3642,19 @@ def _main(argv: list[str] | None = None) -> int:
         return EXIT_TRAINING_FAILED
 
 
-if __name__ == "__main__":
+def exit_with(main) -> None:
+    """sys.exit(main()) for a script (this one, experiments.py): once main has ended, argparse's
+    SystemExit for --help or a bad flag included, a Ctrl-C is ignored: the interpreter's
+    shutdown has nothing left to stop (unhandled, it would die by the signal)."""
     import signal
     try:
         code = main()
-    except SystemExit as done:  # --help, argparse's errors: past them too, Ctrl-C is ignored
+    except SystemExit as done:
         code = done.code
-    finally:                    # (a Ctrl-C while the interpreter shuts down: nothing to stop)
+    finally:
         signal.signal(signal.SIGINT, signal.SIG_IGN)
     sys.exit(code)
+
+
+if __name__ == "__main__":
+    exit_with(main)

@@ -1060,7 +1060,7 @@ def test_clips_prepared_side_by_side_are_those_prepared_one_by_one(tmp_path, mon
     for name in ("punches", "reach_forward", "march"):
         (folder / f"{name}.npz").write_bytes((LIBRARY / f"{name}.npz").read_bytes())
     monkeypatch.setattr(il, "CLIP_CACHE", str(tmp_path / "cache"))
-    monkeypatch.setattr(il.os, "cpu_count", lambda: 2)
+    monkeypatch.setattr(il, "usable_cores", lambda: 2)
     said = []
     cfg = il.Config(motions=str(folder))
     side_by_side = il.load_motions(cfg, log=said.append)
@@ -1070,7 +1070,8 @@ def test_clips_prepared_side_by_side_are_those_prepared_one_by_one(tmp_path, mon
         _forget_in_process(path)
     monkeypatch.setattr(il, "CLIP_CACHE", "")                        # one by one, no cache
     one_by_one = il.load_motions(cfg, log=said.append)
-    assert len(said) == 1 and list(side_by_side) == list(one_by_one)
+    assert said[1].startswith("prepared 3 clips in ")
+    assert len(said) == 2 and list(side_by_side) == list(one_by_one)
     for name, clip in one_by_one.items():
         for key in ("time", "joints", "pelvis_pos", "pelvis_quat"):
             np.testing.assert_array_equal(getattr(side_by_side[name], key), getattr(clip, key))
