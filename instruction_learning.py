@@ -1168,11 +1168,7 @@ def evaluate_run(run, log=print) -> dict:
                               "pos_err_max": r["pos_err_max"],
                               "rot_err_max_deg": r["rot_err_max_deg"], "at_bar": met[name]}
                        for name, r in results.items()}}
-    try:
-        append_jsonl(run.run_dir / "evals.jsonl", row)
-    except OSError as error:
-        raise OutputError(f"{run.run_dir / 'evals.jsonl'}: could not append "
-                          f"({error.strerror or error})") from None
+    append_jsonl(run.run_dir / "evals.jsonl", row)     # (OutputError if it cannot)
     run.evals.append(row)
     for line in evaluation_lines(row, cfg):
         log(line)
@@ -1269,25 +1265,19 @@ def quat_from_matrix(R: np.ndarray) -> np.ndarray:
     """Unit quaternions (n,4), w >= 0, of rotation matrices (n,3,3): the largest of the four
     candidate pivots is used for accuracy (Shepperd's method)."""
     R = np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)
-    t = np.stack([1 + R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2], 1 + R[:, 0, 0] - R[:, 1, 1] - R[:, 2, 2],
-                  1 - R[:, 0, 0] + R[:, 1, 1] - R[:, 2, 2], 1 - R[:, 0, 0] - R[:, 1, 1] + R[:, 2, 2]], 1)
+    r = lambda i, j: R[:, i, j]  # noqa: E731
+    t = np.stack([1 + r(0, 0) + r(1, 1) + r(2, 2), 1 + r(0, 0) - r(1, 1) - r(2, 2),
+                  1 - r(0, 0) + r(1, 1) - r(2, 2), 1 - r(0, 0) - r(1, 1) + r(2, 2)], 1)
+    # 4 q_a q_b (a < b) from the entries off the diagonal; 4 q_a^2 = t_a
+    pair = {(0, 1): r(2, 1) - r(1, 2), (0, 2): r(0, 2) - r(2, 0), (0, 3): r(1, 0) - r(0, 1),
+            (1, 2): r(0, 1) + r(1, 0), (1, 3): r(0, 2) + r(2, 0), (2, 3): r(1, 2) + r(2, 1)}
     pivot = np.argmax(t, axis=1)
     q = np.empty((len(R), 4))
-    for k in range(4):
+    for k in range(4):                     # rows whose largest component is q_k
         sel = pivot == k
-        r, s = R[sel], 0.5 / np.sqrt(t[sel, k])
-        if k == 0:
-            q[sel] = np.stack([0.25 / s, (r[:, 2, 1] - r[:, 1, 2]) * s, (r[:, 0, 2] - r[:, 2, 0]) * s,
-                               (r[:, 1, 0] - r[:, 0, 1]) * s], 1)
-        elif k == 1:
-            q[sel] = np.stack([(r[:, 2, 1] - r[:, 1, 2]) * s, 0.25 / s, (r[:, 0, 1] + r[:, 1, 0]) * s,
-                               (r[:, 0, 2] + r[:, 2, 0]) * s], 1)
-        elif k == 2:
-            q[sel] = np.stack([(r[:, 0, 2] - r[:, 2, 0]) * s, (r[:, 0, 1] + r[:, 1, 0]) * s, 0.25 / s,
-                               (r[:, 1, 2] + r[:, 2, 1]) * s], 1)
-        else:
-            q[sel] = np.stack([(r[:, 1, 0] - r[:, 0, 1]) * s, (r[:, 0, 2] + r[:, 2, 0]) * s,
-                               (r[:, 1, 2] + r[:, 2, 1]) * s, 0.25 / s], 1)
+        s = 0.5 / np.sqrt(t[sel, k])       # 1 / (4 q_k)
+        q[sel] = np.stack([0.25 / s if a == k else pair[min(a, k), max(a, k)][sel] * s
+                           for a in range(4)], 1)
     q *= np.where(q[:, :1] < 0, -1.0, 1.0)
     return q / np.linalg.norm(q, axis=1, keepdims=True)
 
@@ -1992,15 +1982,14 @@ def load_h2o_folder(path: str | os.PathLike, default_fps: float = 30.0) -> Clip:
         raise MotionFileError(f"{path}: not a folder (an H2O clip is a folder with dof.csv, "
                               f"root_rot.csv, root_trans_offset.csv)")
     arrays = {}
-    for name, columns in (("dof.csv", NUM_JOINTS), ("root_rot.csv", 4),
-                          ("root_trans_offset.csv", 3)):
+    for name, columns, key in (("dof.csv", NUM_JOINTS, "joints"), ("root_rot.csv", 4,
+                               "pelvis_quat"), ("root_trans_offset.csv", 3, "pelvis_pos")):
         file = path / name
         if not file.is_file():
             raise MotionFileError(f"{file}: missing (an H2O clip folder needs dof.csv, "
                                   f"root_rot.csv and root_trans_offset.csv)")
         with open(file) as f:                 # a header line of names, or data at once?
-            first = f.readline()
-        header = int(_is_header(first))
+            header = int(_is_header(f.readline()))
         try:
             with warnings.catch_warnings():   # an empty file is reported below, not warned
                 warnings.simplefilter("ignore", UserWarning)
@@ -2012,40 +2001,37 @@ def load_h2o_folder(path: str | os.PathLike, default_fps: float = 30.0) -> Clip:
         if values.shape[1] != columns:
             raise MotionFileError(f"{file}: has {values.shape[1]} columns, expected {columns}")
         # rows counted from 1 after the header, so row k is line k + 1 of the file
+        at = lambda row: f"{file}: data row {row + 1} (line {row + 1 + header})"  # noqa: E731
         if not np.isfinite(values).all():
             row, column = np.argwhere(~np.isfinite(values))[0]
-            raise MotionFileError(f"{file}: NaN or infinite value in data row {row + 1} "
-                                  f"(line {row + 1 + header}), column {column + 1}")
-        limit = CLIP_LIMITS[{"dof.csv": "joints", "root_rot.csv": "pelvis_quat",
-                             "root_trans_offset.csv": "pelvis_pos"}[name]]
-        if (np.abs(values) > limit).any():
-            row, column = np.argwhere(np.abs(values) > limit)[0]
-            raise MotionFileError(f"{file}: data row {row + 1} (line {row + 1 + header}), "
-                                  f"column {column + 1} holds {values[row, column]:g}; "
-                                  f"expected values within +-{limit:g}")
-        if name == "root_rot.csv" and (np.linalg.norm(values, axis=1) < 1e-6).any():
-            row = int(np.argmax(np.linalg.norm(values, axis=1) < 1e-6))
-            raise MotionFileError(f"{file}: data row {row + 1} (line {row + 1 + header}) is "
-                                  f"a zero quaternion; each row must be a rotation x y z w of "
-                                  f"length > 0")
-        arrays[name] = values
-    lengths = {name: len(v) for name, v in arrays.items()}
+            raise MotionFileError(f"{at(row)}, column {column + 1}: NaN or infinite value")
+        if (np.abs(values) > CLIP_LIMITS[key]).any():
+            row, column = np.argwhere(np.abs(values) > CLIP_LIMITS[key])[0]
+            raise MotionFileError(f"{at(row)}, column {column + 1} holds "
+                                  f"{values[row, column]:g}; expected values within "
+                                  f"+-{CLIP_LIMITS[key]:g}")
+        if key == "pelvis_quat" and (np.linalg.norm(values, axis=1) < 1e-6).any():
+            raise MotionFileError(f"{at(int(np.argmax(np.linalg.norm(values, axis=1) < 1e-6)))}"
+                                  f" is a zero quaternion; each row must be a rotation x y z w "
+                                  f"of length > 0")
+        arrays[key] = values
+    lengths = {name: len(v) for name, v in zip(("dof.csv", "root_rot.csv",
+                                                "root_trans_offset.csv"), arrays.values())}
     if len(set(lengths.values())) != 1:
         raise MotionFileError(f"{path}: the files have different numbers of frames {lengths}")
-    fps = default_fps
-    if (path / "fps.txt").is_file():
-        text = (path / "fps.txt").read_text().strip()
+    fps, fps_file = default_fps, path / "fps.txt"
+    if fps_file.is_file():
+        text = fps_file.read_text().strip()
         try:
             fps = float(text)
         except ValueError:
-            raise MotionFileError(f"{path / 'fps.txt'}: expected a number, got {text!r}") from None
+            raise MotionFileError(f"{fps_file}: expected a number, got {text!r}") from None
         if not (np.isfinite(fps) and MIN_FPS <= fps <= MAX_FPS):
-            raise MotionFileError(f"{path / 'fps.txt'}: frame rate must be from {MIN_FPS:g} "
-                                  f"to {MAX_FPS:g} frames per second, got {fps}")
-    T = lengths["dof.csv"]
+            raise MotionFileError(f"{fps_file}: frame rate must be from {MIN_FPS:g} to "
+                                  f"{MAX_FPS:g} frames per second, got {fps}")
     try:
-        return Clip(path.name, np.arange(T) / fps, arrays["dof.csv"],
-                    arrays["root_trans_offset.csv"], arrays["root_rot.csv"][:, [3, 0, 1, 2]])
+        return Clip(path.name, np.arange(len(arrays["joints"])) / fps, arrays["joints"],
+                    arrays["pelvis_pos"], arrays["pelvis_quat"][:, [3, 0, 1, 2]])
     except ValueError as error:
         raise MotionFileError(f"{path}: {error}") from None
 
@@ -2695,11 +2681,7 @@ def log_update(run: Run, update: dict, log=print) -> dict:
         row["fails_most"] = {"motion": where[0], "second": where[1]}
     run.episodes_before += max(0, len(run.episodes) - EPISODE_WINDOW)
     run.episodes = recent
-    try:
-        append_jsonl(run.run_dir / "metrics.jsonl", row)
-    except OSError as error:
-        raise OutputError(f"{run.run_dir / 'metrics.jsonl'}: could not append "
-                          f"({error.strerror or error})") from None
+    append_jsonl(run.run_dir / "metrics.jsonl", row)     # (OutputError if it cannot)
     now = time.perf_counter()
     if now - run.last_print >= 30 or run.step >= cfg.steps or run.iteration == 1:
         run.last_print = now
@@ -2817,26 +2799,30 @@ def in_interval(value: float, interval: str) -> bool:
 
 def check_config(cfg) -> None:
     """Raise ValueError, naming the setting, its flag and what was expected, for the first
-    setting of cfg that is of the wrong type, not finite or out of its CONFIG_RANGES."""
+    setting of cfg that is of the wrong type, not finite, out of its CONFIG_RANGES or not one
+    of its choices, or that does not fit with another."""
     def fail(name: str, expected: str):
-        flag = "--" + name.replace("_", "-")
-        return ValueError(f"{name} ({flag}) must be {expected}, got {getattr(cfg, name)!r}")
+        return ValueError(f"{name} (--{name.replace('_', '-')}) must be {expected}, got "
+                          f"{getattr(cfg, name)!r}")
     for f in dataclasses.fields(cfg):
-        value, kind = getattr(cfg, f.name), type(f.default)
+        value, kind, interval = getattr(cfg, f.name), type(f.default), f.metadata.get("range")
         if kind is bool and not isinstance(value, (bool, np.bool_)):
             raise fail(f.name, "true or false")
-        if kind in (int, float):
-            whole = kind is int
-            if isinstance(value, (bool, np.bool_)) or not isinstance(
-                    value, numbers.Integral if whole else numbers.Real):
-                raise fail(f.name, "a whole number" if whole else "a number")
-            if not np.isfinite(value):
-                raise fail(f.name, "a finite number")
-            interval = f.metadata.get("range")
-            if interval and not in_interval(value, interval):
-                raise fail(f.name, "in " + interval)
         if kind is str and not isinstance(value, str):
             raise fail(f.name, "text")
+        if kind in (int, float) and (isinstance(value, (bool, np.bool_)) or not isinstance(
+                value, numbers.Integral if kind is int else numbers.Real)):
+            raise fail(f.name, "a whole number" if kind is int else "a number")
+        if kind in (int, float) and not np.isfinite(value):
+            raise fail(f.name, "a finite number")
+        if interval and not in_interval(value, interval):
+            raise fail(f.name, "in " + interval)
+    for name, choices in (("preset", tuple(PRESETS)), ("backend", ("batch", "warp")),
+                          ("precision", ("auto", "bf16", "fp32"))):
+        if getattr(cfg, name) not in choices:
+            raise fail(name, "one of " + ", ".join(choices))
+    if not re.fullmatch(r"cpu|cuda(:\d+)?", cfg.device):
+        raise fail("device", "cpu, cuda or cuda:N")
     substeps = cfg.control_dt / cfg.physics_dt
     if abs(substeps - round(substeps)) > 1e-6 or round(substeps) < 1:
         raise ValueError(f"control_dt ({cfg.control_dt}) must be a whole multiple of "
@@ -2847,15 +2833,6 @@ def check_config(cfg) -> None:
     if cfg.buffer_size < cfg.num_envs:
         raise ValueError(f"buffer_size ({cfg.buffer_size}) must be at least num_envs "
                          f"({cfg.num_envs})")
-    if cfg.preset not in PRESETS:
-        raise ValueError(f"preset (--preset) must be one of {', '.join(PRESETS)}, got "
-                         f"{cfg.preset!r}")
-    if cfg.backend not in ("batch", "warp"):
-        raise ValueError(f"backend (--backend) must be batch or warp, got {cfg.backend!r}")
-    if not re.fullmatch(r"cpu|cuda(:\d+)?", cfg.device):
-        raise ValueError(f"device (--device) must be cpu, cuda or cuda:N, got {cfg.device!r}")
-    if cfg.precision not in ("auto", "bf16", "fp32"):
-        raise ValueError(f"precision must be auto, bf16 or fp32, got {cfg.precision!r}")
     if cfg.stop_at_bar and not cfg.eval_every:
         raise ValueError("stop_at_bar (--stop-at-bar) is judged at the evaluations during "
                          "training: it needs --eval-every N")
@@ -2872,13 +2849,10 @@ def check_config(cfg) -> None:
 def add_config_flags(parser: argparse.ArgumentParser, cls=Config) -> None:
     """One --flag per field of the dataclass, with the field's help line."""
     for f in dataclasses.fields(cls):
-        flag = "--" + f.name.replace("_", "-")
-        help_ = f.metadata.get("help", "") + f" (default: {f.default})"
-        if f.type in (bool, "bool"):
-            parser.add_argument(flag, type=_parse_bool, default=f.default, metavar="{true,false}",
-                                help=help_)
-        else:
-            parser.add_argument(flag, type=type(f.default), default=f.default, help=help_)
+        kind = _parse_bool if f.type in (bool, "bool") else type(f.default)
+        parser.add_argument("--" + f.name.replace("_", "-"), type=kind, default=f.default,
+                            help=f.metadata.get("help", "") + f" (default: {f.default})",
+                            **({"metavar": "{true,false}"} if kind is _parse_bool else {}))
 
 
 def given_settings(argv: list[str], cls=Config) -> set[str]:
@@ -2898,9 +2872,8 @@ def config_from_args(args: argparse.Namespace, cls=Config, argv: list[str] | Non
 def one_line_errors(parser: argparse.ArgumentParser) -> None:
     """argparse's errors (its and the subcommands') as one line: its usage of 50 flags
     would fill the screen above the one line that matters."""
-    def error(message: str):
-        parser.exit(2, f"{parser.prog}: error: {message} (--help lists the options)\n")
-    parser.error = error
+    parser.error = lambda message: parser.exit(
+        2, f"{parser.prog}: error: {message} (--help lists the options)\n")
     for action in parser._actions:
         if isinstance(action, argparse._SubParsersAction):
             for sub in action.choices.values():
@@ -2917,7 +2890,8 @@ def _parse_bool(text: str) -> bool:
 
 # --- clips: what a Clip may hold. Beyond these a value is a unit mistake or a damaged file, not a
 # motion (H1's joints turn less than 4.5 rad from zero; a quaternion is normalised when read,
-# so only its direction counts, but a huge one overflows).
+# so only its direction counts, but a huge one overflows). A clip is resampled to the control
+# step when played: an hour of it is 180,000 rows, more would fill gigabytes.
 CLIP_LIMITS = {"joints": 2 * np.pi, "pelvis_pos": 1000.0, "pelvis_quat": 1e6}
 MAX_CLIP_SECONDS = 3600.0
 
@@ -2926,39 +2900,38 @@ def check_clip(clip: "Clip") -> None:
     """A Clip's arrays as float64, or a ValueError naming the clip, the array and what was
     expected; the quaternions normalised."""
     T = len(clip.time) if np.ndim(clip.time) == 1 else -1     # (-1: time is not a list)
-    shapes = {"time": (T,), "joints": (T, NUM_JOINTS), "pelvis_pos": (T, 3),
-              "pelvis_quat": (T, 4)}
-    for key, shape in shapes.items():
-        value = np.asarray(getattr(clip, key))
+    for key, shape in (("time", (T,)), ("joints", (T, NUM_JOINTS)), ("pelvis_pos", (T, 3)),
+                       ("pelvis_quat", (T, 4))):
+        value, where = np.asarray(getattr(clip, key)), f"clip {clip.name!r}: {key}"
         if np.iscomplexobj(value) or not np.issubdtype(value.dtype, np.number):
-            raise ValueError(f"clip {clip.name!r}: {key} must hold real numbers, got "
-                             f"dtype {value.dtype}")
+            raise ValueError(f"{where} must hold real numbers, got dtype {value.dtype}")
         value = value.astype(np.float64)
         if value.shape != shape:
-            raise ValueError(f"clip {clip.name!r}: {key} has shape {value.shape}, "
-                             f"expected {shape if T >= 0 else '(T,) seconds'}")
+            raise ValueError(f"{where} has shape {value.shape}, expected "
+                             f"{shape if T >= 0 else '(T,) seconds'}")
         if not np.all(np.isfinite(value)):
-            raise ValueError(f"clip {clip.name!r}: {key} contains NaN or infinite values")
+            raise ValueError(f"{where} contains NaN or infinite values")
         if key in CLIP_LIMITS and np.abs(value).max() > CLIP_LIMITS[key]:
             row = int(np.abs(value).max(axis=1).argmax())
-            raise ValueError(f"clip {clip.name!r}: {key} frame {row + 1} holds "
-                             f"{value[row][np.abs(value[row]).argmax()]:g}; expected "
-                             f"values within +-{CLIP_LIMITS[key]:g}")
+            raise ValueError(f"{where} frame {row + 1} holds "
+                             f"{value[row][np.abs(value[row]).argmax()]:g}; expected values "
+                             f"within +-{CLIP_LIMITS[key]:g}")
         setattr(clip, key, value)
+    name, steps = f"clip {clip.name!r}", np.diff(clip.time)
     if T < 2:
-        raise ValueError(f"clip {clip.name!r}: needs at least 2 frames, got {T}")
-    if abs(clip.time[0]) > 1e-9 or np.any(np.diff(clip.time) <= 0):
-        raise ValueError(f"clip {clip.name!r}: time must start at 0 and increase")
-    if np.diff(clip.time).min() < 1 / MAX_FPS - 1e-12:    # (a unit mistake: ms for s)
-        raise ValueError(f"clip {clip.name!r}: frames {np.diff(clip.time).min():g} s apart; "
-                         f"expected at most {MAX_FPS:g} frames per second")
-    if clip.time[-1] > MAX_CLIP_SECONDS:   # (resampled to the control step it would
-        raise ValueError(f"clip {clip.name!r}: lasts {clip.time[-1]:g} s; expected at "
-                         f"most {MAX_CLIP_SECONDS:g} s")      # fill gigabytes)
+        raise ValueError(f"{name}: needs at least 2 frames, got {T}")
+    if abs(clip.time[0]) > 1e-9 or np.any(steps <= 0):
+        raise ValueError(f"{name}: time must start at 0 and increase")
+    if steps.min() < 1 / MAX_FPS - 1e-12:    # (a unit mistake: ms for s)
+        raise ValueError(f"{name}: frames {steps.min():g} s apart; expected at most "
+                         f"{MAX_FPS:g} frames per second")
+    if clip.time[-1] > MAX_CLIP_SECONDS:
+        raise ValueError(f"{name}: lasts {clip.time[-1]:g} s; expected at most "
+                         f"{MAX_CLIP_SECONDS:g} s")
     norms = np.linalg.norm(clip.pelvis_quat, axis=1, keepdims=True)
     if norms.min() < 1e-6:    # not a rotation: normalising would give NaN
-        raise ValueError(f"clip {clip.name!r}: pelvis_quat frame {int(norms.argmin()) + 1} is "
-                         f"zero; a quaternion needs a length > 0")
+        raise ValueError(f"{name}: pelvis_quat frame {int(norms.argmin()) + 1} is zero; a "
+                         f"quaternion needs a length > 0")
     clip.pelvis_quat = clip.pelvis_quat / norms
 
 
@@ -2967,22 +2940,15 @@ class BackendError(RuntimeError):
     """--backend or --device asks for what this installation does not have."""
 
 
-def import_warp():
-    """mujoco_warp and warp, or one line saying how to install them."""
-    try:
-        import warp
-        import mujoco_warp
-    except ImportError as error:
-        raise BackendError(f"--backend warp needs MuJoCo Warp ({error.name} is not "
-                           f"installed): pip install -r requirements-warp.txt") from None
-    warp.config.log_level = warp.LOG_WARNING     # not a line per kernel module loaded
-    return mujoco_warp, warp
-
-
 def check_device(cfg: Config) -> None:
     """A clear error, before any work, when --backend/--device ask for what is missing."""
     if cfg.backend == "warp":
-        _, wp = import_warp()
+        try:
+            import warp as wp
+            import mujoco_warp  # noqa: F401
+        except ImportError as error:
+            raise BackendError(f"--backend warp needs MuJoCo Warp ({error.name} is not "
+                               f"installed): pip install -r requirements-warp.txt") from None
         if cfg.device != "cpu" and not wp.is_cuda_available():
             raise BackendError(f"--device {cfg.device}: Warp finds no CUDA GPU here "
                                f"(--device cpu runs Warp on the CPU)")
@@ -3012,12 +2978,11 @@ def check_update(run, stats: list[dict]) -> None:
     """After the minibatch steps of an update: every loss finite, every weight finite."""
     import torch
     where = f"update {run.iteration + 1} (step {run.step:,})"
-    for info in stats:
-        for key, value in info.items():
-            if not np.isfinite(value):
-                raise TrainingError(f"{where}: the {key.replace('_', ' ')} is {value} (a "
-                                    f"smaller --learning-rate or a larger --minibatch-size "
-                                    f"may help)")
+    for key, value in ((k, v) for info in stats for k, v in info.items()):
+        if not np.isfinite(value):
+            raise TrainingError(f"{where}: the {key.replace('_', ' ')} is {value} (a "
+                                f"smaller --learning-rate or a larger --minibatch-size "
+                                f"may help)")
     for name, tensor in run.agent.state_dict().items():
         if not torch.isfinite(tensor).all():
             raise TrainingError(f"{where}: network weight {name!r} holds NaN or infinite "
@@ -3069,13 +3034,11 @@ def atomic_path(path: str | os.PathLike, suffix: str = ".tmp"):
 def strict_json(obj):
     """obj with every NaN or infinity as None (null): JSON has no NaN, and a reader of strict
     JSON (a browser, jq) refuses a file that holds one."""
-    if isinstance(obj, float):
-        return obj if np.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: strict_json(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [strict_json(v) for v in obj]
-    return obj
+    if isinstance(obj, (dict, list, tuple)):
+        items = obj.items() if isinstance(obj, dict) else enumerate(obj)
+        done = {k: strict_json(v) for k, v in items}
+        return done if isinstance(obj, dict) else list(done.values())
+    return None if isinstance(obj, float) and not np.isfinite(obj) else obj
 
 
 def write_json_atomic(path: str | os.PathLike, obj) -> None:
@@ -3088,14 +3051,17 @@ def write_json_atomic(path: str | os.PathLike, obj) -> None:
 
 
 def append_jsonl(path: str | os.PathLike, row: dict) -> None:
-    """Append one JSON line in a single write call."""
+    """Append one JSON line in a single write call; OutputError if it cannot."""
     data = (json.dumps(strict_json(row), allow_nan=False) + "\n").encode()
-    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
     try:
-        if os.write(fd, data) != len(data):
-            raise OSError(errno.ENOSPC, "short write (disk full?)", str(path))
-    finally:
-        os.close(fd)
+        fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        try:
+            if os.write(fd, data) != len(data):
+                raise OSError(errno.ENOSPC, "short write (disk full?)", str(path))
+        finally:
+            os.close(fd)
+    except OSError as error:
+        raise OutputError(f"{path}: could not append ({error.strerror or error})") from None
 
 
 def read_json(path: str | os.PathLike) -> dict:
@@ -3112,15 +3078,10 @@ def read_json(path: str | os.PathLike) -> dict:
 
 def read_jsonl(path: str | os.PathLike) -> list[dict]:
     """The rows of a JSON-lines file ([] if there is none); a torn line is skipped."""
-    path = Path(path)
-    if not path.is_file():
-        return []
     rows = []
-    for line in path.read_text().splitlines():
-        try:
+    for line in Path(path).read_text().splitlines() if Path(path).is_file() else []:
+        with contextlib.suppress(json.JSONDecodeError):
             rows.append(json.loads(line))
-        except json.JSONDecodeError:
-            pass
     return rows
 
 
@@ -3149,24 +3110,21 @@ def repair_jsonl(path: Path, step: int, log=print) -> None:
     rows past `step` (updates after the checkpoint, about to be redone), atomically."""
     if not path.is_file():
         return
-    text = path.read_text()
-    kept, torn = [], 0
+    text, kept, torn = path.read_text(), [], 0
     for line in text.splitlines():
         try:
             row = json.loads(line)
         except json.JSONDecodeError:
             row = None
-        if not is_row(row):
-            torn += 1
-        elif row["step"] <= step:
+        torn += not is_row(row)
+        if is_row(row) and row["step"] <= step:
             kept.append(line + "\n")
-    if "".join(kept) == text:
-        return
-    if torn:
-        log(f"note: {path}: dropped {torn} line(s) that do not parse as rows (cut short by "
-            f"a crash, or edited)")
-    with atomic_path(path) as tmp, open(tmp, "w") as f:
-        f.writelines(kept)
+    if "".join(kept) != text:
+        if torn:
+            log(f"note: {path}: dropped {torn} line(s) that do not parse as rows (cut short "
+                f"by a crash, or edited)")
+        with atomic_path(path) as tmp, open(tmp, "w") as f:
+            f.writelines(kept)
 
 
 def check_output(path: str | os.PathLike, flag: str, inputs=()) -> Path:
@@ -3180,8 +3138,7 @@ def check_output(path: str | os.PathLike, flag: str, inputs=()) -> Path:
     if path.name in RUN_FILES and any((path.parent / name).exists() for name in RUN_FILES):
         raise OutputError(f"{flag} {path}: is a file of the training run in {path.parent}; "
                           f"writing there would replace the run's own: give another path")
-    for source in inputs:
-        source = Path(source)
+    for source in map(Path, inputs):
         source = source / "checkpoint.pt" if source.is_dir() else source
         if path.exists() and source.exists() and os.path.samefile(path, source):
             raise OutputError(f"{flag} {path}: is this command's input ({source}); writing "
@@ -3199,22 +3156,15 @@ def check_output(path: str | os.PathLike, flag: str, inputs=()) -> Path:
 
 
 # --- run folders: one training at a time, never over another run
-RUN_LOCK = "run.lock"
-RUN_FILES = ("config.json", "metrics.jsonl", "evals.jsonl", "checkpoint.pt", "rehearse.json",
-             RUN_LOCK)
-
-
 # The lock is an flock on run.lock, held by the open file for the run's whole life: the
 # kernel gives it to one process only, and takes it back when that process ends however it
 # ends (kill -9 included). So there is no moment where two processes both hold it, and no
 # need to guess from a pid whether its holder is alive (pids are reused). The file also
 # holds the pid, for the messages.
+RUN_LOCK = "run.lock"
+RUN_FILES = ("config.json", "metrics.jsonl", "evals.jsonl", "checkpoint.pt", "rehearse.json",
+             RUN_LOCK)
 _HELD_LOCKS: dict[str, int] = {}     # lock path -> the open file descriptor holding it
-
-
-def _lock_text(fd: int) -> str:
-    os.lseek(fd, 0, os.SEEK_SET)
-    return os.read(fd, 100).decode(errors="replace").strip()
 
 
 def claim_run_dir(run_dir: Path, resume: bool, log=print) -> tuple[Path, bool]:
@@ -3228,19 +3178,17 @@ def claim_run_dir(run_dir: Path, resume: bool, log=print) -> tuple[Path, bool]:
     if resume and not (run_dir / "checkpoint.pt").is_file():
         raise CheckpointError(f"{run_dir / 'checkpoint.pt'}: no such checkpoint file "
                               f"(--resume takes a run folder that holds one)")
-    for name in RUN_FILES:      # the run's own files: plain files or nothing
-        file = run_dir / name
+    for file in (run_dir / name for name in RUN_FILES):   # its own files: plain files or none
         if file.is_symlink() or (file.exists() and not file.is_file()):
             what = "a symbolic link" if file.is_symlink() else "not a regular file"
             raise OutputError(f"{file}: is {what}; a run folder's files are its own: remove "
                               f"it or give another --run-dir")
-    if not resume:
-        held = [n for n in RUN_FILES[:-1] if (run_dir / n).exists()]
-        if held:
-            raise OutputError(f"{run_dir}: already holds a training run ({', '.join(held)}); "
-                              f"continue it with --resume {run_dir}, or give another --run-dir")
-    created = not run_dir.exists()
-    lock = run_dir / RUN_LOCK
+    held = [n for n in RUN_FILES[:-1] if (run_dir / n).exists()]
+    if held and not resume:
+        raise OutputError(f"{run_dir}: already holds a training run ({', '.join(held)}); "
+                          f"continue it with --resume {run_dir}, or give another --run-dir")
+    created, lock = not run_dir.exists(), run_dir / RUN_LOCK
+    read_pid = lambda fd: os.pread(fd, 100, 0).decode(errors="replace").strip()  # noqa: E731
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
         refuse_special(lock)
@@ -3249,19 +3197,16 @@ def claim_run_dir(run_dir: Path, resume: bool, log=print) -> tuple[Path, bool]:
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
-                pid = _lock_text(fd) or "?"
+                pid = read_pid(fd) or "?"
                 os.close(fd)
                 raise OutputError(f"{run_dir}: in use by another training (pid {pid}, see "
                                   f"{lock}); wait for it to end or stop it first") from None
-            try:        # still the file at that path, not one a finishing run just removed?
-                if os.path.samestat(os.fstat(fd), os.stat(lock)):
-                    break
-            except FileNotFoundError:
-                pass
+            with contextlib.suppress(FileNotFoundError):  # still the file at that path, not
+                if os.path.samestat(os.fstat(fd), os.stat(lock)):   # one a finishing run
+                    break                                           # just removed?
             os.close(fd)
-        old = _lock_text(fd)
-        if old:
-            log(f"note: {lock}: taking over the lock of process {old}, which is gone")
+        if read_pid(fd):
+            log(f"note: {lock}: taking over the lock of process {read_pid(fd)}, which is gone")
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
         _HELD_LOCKS[str(lock)] = fd
@@ -3285,6 +3230,7 @@ def release_run_dir(lock: Path, created: bool) -> None:
         os.close(fd)
 
 
+# --- checkpoints
 class CheckpointError(ValueError):
     """A checkpoint that cannot be used; the message names the file and the problem."""
 
@@ -3299,7 +3245,6 @@ FORMER_SETTINGS = {"k_f": 0.0, "k_u": 0.0, "fb_gate": 0.0, "observe_ff": False,
                    "ff_arms_deg": 0.0, "push_impulse": 0.0, "push_interval": 2.0,
                    "mass_scale_min": 1.0, "mass_scale_max": 1.0, "friction_scale_min": 1.0,
                    "friction_scale_max": 1.0}
-
 POLICY_KEYS = ("format", "config", "agent", "obs_mean", "obs_var", "obs_count", "step",
                "wall_seconds")
 TRAINING_KEYS = POLICY_KEYS + ("optimizer", "iteration", "numpy_rng", "torch_rng")
@@ -3312,9 +3257,9 @@ def save_checkpoint(path: Path, state: dict) -> None:
     try:
         with atomic_path(path) as tmp:
             torch.save(state, tmp)
-    except OutputError:                        # (not a regular file there)
-        raise
     except (OSError, RuntimeError) as error:   # torch reports a full disk as RuntimeError
+        if isinstance(error, OutputError):     # (not a regular file there)
+            raise
         detail = getattr(error, "strerror", None) or "is the disk full? torch: " + \
             str(error).strip().splitlines()[-1][:100]
         raise OutputError(f"{path}: could not save the checkpoint ({detail}); the file there "
@@ -3339,29 +3284,27 @@ def load_checkpoint(path: str | os.PathLike, for_training: bool = False,
     if not path.is_file():
         raise CheckpointError(f"{path}: no such checkpoint file")
     fail = lambda problem: CheckpointError(f"{path}: {problem}")  # noqa: E731
-    try:
-        with zipfile.ZipFile(path) as archive:    # torch's reader checks no CRC: this does
-            damaged = archive.testzip()
-    except (zipfile.BadZipFile, OSError, EOFError, ValueError):
-        damaged = None                             # (not a zip at all: said just below)
-    if damaged:
-        raise fail(f"damaged: the stored checksum of {damaged} does not match its bytes "
-                   f"(a changed bit); expected a checkpoint as torch.save wrote it")
     if not zipfile.is_zipfile(path):    # torch.save writes a zip archive
         what = "the file is empty" if path.stat().st_size == 0 else \
             "not a file written by torch.save, which writes a zip archive"
         raise fail(f"not a readable checkpoint ({what})")
     try:
+        with zipfile.ZipFile(path) as archive:    # torch's reader checks no CRC: this does
+            damaged = archive.testzip()
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError):
+        damaged = None                           # (torch.load below says what is wrong)
+    if damaged:
+        raise fail(f"damaged: the stored checksum of {damaged} does not match its bytes "
+                   f"(a changed bit); expected a checkpoint as torch.save wrote it")
+    try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as error:  # torch raises many kinds for a damaged or foreign file
         # weights_only refuses any pickled object but tensors and plain data; its message
         # suggests loading without that protection, which would run the file's code: no
-        detail = (str(error).strip().splitlines() or ["empty or cut short"])[0][:200]
+        detail = f"{type(error).__name__}: {first_line(error) or 'empty or cut short'}"
         if "weights_only" in str(error) or "Weights only" in str(error):
             detail = "it holds Python objects other than tensors and plain data; refused " \
                      "unread, as no checkpoint of this project holds any"
-        else:
-            detail = f"{type(error).__name__}: {detail}"
         raise fail(f"not a readable checkpoint ({detail})") from None
     if not isinstance(state, dict) or state.get("format") != "instruction-learning-1":
         raise fail("not a checkpoint of this project (expected a dict with format "
@@ -3377,9 +3320,8 @@ def load_checkpoint(path: str | os.PathLike, for_training: bool = False,
     except (TypeError, ValueError) as error:
         raise fail(f"its config is invalid: {error}") from None
     known = {f.name for f in dataclasses.fields(config_class)}
-    foreign = {k: v for k, v in state["config"].items()
-               if k not in known and k != "torch_threads"        # (now threads: any value)
-               and FORMER_SETTINGS.get(k, not v) != v}
+    foreign = {k: v for k, v in state["config"].items() if k not in known
+               and k != "torch_threads" and FORMER_SETTINGS.get(k, not v) != v}  # (threads now)
     if for_training and foreign:     # resumed without them, the run would change unseen
         raise fail(f"it was trained with settings this program does not have ("
                    f"{', '.join(f'{k} {v!r}' for k, v in foreign.items())}): a run of the "
@@ -3389,26 +3331,22 @@ def load_checkpoint(path: str | os.PathLike, for_training: bool = False,
     if not isinstance(state["agent"], dict):
         raise fail("its 'agent' is not a table of network weights")
     shape = lambda x: tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__  # noqa
-    expected = make_agent(cfg).state_dict()
-    found = state["agent"]
-    for key in expected:
-        if key not in found:
-            raise fail(f"network weight {key!r} is missing")
-        if shape(found[key]) != tuple(expected[key].shape):
-            raise fail(f"network weight {key!r} has shape {shape(found[key])}, expected "
-                       f"{tuple(expected[key].shape)} for its config")
-        if not torch.isfinite(found[key]).all():
-            raise fail(f"network weight {key!r} holds NaN or infinite values")
-    extra = sorted(set(found) - set(expected))
+    expected = {**make_agent(cfg).state_dict(), "obs_mean": torch.zeros(cfg.obs_size),
+                "obs_var": torch.zeros(cfg.obs_size)}
+    for key, want in expected.items():
+        found = state[key] if key.startswith("obs_") else state["agent"].get(key)
+        what = key if key.startswith("obs_") else f"network weight {key!r}"
+        if found is None:
+            raise fail(f"{what} is missing")
+        if shape(found) != tuple(want.shape):
+            raise fail(f"{what} has shape {shape(found)}, expected {tuple(want.shape)} "
+                       f"for its config")
+        if not torch.isfinite(found).all() or (key == "obs_var" and (found < 0).any()):
+            raise fail(f"{what} holds " + ("NaN, infinite or negative" if key == "obs_var"
+                                          else "NaN or infinite") + " values")
+    extra = sorted(set(state["agent"]) - set(expected))
     if extra:
         raise fail(f"unexpected network weights {extra} for its config")
-    for key in ("obs_mean", "obs_var"):
-        value = state[key]
-        if shape(value) != (cfg.obs_size,):
-            raise fail(f"{key} has shape {shape(value)}, expected ({cfg.obs_size},) (the "
-                       f"observation size of its config)")
-        if not torch.isfinite(value).all() or (key == "obs_var" and (value < 0).any()):
-            raise fail(f"{key} holds NaN, infinite{' or negative' * (key == 'obs_var')} values")
     for key in ("step", "obs_count", "wall_seconds") + (("iteration",) if for_training else ()):
         value, whole = state[key], key in ("step", "iteration")
         if isinstance(value, bool) or not isinstance(
@@ -3436,9 +3374,8 @@ def _restore(agent, optimizer, norm: RunningNorm, state: dict) -> None:
 def config_from_checkpoint(state: dict, config_class=Config, **overrides) -> Config:
     """The checkpoint's settings as a config_class (settings it does not know are left out)."""
     known = {f.name for f in dataclasses.fields(config_class)}
-    values = {k: v for k, v in state["config"].items() if k in known}
-    values.update(overrides)
-    return config_class(**values)
+    return config_class(**{**{k: v for k, v in state["config"].items() if k in known},
+                           **overrides})
 
 
 # =============================================================================================

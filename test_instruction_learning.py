@@ -563,7 +563,7 @@ def test_bf16_actor_is_close_to_float32_and_precision_is_checked():
     assert 0 < (half - full).abs().max() < 0.02 * full.abs().max()  # 8-bit mantissa products
     assert il.use_bf16(il.Config(precision="fp32")) is False
     assert il.use_bf16(il.Config(precision="bf16")) is True
-    with pytest.raises(ValueError, match="precision must be auto, bf16 or fp32"):
+    with pytest.raises(ValueError, match=r"precision \(--precision\) must be one of auto, bf16, fp32"):
         il.Config(precision="fp16")
 
 
@@ -1976,7 +1976,7 @@ def test_backend_warp_without_mujoco_warp_says_what_to_install(monkeypatch, caps
 
 
 def test_backend_and_device_are_checked(capsys):
-    with pytest.raises(ValueError, match=r"backend \(--backend\) must be batch or warp"):
+    with pytest.raises(ValueError, match=r"backend \(--backend\) must be one of batch, warp"):
         il.Config(backend="jax")
     with pytest.raises(ValueError, match=r"device \(--device\) must be cpu, cuda or cuda:N"):
         il.Config(device="gpu")
@@ -1988,19 +1988,21 @@ def test_backend_and_device_are_checked(capsys):
 
 @pytest.mark.slow
 @needs_warp
-def test_a_short_training_run_on_warp_makes_episodes_longer_and_evaluates(tmp_path):
-    """The batch backend's training test (test_a_short_training_run_makes_episodes_longer),
-    on --backend warp --device cpu: the episodes get longer as they do there; then --eval
-    --backend warp plays the checkpoint."""
+def test_a_short_training_run_on_warp_trains_saves_and_evaluates(tmp_path):
+    """--backend warp --device cpu end to end: two PPO updates, a checkpoint that says warp,
+    then --eval --backend warp plays it. (That training improves is the batch backend's test,
+    test_a_short_training_run_makes_episodes_longer; that the two backends step alike, in
+    replay and under a policy, the equivalence tests above.)"""
     run = tmp_path / "run"
-    proc = train_cli("--motions", "golf", "--steps", "160000", "--run-dir", str(run),
-                     "--seed", "3", "--init-log-std", "-1", "--backend", "warp")
+    proc = train_cli("--motions", "golf", "--steps", "9600", "--buffer-size", "4800",
+                     "--minibatch-size", "480", "--run-dir", str(run), "--seed", "3",
+                     "--backend", "warp")
     out, _ = proc.communicate(timeout=900 * HANG)
     assert proc.returncode == 0, out
     assert json.loads((run / "config.json").read_text())["backend"] == "warp"
     metrics = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
-    first, last = metrics[0]["episode_length"], np.mean([m["episode_length"] for m in metrics[-2:]])
-    assert last > 1.05 * first, (first, last)
+    assert [m["step"] for m in metrics] == [4800, 9600]
+    assert all(np.isfinite(m["policy_loss"]) and np.isfinite(m["value_loss"]) for m in metrics)
     done = run_cli("--eval", str(run / "checkpoint.pt"), "--motions", "golf", "--episodes", "2",
                    "--backend", "warp", "--json", str(tmp_path / "eval.json"), timeout=600 * HANG)
     assert done.returncode == 0, done.stdout + done.stderr
@@ -2795,7 +2797,7 @@ def write_h2o_with(folder, row, values):
 
 @pytest.mark.parametrize("values, message", [
     ("0,0,0,0", r"root_rot.csv: data row 3 \(line 4\) is a zero quaternion"),
-    ("0,nan,0,1", r"root_rot.csv: NaN or infinite value in data row 3 \(line 4\), column 2"),
+    ("0,nan,0,1", r"root_rot.csv: data row 3 \(line 4\), column 2: NaN or infinite value"),
 ])
 def test_convert_train_and_eval_refuse_a_clip_with_a_bad_quaternion(capsys, tmp_path, values,
                                                                      message):
