@@ -44,7 +44,7 @@ from instruction_learning import (  # noqa: F401  (the method's public functions
     in_interval, BackendError, check_device, exit_code, read_evals, Interrupted, one_line_errors,
     failure_start_weights, interrupted_exit, exit_with,
     EVALUATION_SETTINGS,
-    append_jsonl, atomic_path, check_output, collect_rollout, config_from_args, evaluate,
+    append_jsonl, atomic_path, check_clip_length, check_output, save_clip, collect_rollout, config_from_args, evaluate,
     evaluate_clip, find_motion, given_settings, h1_kinematics, load_checkpoint, load_model,
     load_motion, load_motions, load_policy, mean_action, motion_paths, pose_h1, ppo_update,
     prepare_clip, read_jsonl, read_metrics, repair_jsonl, sample_clip, save_checkpoint,
@@ -1628,6 +1628,22 @@ def _train_command(args: argparse.Namespace, argv: list[str],
     return exit_code(train(cfg, run_dir, env_class=RobustEnv))
 
 
+def _convert_command(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    """An AMASS file or an H2O folder as a .clip.npz (retargeted, or read, once)."""
+    if not args.output.endswith(".clip.npz"):
+        parser.error(f"the output must end in .clip.npz, got {args.output}")
+    check_output(args.output, "output", inputs=[args.input])
+    clip, rep = load_motion(args.input, load_model())
+    check_clip_length(clip, Config.control_dt, args.input)
+    save_clip(clip, args.output, source=str(args.input))
+    print(f"wrote {args.output}: {len(clip.time)} frames, {clip.duration:.2f} s")
+    if rep is not None:
+        print(f"retargeting: mean keypoint error {rep.mean_keypoint_error:.3f} m, "
+              f"{rep.clamped_fraction:.1%} of joint values clamped, stance-foot slide "
+              f"{rep.foot_slide:.3f} m")
+    return 0
+
+
 def _run(args: argparse.Namespace, argv: list[str], parser: argparse.ArgumentParser) -> int:
     for flag, interval in (("fps", "(0, 1000]"), ("width", "[16, inf)"),
                            ("height", "[16, inf)"), ("seconds", "(0, inf)"),
@@ -1644,6 +1660,8 @@ def _run(args: argparse.Namespace, argv: list[str], parser: argparse.ArgumentPar
             check_output(args.json, "--json")
         clips_report(args.motions, args.clips, args.planted_tol, args.json)
         return 0
+    if args.command == "convert":
+        return _convert_command(args, parser)
     if args.command == "show":
         if not (args.video or args.frames or args.plot):
             parser.error("nothing to do: give --video PATH.gif, --frames PATH.png or "
@@ -1870,6 +1888,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--planted-tol", type=float, default=PLANTED_TOL,
                    help="H1 clips: prepare_clip's planted-foot tolerance (m)")
     p.add_argument("--json", metavar="PATH", help="also write the report as JSON to PATH")
+
+    p = sub.add_parser("convert", allow_abbrev=False,
+                       help="convert an AMASS file or an H2O folder into the "
+                       "project's clip format (.clip.npz, H1 joint angles and pelvis pose)")
+    p.add_argument("input", help="AMASS *_poses.npz / *_stageii.npz, or an H2O clip folder")
+    p.add_argument("output", help="output path, ending in .clip.npz")
 
     p = sub.add_parser("bench", allow_abbrev=False,
                        help="physics and environment throughput")

@@ -26,7 +26,8 @@ and then where the clips come from and what a program needs around the method:
 
 The lab is beside it and this file never imports it: experiments.py (watching a policy, the
 paper's figures, robustness training and testing, the ablation, leave-out evaluation, the
-drive check, the benchmark, export) and warp_backend.py (--backend warp: MuJoCo Warp).
+drive check, the benchmark, export, clip conversion) and warp_backend.py (--backend warp:
+MuJoCo Warp).
 
 Conventions: MuJoCo world, Z up, x forward, metres and radians; quaternions are (w, x, y, z)
 as in MuJoCo. k_b and the reward's angles are in degrees: the paper gives them no unit, and
@@ -3395,22 +3396,6 @@ def exit_code(row: dict) -> int:
     return 128 + signal.Signals[row["interrupted"]] if row.get("interrupted") else 0
 
 
-def _convert_command(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
-    """An AMASS file or an H2O folder as a .clip.npz."""
-    if not args.output.endswith(".clip.npz"):
-        parser.error(f"the output must end in .clip.npz, got {args.output}")
-    check_output(args.output, "output", inputs=[args.input])
-    clip, rep = load_motion(args.input, load_model())
-    check_clip_length(clip, Config.control_dt, args.input)
-    save_clip(clip, args.output, source=str(args.input))
-    print(f"wrote {args.output}: {len(clip.time)} frames, {clip.duration:.2f} s")
-    if rep is not None:
-        print(f"retargeting: mean keypoint error {rep.mean_keypoint_error:.3f} m, "
-              f"{rep.clamped_fraction:.1%} of joint values clamped, stance-foot slide "
-              f"{rep.foot_slide:.3f} m")
-    return 0
-
-
 def _learning_command(args: argparse.Namespace, argv: list[str],
                       parser: argparse.ArgumentParser) -> int:
     """Train (default), resume or evaluate."""
@@ -3485,8 +3470,9 @@ EVALUATION_SETTINGS = ("k_b", "k_k", "max_angle_deg", "max_pos_err", "switch_win
                        "threads")
 
 # The tools around the method are experiments.py's commands (python experiments.py COMMAND).
-EXPERIMENT_COMMANDS = ("clips", "bench", "backends", "drives", "show", "play", "figures",
-                       "ablation", "leaveout", "robustness", "progress", "bar", "export")
+EXPERIMENT_COMMANDS = ("clips", "convert", "bench", "backends", "drives", "show", "play",
+                       "figures", "ablation", "leaveout", "robustness", "progress", "bar",
+                       "export")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -3509,8 +3495,8 @@ def interrupted_exit(stop: Interrupted) -> int:
 
 
 def _unknown_flag(parser: argparse.ArgumentParser, argv: list[str]) -> str | None:
-    """The first --flag the parser does not know (argparse would blame the value after it,
-    taken for a COMMAND)."""
+    """The first --flag the parser does not know (argparse's message would list it with the
+    values after it)."""
     known = {option for action in parser._actions for option in action.option_strings}
     return next((a.split("=")[0] for a in argv
                  if a.startswith("--") and a.split("=")[0] not in known), None)
@@ -3547,30 +3533,17 @@ def _main(argv: list[str] | None = None) -> int:
     mode.add_argument("--episodes", type=int, default=10, help="evaluation episodes per motion")
     mode.add_argument("--json", metavar="PATH", help="evaluation: also write the table as JSON")
     add_config_flags(parser)
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-
-    p = sub.add_parser("convert", allow_abbrev=False,
-                       help="convert an AMASS file or an H2O folder into the "
-                       "project's clip format (.clip.npz, H1 joint angles and pelvis pose)")
-    p.add_argument("input", help="AMASS *_poses.npz / *_stageii.npz, or an H2O clip folder")
-    p.add_argument("output", help="output path, ending in .clip.npz")
-
     one_line_errors(parser)
     if _lab_command(argv):
         parser.error(_lab_command(argv))
-    unknown = _unknown_flag(parser, argv if "convert" not in argv else
-                            argv[:argv.index("convert")])
-    if unknown:
-        parser.error(f"unknown option {unknown}")
+    if _unknown_flag(parser, argv):
+        parser.error(f"unknown option {_unknown_flag(parser, argv)}")
     args = parser.parse_args(argv)
-    if args.command is None and not argv:
+    if not argv:
         parser.print_help()
         return 0
     try:
-        if args.command == "convert":
-            return _convert_command(args, parser)
-        if args.command is None:
-            return _learning_command(args, argv, parser)
+        return _learning_command(args, argv, parser)
     except (MotionFileError, CheckpointError, OutputError, BackendError) as error:
         print(f"error: {error}", file=sys.stderr)
         return EXIT_BAD_INPUT
