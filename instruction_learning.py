@@ -2850,10 +2850,13 @@ def check_config(cfg) -> None:
 def add_config_flags(parser: argparse.ArgumentParser, cls=Config) -> None:
     """One --flag per field of the dataclass, with the field's help line."""
     for f in dataclasses.fields(cls):
-        kind = _parse_bool if f.type in (bool, "bool") else type(f.default)
-        parser.add_argument("--" + f.name.replace("_", "-"), type=kind, default=f.default,
-                            help=f.metadata.get("help", "") + f" (default: {f.default})",
-                            **({"metavar": "{true,false}"} if kind is _parse_bool else {}))
+        flag = "--" + f.name.replace("_", "-")
+        help_ = f.metadata.get("help", "") + f" (default: {f.default})"
+        if f.type in (bool, "bool"):
+            parser.add_argument(flag, type=_parse_bool, default=f.default, metavar="{true,false}",
+                                help=help_)
+        else:
+            parser.add_argument(flag, type=type(f.default), default=f.default, help=help_)
 
 
 def given_settings(argv: list[str], cls=Config) -> set[str]:
@@ -2979,11 +2982,12 @@ def check_update(run, stats: list[dict]) -> None:
     """After the minibatch steps of an update: every loss finite, every weight finite."""
     import torch
     where = f"update {run.iteration + 1} (step {run.step:,})"
-    for key, value in ((k, v) for info in stats for k, v in info.items()):
-        if not np.isfinite(value):
-            raise TrainingError(f"{where}: the {key.replace('_', ' ')} is {value} (a "
-                                f"smaller --learning-rate or a larger --minibatch-size "
-                                f"may help)")
+    for info in stats:
+        for key, value in info.items():
+            if not np.isfinite(value):
+                raise TrainingError(f"{where}: the {key.replace('_', ' ')} is {value} (a "
+                                    f"smaller --learning-rate or a larger --minibatch-size "
+                                    f"may help)")
     for name, tensor in run.agent.state_dict().items():
         if not torch.isfinite(tensor).all():
             raise TrainingError(f"{where}: network weight {name!r} holds NaN or infinite "
@@ -3035,11 +3039,13 @@ def atomic_path(path: str | os.PathLike, suffix: str = ".tmp"):
 def strict_json(obj):
     """obj with every NaN or infinity as None (null): JSON has no NaN, and a reader of strict
     JSON (a browser, jq) refuses a file that holds one."""
-    if isinstance(obj, (dict, list, tuple)):
-        items = obj.items() if isinstance(obj, dict) else enumerate(obj)
-        done = {k: strict_json(v) for k, v in items}
-        return done if isinstance(obj, dict) else list(done.values())
-    return None if isinstance(obj, float) and not np.isfinite(obj) else obj
+    if isinstance(obj, float):
+        return obj if np.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: strict_json(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [strict_json(v) for v in obj]
+    return obj
 
 
 def write_json_atomic(path: str | os.PathLike, obj) -> None:
@@ -3079,9 +3085,12 @@ def read_json(path: str | os.PathLike) -> dict:
 
 def read_jsonl(path: str | os.PathLike) -> list[dict]:
     """The rows of a JSON-lines file ([] if there is none); a torn line is skipped."""
+    path = Path(path)
+    if not path.is_file():
+        return []
     rows = []
-    for line in Path(path).read_text().splitlines() if Path(path).is_file() else []:
-        with contextlib.suppress(json.JSONDecodeError):
+    for line in path.read_text().splitlines():
+        with contextlib.suppress(json.JSONDecodeError):     # a torn line
             rows.append(json.loads(line))
     return rows
 
@@ -3117,8 +3126,9 @@ def repair_jsonl(path: Path, step: int, log=print) -> None:
             row = json.loads(line)
         except json.JSONDecodeError:
             row = None
-        torn += not is_row(row)
-        if is_row(row) and row["step"] <= step:
+        if not is_row(row):
+            torn += 1
+        elif row["step"] <= step:
             kept.append(line + "\n")
     if "".join(kept) != text:
         if torn:
@@ -3202,9 +3212,11 @@ def claim_run_dir(run_dir: Path, resume: bool, log=print) -> tuple[Path, bool]:
                 os.close(fd)
                 raise OutputError(f"{run_dir}: in use by another training (pid {pid}, see "
                                   f"{lock}); wait for it to end or stop it first") from None
-            with contextlib.suppress(FileNotFoundError):  # still the file at that path, not
-                if os.path.samestat(os.fstat(fd), os.stat(lock)):   # one a finishing run
-                    break                                           # just removed?
+            try:        # still the file at that path, not one a finishing run just removed?
+                if os.path.samestat(os.fstat(fd), os.stat(lock)):
+                    break
+            except FileNotFoundError:
+                pass
             os.close(fd)
         if read_pid(fd):
             log(f"note: {lock}: taking over the lock of process {read_pid(fd)}, which is gone")
@@ -3258,9 +3270,9 @@ def save_checkpoint(path: Path, state: dict) -> None:
     try:
         with atomic_path(path) as tmp:
             torch.save(state, tmp)
+    except OutputError:                        # (not a regular file there)
+        raise
     except (OSError, RuntimeError) as error:   # torch reports a full disk as RuntimeError
-        if isinstance(error, OutputError):     # (not a regular file there)
-            raise
         detail = getattr(error, "strerror", None) or "is the disk full? torch: " + \
             str(error).strip().splitlines()[-1][:100]
         raise OutputError(f"{path}: could not save the checkpoint ({detail}); the file there "
@@ -3332,22 +3344,25 @@ def load_checkpoint(path: str | os.PathLike, for_training: bool = False,
     if not isinstance(state["agent"], dict):
         raise fail("its 'agent' is not a table of network weights")
     shape = lambda x: tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__  # noqa
-    expected = {**make_agent(cfg).state_dict(), "obs_mean": torch.zeros(cfg.obs_size),
-                "obs_var": torch.zeros(cfg.obs_size)}
-    for key, want in expected.items():
-        found = state[key] if key.startswith("obs_") else state["agent"].get(key)
-        what = key if key.startswith("obs_") else f"network weight {key!r}"
-        if found is None:
-            raise fail(f"{what} is missing")
-        if shape(found) != tuple(want.shape):
-            raise fail(f"{what} has shape {shape(found)}, expected {tuple(want.shape)} "
-                       f"for its config")
-        if not torch.isfinite(found).all() or (key == "obs_var" and (found < 0).any()):
-            raise fail(f"{what} holds " + ("NaN, infinite or negative" if key == "obs_var"
-                                          else "NaN or infinite") + " values")
-    extra = sorted(set(state["agent"]) - set(expected))
+    expected, found = make_agent(cfg).state_dict(), state["agent"]
+    for key in expected:
+        if key not in found:
+            raise fail(f"network weight {key!r} is missing")
+        if shape(found[key]) != tuple(expected[key].shape):
+            raise fail(f"network weight {key!r} has shape {shape(found[key])}, expected "
+                       f"{tuple(expected[key].shape)} for its config")
+        if not torch.isfinite(found[key]).all():
+            raise fail(f"network weight {key!r} holds NaN or infinite values")
+    extra = sorted(set(found) - set(expected))
     if extra:
         raise fail(f"unexpected network weights {extra} for its config")
+    for key in ("obs_mean", "obs_var"):
+        value = state[key]
+        if shape(value) != (cfg.obs_size,):
+            raise fail(f"{key} has shape {shape(value)}, expected ({cfg.obs_size},) (the "
+                       f"observation size of its config)")
+        if not torch.isfinite(value).all() or (key == "obs_var" and (value < 0).any()):
+            raise fail(f"{key} holds NaN, infinite{' or negative' * (key == 'obs_var')} values")
     for key in ("step", "obs_count", "wall_seconds") + (("iteration",) if for_training else ()):
         value, whole = state[key], key in ("step", "iteration")
         if isinstance(value, bool) or not isinstance(
