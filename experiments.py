@@ -9,8 +9,8 @@ through its public functions:
   - watching a policy (play) and a clip (show, render_clip), the paper's Figs. 3, 5, 6
   - the ablation: what instruction learning buys (a k_b sweep, pure RL; not in the paper)
   - leave-out evaluation on motion families never trained on
-  - the clips report (how well each clip was retargeted or prepared), the joint-drive check
-    and the benchmark; export of a policy for shipping
+  - the clips report (how well each clip was retargeted or prepared), a clip's conversion to a
+    .clip.npz, the joint-drive check and the benchmark; export of a policy for shipping
 
 Run `python experiments.py --help`. The arrow points one way: this file imports
 instruction_learning.py, never the reverse.
@@ -1873,7 +1873,8 @@ def _run(args: argparse.Namespace, argv: list[str], parser: argparse.ArgumentPar
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="experiments.py", allow_abbrev=False,
-        description="Experiments around instruction learning: the clips report, the benchmark, "
+        description="Experiments around instruction learning: the clips report, clip "
+                    "conversion, the benchmark, "
                     "the drive check, kinematic playback, watching a policy, the paper's "
                     "figures, the ablation, leave-out and robustness evaluation, export.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
