@@ -1982,7 +1982,7 @@ def load_h2o_folder(path: str | os.PathLike, default_fps: float = 30.0) -> Clip:
     if not path.is_dir():
         raise MotionFileError(f"{path}: not a folder (an H2O clip is a folder with dof.csv, "
                               f"root_rot.csv, root_trans_offset.csv)")
-    arrays = {}
+    arrays, frames = {}, {}
     for name, columns, key in (("dof.csv", NUM_JOINTS, "joints"), ("root_rot.csv", 4,
                                "pelvis_quat"), ("root_trans_offset.csv", 3, "pelvis_pos")):
         file = path / name
@@ -2011,15 +2011,13 @@ def load_h2o_folder(path: str | os.PathLike, default_fps: float = 30.0) -> Clip:
             raise MotionFileError(f"{at(row)}, column {column + 1} holds "
                                   f"{values[row, column]:g}; expected values within "
                                   f"+-{CLIP_LIMITS[key]:g}")
-        if key == "pelvis_quat" and (np.linalg.norm(values, axis=1) < 1e-6).any():
-            raise MotionFileError(f"{at(int(np.argmax(np.linalg.norm(values, axis=1) < 1e-6)))}"
-                                  f" is a zero quaternion; each row must be a rotation x y z w "
-                                  f"of length > 0")
-        arrays[key] = values
-    lengths = {name: len(v) for name, v in zip(("dof.csv", "root_rot.csv",
-                                                "root_trans_offset.csv"), arrays.values())}
-    if len(set(lengths.values())) != 1:
-        raise MotionFileError(f"{path}: the files have different numbers of frames {lengths}")
+        zero = np.linalg.norm(values, axis=1) < 1e-6
+        if key == "pelvis_quat" and zero.any():
+            raise MotionFileError(f"{at(int(np.argmax(zero)))} is a zero quaternion; each row "
+                                  f"must be a rotation x y z w of length > 0")
+        arrays[key], frames[name] = values, len(values)
+    if len(set(frames.values())) != 1:
+        raise MotionFileError(f"{path}: the files have different numbers of frames {frames}")
     fps, fps_file = default_fps, path / "fps.txt"
     if fps_file.is_file():
         text = fps_file.read_text().strip()
@@ -3218,8 +3216,9 @@ def claim_run_dir(run_dir: Path, resume: bool, log=print) -> tuple[Path, bool]:
             except FileNotFoundError:
                 pass
             os.close(fd)
-        if read_pid(fd):
-            log(f"note: {lock}: taking over the lock of process {read_pid(fd)}, which is gone")
+        old = read_pid(fd)
+        if old:
+            log(f"note: {lock}: taking over the lock of process {old}, which is gone")
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
         _HELD_LOCKS[str(lock)] = fd
@@ -3333,8 +3332,9 @@ def load_checkpoint(path: str | os.PathLike, for_training: bool = False,
     except (TypeError, ValueError) as error:
         raise fail(f"its config is invalid: {error}") from None
     known = {f.name for f in dataclasses.fields(config_class)}
-    foreign = {k: v for k, v in state["config"].items() if k not in known
-               and k != "torch_threads" and FORMER_SETTINGS.get(k, not v) != v}  # (threads now)
+    foreign = {k: v for k, v in state["config"].items()
+               if k not in known and k != "torch_threads"        # (now threads: any value)
+               and FORMER_SETTINGS.get(k, not v) != v}
     if for_training and foreign:     # resumed without them, the run would change unseen
         raise fail(f"it was trained with settings this program does not have ("
                    f"{', '.join(f'{k} {v!r}' for k, v in foreign.items())}): a run of the "
@@ -3390,8 +3390,9 @@ def _restore(agent, optimizer, norm: RunningNorm, state: dict) -> None:
 def config_from_checkpoint(state: dict, config_class=Config, **overrides) -> Config:
     """The checkpoint's settings as a config_class (settings it does not know are left out)."""
     known = {f.name for f in dataclasses.fields(config_class)}
-    return config_class(**{**{k: v for k, v in state["config"].items() if k in known},
-                           **overrides})
+    values = {k: v for k, v in state["config"].items() if k in known}
+    values.update(overrides)
+    return config_class(**values)
 
 
 # =============================================================================================
@@ -3551,8 +3552,9 @@ def _main(argv: list[str] | None = None) -> int:
     one_line_errors(parser)
     if _lab_command(argv):
         parser.error(_lab_command(argv))
-    if _unknown_flag(parser, argv):
-        parser.error(f"unknown option {_unknown_flag(parser, argv)}")
+    unknown = _unknown_flag(parser, argv)
+    if unknown:
+        parser.error(f"unknown option {unknown}")
     args = parser.parse_args(argv)
     if not argv:
         parser.print_help()
